@@ -512,7 +512,9 @@ def sweep(experiment: Annotated[Path, typer.Argument(help="experiment YAML with 
                                                    "sweeps/<name>-<UTC time>/)")] = None,
           as_json: JsonOpt = False) -> None:
     """Run an experiment's sweep grid x seeds, --jobs at a time; write results.csv, every
-    summary (summaries.jsonl) and heatmaps of the final errors and settle times (PNG)."""
+    summary (summaries.jsonl) and heatmaps of the final errors and settle times (PNG).
+    Finished runs go to OUT/journal.jsonl as they end: run again with the same --out to resume
+    an interrupted sweep."""
     from datetime import UTC, datetime
 
     from coop.experiment import load_experiment
@@ -526,8 +528,10 @@ def sweep(experiment: Annotated[Path, typer.Argument(help="experiment YAML with 
             typer.echo(f"{exp.name}: {n} runs ({' x '.join(f'{len(v)} {a}' for a, v in exp.sweep)}"
                        f"{' x ' if exp.sweep else ''}{len(exp.seeds)} seeds), {jobs} jobs, "
                        f"{mode}", err=True)
+        out.mkdir(parents=True, exist_ok=True)
+        journal = out / "journal.jsonl"
         with _progress(f"{exp.name} sweep", n, True) as progress:
-            result = run_sweep(exp, mode, jobs, progress=progress)
+            result = run_sweep(exp, mode, jobs, progress=progress, journal=journal)
         paths = write_sweep(result, out, tuple(sets or ()))
     failed = [r for r in result.rows if r["error"]]
     if as_json:

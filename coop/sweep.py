@@ -90,29 +90,79 @@ class SweepResult:
 
 
 def run_sweep(experiment: Experiment, mode: str = "inprocess", jobs: int = 2,
-              progress: Callable[[int, int], None] | None = None) -> SweepResult:
-    """Every point of the experiment's grid x seeds, `jobs` at a time."""
+              progress: Callable[[int, int], None] | None = None,
+              journal: Path | None = None) -> SweepResult:
+    """Every point of the experiment's grid x seeds, `jobs` at a time.
+
+    With a `journal` (JSON lines), each finished point is appended to it at once, so an
+    interrupted sweep loses no finished run; points already in the journal with the same options
+    are not run again (resume by running the same sweep into the same directory)."""
     if mode not in MODES:
         raise ConfigError(f"unknown mode '{mode}' (valid: {', '.join(MODES)})")
     if jobs < 1:
         raise ConfigError("--jobs must be >= 1")
     points = experiment.points()
+    specs = [p.options.model_dump_json(exclude_unset=True) for p in points]
     summaries: list[dict | None] = [None] * len(points)
-    done = 0
+    for index, summary in _read_journal(journal, specs, mode).items():
+        summaries[index] = summary
+    todo = [p for p in points if summaries[p.index] is None]
+    done = len(points) - len(todo)
     if progress is not None:
-        progress(0, len(points))
+        progress(done, len(points))
+    if not todo:
+        return SweepResult(experiment, _rows(experiment, points, summaries), summaries)
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(jobs, len(points)), mp_context=ctx) as pool:
-        futures = {pool.submit(_worker, p.options.model_dump_json(exclude_unset=True), mode,
-                               PORT_BASE + PORT_STRIDE * (p.index % 256)): p.index
-                   for p in points}
-        for fut in as_completed(futures):
-            summaries[futures[fut]] = fut.result()
-            done += 1
-            if progress is not None:
-                progress(done, len(points))
-    rows = [result_row(experiment, p, s) for p, s in zip(points, summaries, strict=True)]
-    return SweepResult(experiment, rows, summaries)
+    log = journal.open("a") if journal is not None else None
+    if log is not None and log.tell() and not journal.read_bytes().endswith(b"\n"):
+        log.write("\n")  # end a torn last line so the next entry stands alone
+    try:
+        with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx) as pool:
+            futures = {pool.submit(_worker, specs[p.index], mode,
+                                   PORT_BASE + PORT_STRIDE * (p.index % 256)): p.index
+                       for p in todo}
+            try:
+                for fut in as_completed(futures):
+                    index = futures[fut]
+                    summaries[index] = fut.result()
+                    if log is not None:
+                        log.write(json.dumps({"point": index, "mode": mode,
+                                              "options": specs[index],
+                                              "summary": summaries[index]}) + "\n")
+                        log.flush()
+                    done += 1
+                    if progress is not None:
+                        progress(done, len(points))
+            except BaseException:
+                for fut in futures:
+                    fut.cancel()
+                raise
+    finally:
+        if log is not None:
+            log.close()
+    return SweepResult(experiment, _rows(experiment, points, summaries), summaries)
+
+
+def _rows(experiment: Experiment, points: list[Point], summaries: list) -> list[dict]:
+    return [result_row(experiment, p, s) for p, s in zip(points, summaries, strict=True)]
+
+
+def _read_journal(journal: Path | None, specs: list[str], mode: str) -> dict[int, dict]:
+    """{point index: summary} of the journal's runs that match this sweep's points and mode
+    (a torn last line, from a kill mid-write, is ignored)."""
+    if journal is None or not journal.exists():
+        return {}
+    found = {}
+    for line in journal.read_text().splitlines():
+        try:
+            entry = json.loads(line)
+            index = int(entry["point"])
+        except (ValueError, KeyError, TypeError):
+            continue
+        if 0 <= index < len(specs) and entry.get("options") == specs[index] \
+                and entry.get("mode") == mode:
+            found[index] = entry["summary"]
+    return found
 
 
 def result_row(experiment: Experiment, point: Point, summary: dict) -> dict:

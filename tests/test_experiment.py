@@ -116,6 +116,31 @@ def test_cli_run_and_sweep_of_an_experiment(tmp_path):
     assert sweep.returncode == 0, sweep.stderr
     rows = list(csv.DictReader((tmp_path / "s" / "results.csv").open()))
     assert rows[1]["state_hash"] == one["state_hash"]  # the same point, the same bits
+    # An interrupted sweep resumes from its journal: keep the first run and a torn line, run
+    # again into the same directory; only the missing point runs, the table is the same.
+    journal = tmp_path / "s" / "journal.jsonl"
+    first = journal.read_text().splitlines()[0]
+    journal.write_text(first + "\n" + '{"point": 1, "mo')
+    again = subprocess.run([*cmd, "sweep", str(exp), "--jobs", "2", "--out", str(tmp_path / "s"),
+                            "--json"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr
+    resumed = list(csv.DictReader((tmp_path / "s" / "results.csv").open()))
+    assert [{k: v for k, v in r.items() if k != "wall_s"} for r in resumed] == \
+        [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+    assert len(journal.read_text().splitlines()) == 3  # first, the torn line, the rerun point
     bad = subprocess.run([*cmd, "sweep", str(exp), "--set", "loss=7"], cwd=ROOT,
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1, bad.stderr
+
+
+@pytest.mark.slow
+def test_a_distributed_sweep_gives_the_inprocess_bits():
+    """`coop sweep --mode distributed`: every point runs as separate processes over Zenoh (two
+    points at once on their own ports) and gives the in-process point's state hash."""
+    exp = parse_experiment({**BASE, "seconds": 0.2, "impairments": {"default": {"delay_steps": 2}},
+                            "sweep": {"loss": [0.0, 0.3]}}, "exp.yaml")
+    inproc = run_sweep(exp, "inprocess", jobs=1)
+    dist = run_sweep(exp, "distributed", jobs=2)
+    assert not any(r["error"] for r in dist.rows), [r["error"] for r in dist.rows]
+    assert [r["state_hash"] for r in dist.rows] == [r["state_hash"] for r in inproc.rows]
+    assert dist.rows[1]["messages_dropped"] > 0
