@@ -31,9 +31,14 @@ def _main(debug: Annotated[bool, typer.Option("--debug", help="show tracebacks")
 
 @contextmanager
 def _errors():
-    """Project errors -> one line on stderr and the error's exit code."""
+    """Project errors -> one line on stderr and the error's exit code. Numpy's floating-point
+    warnings are off: the explicit checks (coop.errors.NumericalFault) name a non-finite value,
+    robot, quantity and step, in one line."""
+    import numpy as np
+
     try:
-        yield
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            yield
     except CoopError as exc:
         if _state["debug"]:
             raise
@@ -74,6 +79,16 @@ ZenohModeOpt = Annotated[str | None, typer.Option(
 ZenohConfigOpt = Annotated[Path | None, typer.Option("--zenoh-config", help="Zenoh JSON5 config "
                                                      "(or set ZENOH_CONFIG)")]
 OptionsJsonOpt = Annotated[str | None, typer.Option("--options-json", hidden=True)]
+AgentLossOpt = Annotated[str, typer.Option(
+    "--on-agent-loss", envvar="COOP_ON_AGENT_LOSS", help="abort: end the run naming the lost "
+    "agent; hold: reuse its last torque for up to --hold-steps steps (a `coop agent --rejoin` "
+    "takes it back), then abort")]
+HoldStepsOpt = Annotated[int, typer.Option("--hold-steps", help="policy hold: steps a lost "
+                                           "robot's torque is held before the run aborts")]
+RealtimeOpt = Annotated[float, typer.Option(
+    "--realtime", help="pace the steps to wall-clock time at this rate (1: real time, 0.1: ten "
+    "times slower; 0: as fast as lockstep allows); a command later than its step's slot keeps "
+    "the previous torque and is counted")]
 OutOpt = Annotated[Path | None, typer.Option("--out", help="run directory for the record, "
                                              "config and summary (default runs/<UTC time>-"
                                              "<scenario>-<command>/)")]
@@ -89,7 +104,12 @@ def _options(scenario: str | None, topology: Path | None, seconds: float | None,
     from coop.scenarios import SCENARIOS, ScenarioOptions
 
     if options_json is not None:
-        return validated(ScenarioOptions, json.loads(options_json), "options")
+        try:
+            data = json.loads(options_json)
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"--options-json: not JSON: {exc.msg} at line {exc.lineno} "
+                              f"column {exc.colno}") from None
+        return validated(ScenarioOptions, data, "options")
     if scenario not in SCENARIOS:
         raise ConfigError(f"unknown scenario '{scenario}' (valid: {', '.join(SCENARIOS)})")
     data = {"scenario": scenario, "noise": NoiseConfig(enabled=noise).model_dump(),
@@ -109,17 +129,21 @@ def _zenoh_settings(role_settings, connect, listen, zenoh_config, mode=None):
     A process that only connects (`--connect ROUTER`, no `--listen`) is a Zenoh client: a
     router does not forward between the peers attached to it (they are meant to reach each
     other directly), so peers behind one router never hear each other, while the router
-    routes everything for its clients."""
-    from coop.zenoh_transport import ZenohSettings
+    routes everything for its clients. COOP_ZENOH_USER / COOP_ZENOH_PASSWORD authenticate the
+    process to a router with access control (`coop router --acl-from`); the embedded layout
+    has no router and ignores them."""
+    from coop.zenoh_transport import ZenohSettings, credentials_from_env
 
     if mode is not None and mode not in ("peer", "client"):
         raise ConfigError(f"--zenoh-mode '{mode}' (valid: peer, client)")
     if connect or listen or zenoh_config:
         if mode is None:
             mode = "client" if connect and not listen else "peer"
+        user, password = credentials_from_env()
         return ZenohSettings(mode=mode, connect=tuple(connect or ()),
                              listen=tuple(listen or ()),
-                             config_file=str(zenoh_config) if zenoh_config else None)
+                             config_file=str(zenoh_config) if zenoh_config else None,
+                             user=user, password=password)
     if mode is not None and mode != role_settings.mode:
         raise ConfigError("--zenoh-mode needs --connect, --listen or --zenoh-config (the "
                           "embedded loopback layout is peer-to-peer)")
@@ -250,7 +274,7 @@ def _run_experiment(path: Path, sets: list[str], mode: str, as_json: bool, deadl
         label = f"{exp.name} {mode}"
         with _progress(label, opts.steps, not as_json) as progress:
             if mode == "inprocess":
-                with _recorder(run_dir) as recorder:
+                with _recorder(run_dir) as recorder, _summary_on_fault(run_dir, as_json):
                     summary = run_options(opts, mode, progress=progress, recorder=recorder)
             else:
                 summary = _run_distributed_recorded(opts, deadline, progress, run_dir, as_json)
@@ -260,18 +284,29 @@ def _run_experiment(path: Path, sets: list[str], mode: str, as_json: bool, deadl
 
 
 # ---- commands -----------------------------------------------------------------------------------
-def _run_distributed_recorded(opts, deadline: float, progress, run_dir, as_json: bool) -> dict:
+@contextmanager
+def _summary_on_fault(run_dir, as_json: bool):
+    """A run that ends on a fault still leaves its summary (up to the fault, with `error`) in
+    the run directory, and on stdout with --json, before the error line."""
+    try:
+        yield
+    except CoopError as exc:
+        summary = getattr(exc, "summary", None)
+        _close_run_dir(run_dir, summary)
+        if as_json and summary is not None:
+            typer.echo(json.dumps(summary))
+        raise
+
+
+def _run_distributed_recorded(opts, deadline: float, progress, run_dir, as_json: bool,
+                              server_args: tuple[str, ...] = ()) -> dict:
     """run_distributed into `run_dir`; on a fault the run dir keeps the partial summary and
     --json still prints it before the error."""
-    from coop.launcher import RunFailed, run_distributed
+    from coop.launcher import run_distributed
 
-    try:
-        return run_distributed(opts, deadline=deadline, progress=progress, record_dir=run_dir)
-    except RunFailed as exc:
-        _close_run_dir(run_dir, exc.summary)
-        if as_json and exc.summary is not None:
-            typer.echo(json.dumps(exc.summary))
-        raise
+    with _summary_on_fault(run_dir, as_json):
+        return run_distributed(opts, deadline=deadline, progress=progress, record_dir=run_dir,
+                               server_args=server_args)
 
 
 @app.command()
@@ -290,7 +325,7 @@ def simulate(scenario: ScenarioArg, topology: TopologyOpt = None, seconds: Secon
         sc = build_scenario(opts)
         run_dir = _open_run_dir(out, resolved_options(sc), "simulate", no_record, quiet=as_json)
         with _progress(f"{scenario} in-process", opts.steps, not as_json) as progress, \
-                _recorder(run_dir) as recorder:
+                _recorder(run_dir) as recorder, _summary_on_fault(run_dir, as_json):
             summary = run_inprocess(sc, progress=progress, recorder=recorder).summary
         _close_run_dir(run_dir, summary)
     _emit(summary, as_json)
@@ -301,7 +336,9 @@ def run(scenario: ScenarioArg, topology: TopologyOpt = None, seconds: SecondsOpt
         control: ControlOpt = None, noise: NoiseOpt = True, seed: SeedOpt = 0,
         geometry_error: GeomOpt = 0.0, as_json: JsonOpt = False,
         deadline: DeadlineOpt = 5.0, out: OutOpt = None, no_record: NoRecordOpt = False,
-        sets: SetOpt = None, mode: ModeOpt = "distributed") -> None:
+        sets: SetOpt = None, mode: ModeOpt = "distributed",
+        on_agent_loss: AgentLossOpt = "abort", hold_steps: HoldStepsOpt = 1000,
+        realtime: RealtimeOpt = 0.0) -> None:
     """Run a scenario distributed: the physics server and one OS process per robot, over Zenoh
     on loopback. The result equals `coop simulate`'s bit for bit (same state_hash). The server
     records every step into the run directory. SCENARIO may be an experiment file
@@ -316,8 +353,14 @@ def run(scenario: ScenarioArg, topology: TopologyOpt = None, seconds: SecondsOpt
         opts = _resolved(_options(scenario, topology, seconds, control, noise, seed,
                                   geometry_error))
         run_dir = _open_run_dir(out, opts, "run", no_record, quiet=as_json)
+        from physics_server.process import check_policy
+
+        check_policy(on_agent_loss, hold_steps, realtime)
+        server_args = ("--on-agent-loss", on_agent_loss, "--hold-steps", str(hold_steps),
+                       "--realtime", str(realtime))
         with _progress(f"{scenario} distributed", opts.steps, not as_json) as progress:
-            summary = _run_distributed_recorded(opts, deadline, progress, run_dir, as_json)
+            summary = _run_distributed_recorded(opts, deadline, progress, run_dir, as_json,
+                                                server_args)
         _close_run_dir(run_dir, summary)
     _emit(summary, as_json)
 
@@ -353,7 +396,8 @@ def server(scenario: Annotated[str | None, typer.Argument(help="case1 or case2")
            run_name: RunOpt = "coop", port: PortOpt = 7650, deadline: DeadlineOpt = 5.0,
            connect: ConnectOpt = None, listen: ListenOpt = None,
            zenoh_config: ZenohConfigOpt = None, zenoh_mode: ZenohModeOpt = None,
-           as_json: JsonOpt = False,
+           on_agent_loss: AgentLossOpt = "abort", hold_steps: HoldStepsOpt = 1000,
+           realtime: RealtimeOpt = 0.0, as_json: JsonOpt = False,
            jsonl: Annotated[bool, typer.Option("--jsonl", hidden=True)] = False,
            options_json: OptionsJsonOpt = None,
            record_dir: Annotated[Path | None, typer.Option(
@@ -385,7 +429,9 @@ def server(scenario: Annotated[str | None, typer.Argument(help="case1 or case2")
         try:
             with _recorder(record_dir) as recorder:
                 result = run_server(opts, settings, run_name, deadline=deadline,
-                                    progress=progress if jsonl else None, recorder=recorder)
+                                    progress=progress if jsonl else None, recorder=recorder,
+                                    on_agent_loss=on_agent_loss, hold_steps=hold_steps,
+                                    realtime=realtime)
         except CoopError as exc:
             if jsonl:
                 print(json.dumps({"summary": None, "error": str(exc)}), flush=True)
@@ -412,6 +458,13 @@ def agent(agent_id: Annotated[int, typer.Option("--id", envvar="COOP_AGENT_ID",
               "--server-timeout", help="exit if the server is silent this long [s]")] = 5.0,
           connect: ConnectOpt = None, listen: ListenOpt = None,
           zenoh_config: ZenohConfigOpt = None, zenoh_mode: ZenohModeOpt = None,
+          rejoin: Annotated[bool, typer.Option(
+              "--rejoin", help="take this robot back in a running run whose server holds it "
+              "(--on-agent-loss hold): start from the server's current step and the "
+              "neighbours' estimates")] = False,
+          fail_at_step: Annotated[int | None, typer.Option(
+              "--fail-at-step", hidden=True, help="fault drill: the controller raises at this "
+              "step")] = None,
           options_json: OptionsJsonOpt = None) -> None:
     """Run one robot's controller process (subscribes to its neighbours only)."""
     from agents.process import run_agent
@@ -427,21 +480,58 @@ def agent(agent_id: Annotated[int, typer.Option("--id", envvar="COOP_AGENT_ID",
                               f"(ids: {', '.join(map(str, topo.ids))})")
         settings = _zenoh_settings(agent_settings(agent_id, topo.neighbours(agent_id), port),
                                    connect, listen, zenoh_config, zenoh_mode)
-        outcome = run_agent(opts, agent_id, settings, run_name, server_timeout=server_timeout)
+        outcome = run_agent(opts, agent_id, settings, run_name, server_timeout=server_timeout,
+                            rejoin=rejoin, fail_at_step=fail_at_step)
     typer.echo(f"agent {agent_id}: {outcome.reason} after {outcome.steps} steps", err=True)
     if outcome.reason != "finished":
         raise typer.Exit(1)
 
 
 @app.command()
-def router(listen: ListenOpt = None) -> None:
+def router(listen: ListenOpt = None,
+           acl_from: Annotated[Path | None, typer.Option(
+               "--acl-from", help="topology YAML: only authenticated processes may connect, "
+               "each may publish only its own keys and subscribe only to its neighbours' "
+               "(coop.acl); processes set COOP_ZENOH_USER / COOP_ZENOH_PASSWORD")] = None,
+           run_name: RunOpt = "coop",
+           credentials: Annotated[Path | None, typer.Option(
+               "--credentials", help="with --acl-from: the user:password file, created with "
+               "fresh passwords if missing (default coop-<run>-credentials.txt)")] = None,
+           write_acl: Annotated[Path | None, typer.Option(
+               "--write-acl", help="with --acl-from: also write the router's Zenoh config "
+               "(JSON, usable with zenohd -c) to this file")] = None,
+           print_acl: Annotated[bool, typer.Option(
+               "--print-acl", help="with --acl-from: print the router's Zenoh config and "
+               "exit")] = False) -> None:
     """Open a Zenoh router (default tcp/0.0.0.0:7447) for agents on other hosts; Ctrl-C stops."""
     import time
 
     from coop.zenoh_transport import ROUTER_LISTEN, ZenohSettings, ZenohTransport
 
     with _errors():
-        settings = ZenohSettings(mode="router", listen=tuple(listen or [ROUTER_LISTEN]))
+        endpoints = tuple(listen or [ROUTER_LISTEN])
+        extra: tuple[tuple[str, str], ...] = ()
+        if acl_from is None:
+            if credentials is not None or write_acl is not None or print_acl:
+                raise ConfigError("--credentials, --write-acl and --print-acl need --acl-from")
+        else:
+            from coop import acl
+            from coop.topology import load_topology
+
+            topo = load_topology(acl_from)
+            credentials = credentials or Path(f"coop-{run_name}-credentials.txt")
+            config = acl.router_config(topo, run_name, credentials, endpoints)
+            if print_acl:
+                typer.echo(json.dumps(config, indent=2))
+                return
+            _, created = acl.ensure_credentials(credentials, topo)
+            if write_acl is not None:
+                write_acl.write_text(json.dumps(config, indent=2) + "\n")
+            extra = acl.router_entries(topo, run_name, credentials)
+            typer.echo(f"access control: run '{run_name}', topology '{topo.name}', users "
+                       f"{', '.join(acl.users(topo))}; passwords "
+                       f"{'written to' if created else 'from'} {credentials}", err=True)
+        settings = ZenohSettings(mode="router", listen=endpoints, extra=extra)
         transport = ZenohTransport(settings)
         typer.echo(f"router listening on {', '.join(settings.listen)}", err=True)
         try:
@@ -480,12 +570,20 @@ def health(connect: ConnectOpt = None,
         raise typer.Exit(1)
 
 
-@app.command()
-def bench(agents: Annotated[int, typer.Option("--agents", min=2, help="robots in a ring")] = 4,
+bench_app = typer.Typer(help="Benchmarks: commands that print figures.")
+app.add_typer(bench_app, name="bench")
+
+
+@bench_app.callback(invoke_without_command=True)
+def bench(ctx: typer.Context,
+          agents: Annotated[int, typer.Option("--agents", min=2, help="robots in a ring")] = 4,
           seconds: Annotated[float, typer.Option("--seconds", help="simulated time [s]")] = 2.0,
           as_json: JsonOpt = False) -> None:
-    """Case 2 in-process and distributed in one invocation: steps/s of each, their ratio,
-    per-agent control-step and lockstep step times [us]."""
+    """Without a command: case 2 in-process and distributed in one invocation: steps/s of
+    each, their ratio, per-agent control-step and lockstep step times [us]. `load` and `soak`
+    watch one long distributed run for lost steps, memory growth and step-time drift."""
+    if ctx.invoked_subcommand is not None:
+        return
     from coop.bench import bench as run_bench
 
     with _errors():
@@ -502,6 +600,88 @@ def bench(agents: Annotated[int, typer.Option("--agents", min=2, help="robots in
     for key, value in result.items():
         table.add_row(key, f"{value:.4g}" if isinstance(value, float) else str(value))
     Console().print(table)
+
+
+BenchTopologyOpt = Annotated[Path | None, typer.Option("--topology", help="topology YAML")]
+WindowOpt = Annotated[float, typer.Option("--window", min=1.0, help="wall time per step-time "
+                                          "window [s]")]
+BenchPortOpt = Annotated[int | None, typer.Option("--port", help="embedded Zenoh layout: server "
+                                                  "on PORT, agent i on PORT + i (default: the "
+                                                  "first free block from 7650)")]
+
+
+@bench_app.command("load")
+def bench_load(topology: BenchTopologyOpt = None,
+               seconds: Annotated[float, typer.Option("--seconds", help="simulated time [s]")]
+               = 60.0,
+               window: WindowOpt = 30.0, port: BenchPortOpt = None,
+               as_json: JsonOpt = False) -> None:
+    """One distributed case-2 run of a large team (default topologies/ring16.yaml, 60 s
+    simulated): steps done against expected, steps/s, and per process the peak RSS, RSS at
+    10 % of the steps against the end, and its slope over the second half [MB/min] beside the
+    growth the per-step series explain. Exit 1 on a lost step."""
+    from coop.scenarios import TOPOLOGY_DIR
+
+    _bench_watched(topology or TOPOLOGY_DIR / "ring16.yaml", seconds, window, port, as_json)
+
+
+@bench_app.command("soak")
+def bench_soak(topology: BenchTopologyOpt = None,
+               seconds: Annotated[float, typer.Option("--seconds", help="simulated time [s]; "
+                                                      "case 2's reference holds after 6 s")]
+               = 600.0,
+               window: WindowOpt = 30.0, port: BenchPortOpt = None,
+               as_json: JsonOpt = False) -> None:
+    """The demo's run (case 2, default topologies/ring4.yaml, no impairments: nothing held)
+    kept going: the lockstep step-time median per --window of wall time, the drift (last
+    window / first), and the memory figures of `bench load`. Exit 1 on a lost step."""
+    from coop.scenarios import TOPOLOGY_DIR
+
+    _bench_watched(topology or TOPOLOGY_DIR / "ring4.yaml", seconds, window, port, as_json)
+
+
+def _bench_watched(topology: Path, seconds: float, window: float, port: int | None,
+                   as_json: bool) -> None:
+    from coop.bench import load
+
+    with _errors():
+        opts = _options("case2", topology, seconds, None, True, 0, 0.0)
+        result = load(opts, port=port, window=window)
+    if as_json:
+        typer.echo(json.dumps(result))
+    else:
+        from rich.console import Console
+        from rich.table import Table
+
+        console = Console()
+        table = Table(title=f"case 2 distributed, {result['topology']}, {seconds:g} s simulated")
+        table.add_column("figure")
+        table.add_column("value", justify="right")
+        for key, value in result.items():
+            if key in ("memory", "step_us_window_medians", "logs"):
+                continue
+            table.add_row(key, f"{value:.4g}" if isinstance(value, float) else str(value))
+        console.print(table)
+        console.print(f"step time median per {window:g} s window (us): "
+                      + " ".join(f"{v:.0f}" for v in result["step_us_window_medians"]))
+        memory = Table(title=f"memory (MB; {result['memory_samples']} samples, about 1 a "
+                             "second; slopes over the second half, MB/min)")
+        columns = {"peak RSS": "peak_rss_mb", "at 10 %": "rss_early_mb", "end": "rss_end_mb",
+                   "growth": "growth_mb", "growth %": "growth_pct",
+                   "slope": "slope_mb_per_min", "series slope": "expected_mb_per_min"}
+        memory.add_column("process")
+        for header in columns:
+            memory.add_column(header, justify="right")
+        for name, fig in result["memory"].items():
+            memory.add_row(name, *("-" if fig[c] is None else f"{fig[c]:.3g}"
+                                   for c in columns.values()))
+        console.print(memory)
+    if result["error"] or result["lost_steps"]:
+        typer.echo(f"error: {result['error'] or 'lost steps'}: {result['steps']} of "
+                   f"{result['steps_expected']} steps", err=True)
+        if result["logs"]:
+            typer.echo(result["logs"], err=True)
+        raise typer.Exit(1)
 
 
 @app.command()

@@ -14,6 +14,15 @@ Representations (NOTES.md): x_i = [p; ZYX angles]; v_ref, u_f, J are analytic. M
 wrenches arrive as world-frame [f; m] at the tool point, are shifted to the controlled frame's
 origin (the tool in case 1, the object point p_o in case 2) and used there in geometric form:
 J^T h_A = J_geo^T h_geo, so the torque is the same in either.
+
+Numerical faults. Every step ends with one cheap screen of its outputs (tau, the estimates it
+publishes, h_int_hat, u_f, kappa, pi_hat, the telemetry's norms): one concatenation and one dot
+product, a few us. If any is NaN or inf, the step raises coop.errors.NumericalFault naming the
+robot, the first non-finite quantity (its inputs first: a fault that arrives in the sensing or
+a neighbour's estimate is named there) and the step, e.g. "robot 3: non-finite tau at step
+1234". There is no recovery: a non-finite estimate would reach every neighbour within a step.
+Torques beyond the actuators' limits are not an error here: the physics server clips and counts
+them.
 """
 
 from __future__ import annotations
@@ -46,7 +55,7 @@ from agents.reference import (
 from agents.regressor import SlotineLiRegressor, parameter_vector
 from agents.tasks import pseudo_inverse
 from coop.config import Gains
-from coop.errors import ConfigError
+from coop.errors import ConfigError, NumericalFault
 from coop.robots import get_robot_type
 
 POSE = 6  # p: size of x_i
@@ -261,7 +270,50 @@ class Agent:
         self.x_hat = self.x_hat + dt * x_hat_dot
         self.ref = reference_step(ref, u_zeta, dt)
         estimate = EstimateOut(self.x_hat, self.ref.zeta_hat, self.ref.zeta_hat_dot)
+        screen = np.concatenate((tau, self.x_hat, self.ref.zeta_hat, self.ref.zeta_hat_dot,
+                                 h_int_hat, self.force_integral.u_f, self.pi_hat))
+        # NaN or inf anywhere (or a value above ~1e154, whose square overflows: the norms in
+        # the telemetry overflow there too, and a message cannot carry them)
+        if not math.isfinite(screen.dot(screen) + kappa_i + telemetry.s_norm
+                             + telemetry.pi_error):
+            self._raise_if_not_finite(k, q, q_dot, wrench_tool, neighbours, {
+                "h_int_hat": h_int_hat, "u_f": self.force_integral.u_f, "kappa": kappa_i,
+                "tau": tau, "s_norm": telemetry.s_norm, "x_hat": self.x_hat,
+                "zeta_hat": self.ref.zeta_hat, "zeta_hat_dot": self.ref.zeta_hat_dot,
+                "pi_hat": self.pi_hat, "pi_error": telemetry.pi_error})
         return tau, estimate, telemetry
+
+    def _raise_if_not_finite(self, k: int, q: np.ndarray, q_dot: np.ndarray,
+                             wrench_tool: np.ndarray, neighbours: Sequence[EstimateOut],
+                             outputs: dict[str, np.ndarray | float]) -> None:
+        """NumericalFault naming the first non-finite quantity of step k, inputs first; nothing
+        if all are finite (the screen's dot product overflowed on huge but finite values)."""
+        named: list[tuple[str, np.ndarray | float]] = [
+            ("q (sensed)", q), ("q_dot (sensed)", q_dot), ("wrench (sensed)", wrench_tool)]
+        for j, e in zip(self.cfg.neighbours, neighbours, strict=False):
+            named += [(f"x_hat from robot {j}", e.x_hat), (f"zeta_hat from robot {j}", e.zeta_hat),
+                      (f"zeta_hat_dot from robot {j}", e.zeta_hat_dot)]
+        named += list(outputs.items())
+        for name, value in named:
+            if not np.all(np.isfinite(value)):
+                raise NumericalFault(f"robot {self.cfg.agent_id}: non-finite {name} at step {k}")
+
+    def rejoin(self, q: np.ndarray, q_dot: np.ndarray,
+               neighbours: Sequence[EstimateOut]) -> None:
+        """Re-initialise the estimators of a controller that joins a running team (a restarted
+        process has lost its own) from its neighbours' newest estimates: x_hat and the task
+        reference estimate are the neighbours' mean, with its own x_i as sensed; pi_hat keeps
+        its prior, and the momentum observer and the force integral start afresh."""
+        if not neighbours:
+            raise ValueError(f"agent {self.cfg.agent_id}: cannot rejoin without neighbours")
+        x_hat = np.mean([e.x_hat for e in neighbours], axis=0)
+        i0 = self.cfg.index * POSE
+        x_hat[i0:i0 + POSE] = self.kin.update(q, q_dot).x
+        self.x_hat = x_hat
+        self.ref = ReferenceState(np.mean([e.zeta_hat for e in neighbours], axis=0),
+                                  np.mean([e.zeta_hat_dot for e in neighbours], axis=0))
+        self.momentum_observer = None
+        self.force_integral = interaction.ForceIntegralState(u_f=np.zeros(POSE))
 
     def _neighbour_sums(self, neighbours: Sequence[EstimateOut]
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

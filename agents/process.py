@@ -7,6 +7,14 @@ sensing arrives. Then step whenever the inbox allows (coop.engine.AgentNode). Th
 server's `finish` (reply with `Final`), its `abort`, the loss of its liveliness token, or no
 message from it for `server_timeout` seconds (a hung server keeps its token for Zenoh's 10 s
 lease).
+
+A step that fails (an exception, a non-finite torque or estimate) is reported to the server on
+the fault key, naming the step and the error, and ends this process (exit 1).
+
+Rejoin (`rejoin=True`, a restarted agent of a run whose server holds this robot, policy "hold"):
+no priors; wait until an estimate of every neighbour has arrived, then say Ready. The server
+counts this robot again from the first step whose Sensing no longer lists it as held; the
+controller then re-initialises its estimates from its neighbours' (Agent.rejoin) and steps on.
 """
 
 from __future__ import annotations
@@ -17,12 +25,16 @@ from dataclasses import dataclass
 from agents.controller import Agent
 from coop import keys
 from coop.engine import AgentNode, agent_config
-from coop.errors import CoopError, LockstepTimeout
+from coop.errors import CoopError, LockstepTimeout, SchemaError
 from coop.messages import SERVER_ID, Control, Ready
 from coop.scenarios import ScenarioOptions, build_scenario
 from coop.zenoh_transport import ZenohSettings, ZenohTransport
 
 HANDSHAKE_PERIOD = 0.05  # [s] priors and Ready are re-sent this often until the run starts
+
+
+class AgentFailed(CoopError):
+    """This agent's step raised or produced a non-finite value; the server has been told."""
 
 
 @dataclass
@@ -32,16 +44,21 @@ class AgentOutcome:
 
 
 def run_agent(options: ScenarioOptions, agent_id: int, settings: ZenohSettings, run: str,
-              server_timeout: float = 5.0, startup_timeout: float = 60.0) -> AgentOutcome:
-    """Run agent `agent_id` of the scenario `options` until the server ends the run."""
+              server_timeout: float = 5.0, startup_timeout: float = 60.0,
+              rejoin: bool = False, fail_at_step: int | None = None) -> AgentOutcome:
+    """Run agent `agent_id` of the scenario `options` until the server ends the run.
+    `fail_at_step` (fault drills and tests) makes the controller raise at that step."""
     scenario = build_scenario(options)
     if agent_id not in scenario.topology.ids:
         raise CoopError(f"agent id {agent_id} is not in topology '{scenario.topology.name}' "
                         f"(ids: {', '.join(map(str, scenario.topology.ids))})")
     agent = Agent(agent_config(scenario, agent_id))
+    if fail_at_step is not None:
+        agent.step = _failing_at(agent.step, fail_at_step)
     transport = ZenohTransport(settings)
     try:
-        node = AgentNode(agent, transport, run, scenario.impairments, options.seed)
+        node = AgentNode(agent, transport, run, scenario.impairments, options.seed,
+                         joining=rejoin)
         control = transport.subscribe(keys.control_key(run))
         server = {"alive": False, "lost": False}
 
@@ -52,13 +69,15 @@ def run_agent(options: ScenarioOptions, agent_id: int, settings: ZenohSettings, 
         transport.watch_liveliness(keys.liveliness_key(run, SERVER_ID), on_server)
         transport.declare_alive(keys.liveliness_key(run, agent_id))
         command_key = keys.command_key(run, agent_id)
+        transport.publisher(keys.fault_key(run, agent_id))  # declared early: ready when needed
         ready = Ready(sender=agent_id, step=-1).encode()
         started = False
         t_start = last_handshake = last_heard = time.monotonic()
         while True:
             now = time.monotonic()
             if not started and now - last_handshake >= HANDSHAKE_PERIOD:
-                node.announce()
+                if not rejoin:
+                    node.announce()
                 if node.has_priors() and transport.matched(command_key):
                     transport.publish(keys.ready_key(run, agent_id), ready)
                 last_handshake = now
@@ -66,15 +85,24 @@ def run_agent(options: ScenarioOptions, agent_id: int, settings: ZenohSettings, 
             for payload in control.drain():
                 try:
                     msg = Control.decode(payload)
-                except CoopError:
-                    node.counters.dropped_invalid += 1
+                except SchemaError as exc:
+                    node.dropped[exc.reason] += 1
                     continue
                 if msg.command == "finish":
                     _send_final(node, transport, run)
                     return AgentOutcome(node.steps_done, "finished")
                 if msg.command == "abort":
                     return AgentOutcome(node.steps_done, f"server aborted: {msg.reason}")
-            if node.poll():
+            try:
+                stepped = node.poll()
+            except Exception as exc:  # report any failure of the step, then stop
+                reason = f"{type(exc).__name__}: {exc}".splitlines()[0]
+                transport.publish(keys.fault_key(run, agent_id), Control(
+                    sender=agent_id, step=node.k, command="fault", reason=reason).encode())
+                time.sleep(0.2)  # let the report leave before the session closes
+                raise AgentFailed(f"agent {agent_id} failed at step {node.k}: {reason}") \
+                    from exc
+            if stepped:
                 started = True
                 last_heard = time.monotonic()
             now = time.monotonic()
@@ -82,12 +110,20 @@ def run_agent(options: ScenarioOptions, agent_id: int, settings: ZenohSettings, 
                 return AgentOutcome(node.steps_done, "the physics server went away")
             if started and now - last_heard > server_timeout:
                 raise LockstepTimeout(f"agent {agent_id}: no sensing from the server for "
-                                      f"{server_timeout:g} s after step {node.steps_done - 1}")
+                                      f"{server_timeout:g} s after step {node.k}")
             if not started and now - t_start > startup_timeout:
                 raise LockstepTimeout(f"agent {agent_id}: the run did not start within "
                                       f"{startup_timeout:g} s")
     finally:
         transport.close()
+
+
+def _failing_at(step, k_fail: int):
+    def failing_step(k, *args):
+        if k == k_fail:
+            raise RuntimeError(f"injected fault (--fail-at-step {k_fail})")
+        return step(k, *args)
+    return failing_step
 
 
 def _send_final(node: AgentNode, transport: ZenohTransport, run: str) -> None:

@@ -3,17 +3,38 @@ defaults; every number the controller or the work-cell uses lives here, not in t
 
 from __future__ import annotations
 
+import re
+import types
+import typing
 from pathlib import Path
 from typing import Any
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from coop.errors import ConfigError
 
 
 class _Frozen(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    """Base of every configuration model: immutable, unknown keys rejected, numbers finite
+    (no NaN or inf), and a bool is not accepted where a number is expected (pydantic would
+    read `seconds: true` as 1.0)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_bool_for_a_number(cls, data: Any) -> Any:
+        # A model validator, not a field one: pydantic refuses "before" field validators on
+        # the discriminator fields of coop.impairments. `validated` moves the field named in
+        # the message into the error's location.
+        if isinstance(data, dict):
+            for name, info in cls.model_fields.items():
+                key = info.alias if info.alias is not None and info.alias in data else name
+                value = data.get(key)
+                if isinstance(value, bool) and _is_numeric(info.annotation):
+                    raise ValueError(f"field '{key}': expected a number, got the bool {value}")
+        return data
 
 
 class Gains(_Frozen):
@@ -56,9 +77,33 @@ def validated(model: type[BaseModel], data: dict, where: str) -> BaseModel:
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        first = exc.errors()[0]
-        field = ".".join(str(p) for p in first["loc"]) or "(root)"
-        raise ConfigError(f"{where}: field '{field}': {first['msg']}") from None
+        errors = exc.errors()
+        # A union reports a type mismatch for every branch but the one meant; prefer the
+        # error that says what is wrong with the value over "should be a valid integer".
+        first = next((e for e in errors if not e["type"].endswith(_MISMATCH)), errors[0])
+        loc = [str(p) for p in first["loc"] if "[" not in str(p)]  # no union schema names
+        msg = _one_line(first["msg"]).removeprefix("Value error, ")
+        inner = _FIELD_IN_MESSAGE.match(msg) if first["type"] == "value_error" else None
+        if inner:  # a model validator naming the field: report it where it is
+            loc.append(inner["field"])
+            msg = inner["msg"]
+        elif not loc and first["type"] == "value_error":
+            raise ConfigError(f"{where}: {msg}") from None
+        field = ".".join(loc) or "(root)"
+        raise ConfigError(f"{where}: field '{field}': {msg}") from None
+
+
+_MISMATCH = ("_type", "_parsing")
+_FIELD_IN_MESSAGE = re.compile(r"^field '(?P<field>[^']+)': (?P<msg>.*)$")
+
+
+def _is_numeric(annotation: Any) -> bool:
+    """Whether a field annotation is a number (int or float), possibly in a union."""
+    if annotation in (int, float):
+        return True
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        return any(_is_numeric(arg) for arg in typing.get_args(annotation))
+    return False
 
 
 def read_yaml_file(path: str | Path, what: str, error: type[ConfigError] = ConfigError) -> Any:

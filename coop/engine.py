@@ -20,17 +20,18 @@ impairments this is exactly "use Estimate(k-1)", bit for bit.
 from __future__ import annotations
 
 import time
-from collections import defaultdict, deque
+from collections import Counter, defaultdict, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
 
-from agents.controller import Agent, AgentConfig, EstimateOut
+from agents.controller import POSE, Agent, AgentConfig, EstimateOut
 from coop import keys
-from coop.errors import SchemaError
+from coop.errors import CoopError, LockstepTimeout, SchemaError
 from coop.impairments import (
+    FIRST_STEP,
     NO_IMPAIRMENTS,
     HeldLink,
     ImpairmentConfig,
@@ -38,8 +39,19 @@ from coop.impairments import (
     held_link,
     link_name,
 )
-from coop.messages import SERVER_ID, Command, Estimate, Final, Sensing
+from coop.messages import (
+    DROP_REASONS,
+    SERVER_ID,
+    Command,
+    Estimate,
+    Final,
+    Sensing,
+    check_sizes,
+    drop_counts,
+    drop_report,
+)
 from coop.metrics import MetricsRecorder, state_hash
+from coop.robots import get_robot_type
 
 
 class Inbox(Protocol):
@@ -101,26 +113,24 @@ def agent_config(scenario, agent_id: int) -> AgentConfig:
         h_int_d=scenario.h_int_d[k], param_error=opts.param_error, seed=opts.seed)
 
 
-@dataclass
-class AgentCounters:
-    dropped_nonneighbour: int = 0
-    dropped_invalid: int = 0
-    dropped_stale: int = 0
-
-
 class AgentNode:
     """Agent i's message logic: its own sensing and its neighbours' estimates in, torque and
     estimate out. `poll()` does whatever the inbox allows and returns the steps it completed.
     `impairments` and `seed` decide what each incoming link lets it use (coop.impairments)."""
 
     def __init__(self, agent: Agent, transport: Transport, run: str,
-                 impairments: ImpairmentConfig = NO_IMPAIRMENTS, seed: int = 0):
+                 impairments: ImpairmentConfig = NO_IMPAIRMENTS, seed: int = 0,
+                 joining: bool = False):
         self.agent = agent
         self.id = agent.cfg.agent_id
         self.neighbours = agent.cfg.neighbours
         self.transport = transport
         self.run = run
-        self.counters = AgentCounters()
+        self.dropped: Counter[str] = Counter()  # messages dropped, per reason (DROP_REASONS)
+        e = agent.estimate()
+        self._estimate_sizes = {"x_hat": e.x_hat.size, "zeta_hat": e.zeta_hat.size,
+                                "zeta_hat_dot": e.zeta_hat_dot.size}
+        self._sensing_sizes = {"q": agent.model.nq, "q_dot": agent.model.nv, "wrench": POSE}
         self._sensing = transport.subscribe(keys.sensing_key(run, self.id))
         self._estimates = {j: transport.subscribe(keys.estimate_key(run, j))
                            for j in self.neighbours}
@@ -130,6 +140,14 @@ class AgentNode:
             j: held_link(impairments, "estimate", seed, self.id, j) for j in self.neighbours}
         self._sensing_queue: deque[Sensing] = deque()
         self.step_us: list[float] = []
+        self.k = -1  # the last step taken
+        # Joining a running team (agents.process, rejoin): no priors; the first step not held
+        # for this robot re-initialises the controller from the neighbours' newest estimates.
+        self._joining = joining
+        self._joined_links = False
+        # The step of the next Sensing: the server sends every step in order (joining: from
+        # whichever comes first).
+        self._sensing_next: int | None = None if joining else 0
 
     @property
     def steps_done(self) -> int:
@@ -141,8 +159,10 @@ class AgentNode:
             self._publish_estimate(-1, self.agent.estimate())
 
     def has_priors(self) -> bool:
-        """Whether every neighbour's Estimate(-1) has arrived."""
+        """Whether every neighbour's Estimate(-1) has arrived (joining: any estimate)."""
         self._receive()
+        if self._joining:
+            return all(link.received() for link in self.links.values())
         return all(link.ready(0) for link in self.links.values())
 
     def _publish_estimate(self, k: int, e: EstimateOut) -> None:
@@ -151,22 +171,56 @@ class AgentNode:
         self.transport.publish(self._estimate_key, msg.encode())
 
     def _receive(self) -> None:
+        """Queue the usable sensing, offer the usable estimates to their links; drop and count
+        (self.dropped) the rest: it never reaches the controller."""
         for payload in self._sensing.drain():
             try:
-                self._sensing_queue.append(Sensing.decode(payload))
-            except SchemaError:
-                self.counters.dropped_invalid += 1
+                self._sensing_queue.append(self._usable_sensing(payload))
+            except SchemaError as exc:
+                self.dropped[exc.reason] += 1
         for j, inbox in self._estimates.items():
             for payload in inbox.drain():
                 try:
-                    msg = Estimate.decode(payload)
-                except SchemaError:
-                    self.counters.dropped_invalid += 1
-                    continue
-                if msg.sender != j or msg.sender not in self.links:
-                    self.counters.dropped_nonneighbour += 1
-                    continue
-                self.links[j].offer(msg.step, msg)
+                    self._offer_estimate(j, payload)
+                except SchemaError as exc:
+                    self.dropped[exc.reason] += 1
+
+    def _usable_sensing(self, payload: bytes) -> Sensing:
+        """The Sensing in `payload` if it is the server's, of this robot's sizes, for the next
+        step; else SchemaError with the reason."""
+        msg = Sensing.decode(payload)
+        if msg.sender != SERVER_ID:
+            raise SchemaError(f"sensing claims sender {msg.sender}, not the server", "sender")
+        check_sizes(msg, self._sensing_sizes)
+        expected = self._sensing_next
+        if msg.step < (0 if expected is None else expected):
+            raise SchemaError(f"sensing of step {msg.step}, expected {expected}", "stale")
+        if expected is not None and msg.step > expected:
+            raise SchemaError(f"sensing of step {msg.step}, expected {expected}", "future")
+        self._sensing_next = msg.step + 1
+        return msg
+
+    def _offer_estimate(self, j: int, payload: bytes) -> None:
+        """Offer the Estimate in `payload` to neighbour j's link if it is j's, of the team's
+        sizes, and of a step the link can still use; else SchemaError with the reason.
+
+        The lockstep bounds the step from above: j's Estimate(s) needs the server's Sensing(s),
+        which needs this robot's Command(s - 1), so s <= self.k + 1 (a joining robot does not
+        know the team's step yet). The priors Estimate(-1) are re-sent until the run starts
+        (agents.process): their copies are not counted."""
+        msg = Estimate.decode(payload)
+        if msg.sender != j:
+            raise SchemaError(f"estimate on agent {j}'s key claims sender {msg.sender}",
+                              "sender")
+        check_sizes(msg, self._estimate_sizes)
+        s, priors = msg.step, FIRST_STEP["estimate"]
+        if s < priors:
+            raise SchemaError(f"estimate of agent {j} for step {s}", "stale")
+        if not self._joining and s > self.k + 1:
+            raise SchemaError(f"estimate of agent {j} for step {s}, this robot's last step is "
+                              f"{self.k}", "future")
+        if not self.links[j].offer(s, msg) and s != priors:
+            raise SchemaError(f"estimate of agent {j} for step {s}: already received", "stale")
 
     def poll(self) -> int:
         self._receive()
@@ -174,6 +228,18 @@ class AgentNode:
         while self._sensing_queue:
             sensing = self._sensing_queue[0]
             k = sensing.step
+            rejoining = self._joining
+            if rejoining:
+                if self.id in sensing.held:  # the server does not count this robot yet
+                    self._sensing_queue.popleft()
+                    continue
+                if not self._joined_links:
+                    for link in self.links.values():
+                        link.join()
+                    self._joined_links = True
+            for j in sensing.silent:
+                if int(j) in self.links:  # the server held j at k - 1: it sent no estimate
+                    self.links[int(j)].not_sent(k - 1)
             if not all(link.ready(k) for link in self.links.values()):
                 break
             self._sensing_queue.popleft()
@@ -185,6 +251,10 @@ class AgentNode:
                 used[n], e = link.use(k)
                 dropped[n] = link.stats.dropped
                 neighbours.append(EstimateOut(e.x_hat, e.zeta_hat, e.zeta_hat_dot))
+            if rejoining:
+                self.agent.rejoin(sensing.q, sensing.q_dot, neighbours)
+                self._joining = False
+            self.k = k
             t0 = time.perf_counter()
             tau, estimate, tel = self.agent.step(k, sensing.q, sensing.q_dot, sensing.wrench,
                                                  neighbours)
@@ -203,10 +273,9 @@ class AgentNode:
         us = np.asarray(self.step_us) if self.step_us else np.zeros(1)
         stats = [self.links[j].stats.as_array() for j in self.neighbours]
         return Final(sender=self.id, step=self.steps_done - 1, state=self.agent.state_bytes(),
-                     dropped_nonneighbour=self.counters.dropped_nonneighbour,
-                     dropped_invalid=self.counters.dropped_invalid,
                      step_us_median=float(np.median(us)), step_us_p99=float(np.percentile(us, 99)),
-                     link_stats=np.concatenate(stats) if stats else np.zeros(0))
+                     link_stats=np.concatenate(stats) if stats else np.zeros(0),
+                     dropped=drop_counts(self.dropped))
 
 
 class ServerNode:
@@ -232,8 +301,17 @@ class ServerNode:
         self.command_links = {i: held_link(impairments, "command", seed, SERVER_ID, i)
                               for i in self.ids}
         self.torque_reused = {i: 0 for i in self.ids}  # steps a robot got an older torque
+        # Robots whose torque is held (their agent was lost; physics_server.process): the step
+        # waits for neither their command nor their estimates, and applies their last torque.
+        self.held: set[int] = set()
+        self.commands_late = {i: 0 for i in self.ids}  # wall-clock mode: slot ended first
+        self.command_wait_us: dict[int, list[float]] = {i: [] for i in self.ids}
+        self._last_command: dict[int, Command] = {}
+        self._timed: set[int] = set()  # robots whose Command(k) arrival time is recorded
+        self._silent: frozenset[int] = frozenset()  # robots held at step k - 1
         self.k = 0
-        self.dropped_invalid = 0
+        self.dropped: Counter[str] = Counter()  # messages dropped, per reason (DROP_REASONS)
+        self._command_sizes, self._final_sizes = _expected_sizes(scenario)
         self.step_us: list[float] = []  # wall time of each lockstep step [us]
         self._t_step = 0.0
 
@@ -251,24 +329,93 @@ class ServerNode:
             if s != k:  # a delayed or lost reading: the newest one this link lets through
                 msg = Sensing(sender=msg.sender, step=k, q=held.q, q_dot=held.q_dot,
                               wrench=held.wrench)
+            if self.held or self._silent:
+                msg = Sensing(sender=msg.sender, step=k, q=msg.q, q_dot=msg.q_dot,
+                              wrench=msg.wrench, held=np.array(sorted(self.held), float),
+                              silent=np.array(sorted(self._silent), float))
             self.transport.publish(self._sensing_keys[i], msg.encode())
 
     def missing(self) -> tuple[int, ...]:
-        return tuple(i for i in self.ids if i not in self._received)
+        """The robots whose Command(k) the step still waits for."""
+        return tuple(i for i in self.ids if i not in self._received and i not in self.held)
+
+    def can_hold(self, i: int) -> bool:
+        """Whether robot i has a torque to hold (it sent at least one command)."""
+        return i in self._last_command
+
+    def advance_late(self) -> None:
+        """Wall-clock mode: step k's slot has ended; robots whose command has not arrived keep
+        their previous torque (counted in commands_late), then the step advances."""
+        for i in self.missing():
+            if i not in self._last_command:
+                raise LockstepTimeout(f"agent {i} sent no command by the end of step {self.k}'s "
+                                      "slot, and has no earlier torque to hold")
+            self.commands_late[i] += 1
+            self.torque_reused[i] += 1
+            self._received[i] = self._last_command[i]
+            self._timed.add(i)
+        if not self.try_advance():
+            raise AssertionError("advance_late: commands still missing")
+
+    def latency_summary(self) -> dict:
+        """Per server <-> agent link: wall time from Sensing(k) published to Command(k)
+        received [ms], p50 and p99 (the round trip, the agent's step and its wait for its
+        neighbours included); and the late commands of the wall-clock mode."""
+        links = {}
+        for i, waits in self.command_wait_us.items():
+            if waits:
+                w = np.asarray(waits) / 1e3
+                links[f"server<->{i}"] = {"p50_ms": float(np.percentile(w, 50)),
+                                          "p99_ms": float(np.percentile(w, 99))}
+        return {"command_latency": links, "commands_late": sum(self.commands_late.values()),
+                "commands_late_by_agent": {str(i): n for i, n in self.commands_late.items()}}
+
+    def _usable_command(self, i: int, payload: bytes) -> Command:
+        """The Command in `payload` if it is robot i's, of its sizes, the first for step k;
+        else SchemaError with the reason (a late command of the wall-clock mode: "stale")."""
+        cmd = Command.decode(payload)
+        if cmd.sender != i:
+            raise SchemaError(f"command on agent {i}'s key claims sender {cmd.sender}", "sender")
+        check_sizes(cmd, self._command_sizes[i])
+        if cmd.step < self.k or (cmd.step == self.k and i in self._received):
+            raise SchemaError(f"command of agent {i} for step {cmd.step} at step {self.k}",
+                              "stale")
+        if cmd.step > self.k:
+            raise SchemaError(f"command of agent {i} for step {cmd.step} at step {self.k}",
+                              "future")
+        return cmd
+
+    def usable_final(self, i: int, payload: bytes) -> Final | None:
+        """The Final in `payload` if it is agent i's and of its sizes; else None, counted."""
+        try:
+            msg = Final.decode(payload)
+            if msg.sender != i:
+                raise SchemaError(f"final on agent {i}'s key claims sender {msg.sender}",
+                                  "sender")
+            check_sizes(msg, self._final_sizes[i])
+        except SchemaError as exc:
+            self.dropped[exc.reason] += 1
+            return None
+        return msg
 
     def try_advance(self) -> bool:
         """Collect commands of step k; when all are in, record, step the physics, k += 1."""
         for i, inbox in self._commands.items():
             for payload in inbox.drain():
                 try:
-                    cmd = Command.decode(payload)
-                except SchemaError:
-                    self.dropped_invalid += 1
-                    continue
-                if cmd.sender == i and cmd.step == self.k:
-                    self._received[i] = cmd
+                    self._received[i] = self._usable_command(i, payload)
+                except SchemaError as exc:
+                    self.dropped[exc.reason] += 1
+        now = time.perf_counter()
+        for i in self._received.keys() - self._timed:
+            self.command_wait_us[i].append((now - self._t_step) * 1e6)
+            self._timed.add(i)
         if self.missing():
             return False
+        for i in self.held:
+            self._received[i] = self._last_command[i]
+            self.torque_reused[i] += 1
+        self._last_command.update(self._received)
         commands = [self._received[i] for i in self.ids]
         qs, qds, wrenches, box_pos = self.core.truth()
         self.metrics.record(self.k, qs, qds, wrenches, box_pos, commands)
@@ -276,6 +423,8 @@ class ServerNode:
             self.recorder.record(self.k, commands, qs, qds, self.metrics, self.core)
         self.core.advance(self.k, self._applied_torques(commands))
         self._received.clear()
+        self._timed.clear()
+        self._silent = frozenset(self.held)
         self.k += 1
         self.step_us.append((time.perf_counter() - self._t_step) * 1e6)
         return True
@@ -294,6 +443,21 @@ class ServerNode:
         return out
 
 
+def _expected_sizes(scenario) -> tuple[dict[int, dict[str, int]], dict[int, dict[str, int]]]:
+    """Per robot, the array sizes of its Command and of its Final."""
+    n_pose = scenario.n * POSE
+    m = scenario.J_sigma.shape[0]
+    width = len(LinkStats().as_array())
+    commands, finals = {}, {}
+    for r in scenario.layout.robots:
+        degree = len(scenario.topology.neighbours(r.agent_id))
+        commands[r.agent_id] = {
+            "tau": get_robot_type(r.robot).nv, "x_hat": n_pose, "zeta_hat": m,
+            "h_int_hat": POSE, "u_f": POSE, "estimate_step": degree, "estimate_dropped": degree}
+        finals[r.agent_id] = {"link_stats": degree * width, "dropped": len(DROP_REASONS)}
+    return commands, finals
+
+
 @dataclass
 class RunResult:
     summary: dict
@@ -309,6 +473,7 @@ def base_summary(scenario, steps: int, wall_s: float) -> dict:
         "n_agents": scenario.n,
         "steps": steps,
         "dt": opts.dt,
+        "physics_dt": opts.physics_step,
         "seed": opts.seed,
         "noise": opts.noise.enabled,
         "geometry_error": opts.geometry_error,
@@ -330,15 +495,20 @@ def run_inprocess(scenario, progress: Callable[[int, int], None] | None = None,
         node.announce()
     steps = server.steps
     t0 = time.perf_counter()
-    for k in range(steps):
-        server.publish_sensing()
-        for node in nodes:
-            node.poll()
-        if not server.try_advance():
-            raise RuntimeError(f"in-process lockstep stalled at step {k}: "
-                               f"missing {server.missing()}")
-        if progress is not None and (k % 100 == 0 or k == steps - 1):
-            progress(k + 1, steps)
+    try:
+        for k in range(steps):
+            server.publish_sensing()
+            for node in nodes:
+                node.poll()
+            if not server.try_advance():
+                raise LockstepTimeout(f"in-process lockstep stalled at step {k}: agent "
+                                      f"{', '.join(map(str, server.missing()))} sent no command")
+            if progress is not None and (k % 100 == 0 or k == steps - 1):
+                progress(k + 1, steps)
+    except CoopError as exc:  # a fault: the summary of the steps up to it goes with the error
+        exc.summary = {**finish_summary(server, time.perf_counter() - t0, None),
+                       "error": str(exc)}
+        raise
     wall = time.perf_counter() - t0
     finals = {n.id: n.final() for n in nodes}
     return RunResult(summary=finish_summary(server, wall, finals), metrics=server.metrics)
@@ -352,7 +522,8 @@ def finish_summary(server: ServerNode, wall: float, finals: dict[int, Final] | N
     summary.update(server.metrics.summary())
     summary["torque_saturations"] = sum(server.core.saturations.values())
     summary.update(_server_link_summary(server))
-    summary["messages_dropped_invalid"] = server.dropped_invalid
+    dropped = Counter(server.dropped)
+    _add_drop_summary(summary, dropped)
     if server.step_us:
         summary["step_us_median"] = float(np.median(server.step_us))
         summary["step_us_p99"] = float(np.percentile(server.step_us, 99))
@@ -362,11 +533,21 @@ def finish_summary(server: ServerNode, wall: float, finals: dict[int, Final] | N
     ordered = [finals[i] for i in server.ids]
     summary["agent_step_us_median"] = float(np.median([f.step_us_median for f in ordered]))
     summary["agent_step_us_p99"] = float(max(f.step_us_p99 for f in ordered))
-    summary["messages_dropped_nonneighbour"] = sum(f.dropped_nonneighbour for f in ordered)
-    summary["messages_dropped_invalid"] += sum(f.dropped_invalid for f in ordered)
+    agents_dropped = Counter()
+    for f in ordered:
+        agents_dropped.update(drop_report(f.dropped))
+    # the estimates (or sensing) an agent got claiming a sender other than the key's owner
+    summary["messages_dropped_nonneighbour"] = agents_dropped["sender"]
+    _add_drop_summary(summary, dropped + agents_dropped)
     summary.update(link_summary(scenario, ordered))
     summary["state_hash"] = state_hash(server.core.state_bytes(), [f.state for f in ordered])
     return summary
+
+
+def _add_drop_summary(summary: dict, dropped: Counter) -> None:
+    """The messages dropped, in total and per reason (every reason of DROP_REASONS)."""
+    summary["messages_dropped_invalid"] = sum(dropped.values())
+    summary["messages_dropped_by_reason"] = {r: dropped[r] for r in DROP_REASONS}
 
 
 def _server_link_summary(server: ServerNode) -> dict:

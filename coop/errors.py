@@ -23,11 +23,22 @@ class RobotModelError(ConfigError):
 
 
 class SchemaError(CoopError):
-    """A message does not decode or does not match its schema."""
+    """A message does not decode, does not match its schema, or is not one its receiver can use.
+    `reason` is a short tag (one of coop.messages.DROP_REASONS) by which receivers count drops."""
+
+    def __init__(self, message: str, reason: str = "field"):
+        super().__init__(message)
+        self.reason = reason
 
 
 class PhysicsError(CoopError):
     """The simulation produced a non-finite or otherwise unusable state."""
+
+
+class NumericalFault(PhysicsError):
+    """A controller output or the simulated state turned non-finite: the message names the
+    robot (or the box), the quantity and the step, e.g. "robot 3: non-finite tau at step 1234".
+    The run stops there (exit code 1); what was recorded up to the fault is kept."""
 
 
 class LockstepTimeout(CoopError):

@@ -14,12 +14,14 @@ Format, version 1::
     gains: {k_o: 10}
     impairments:                       #   coop.impairments.ImpairmentConfig
       default: {delay_steps: 0, loss: 0.0}
+    h_int_d: {1: [7.5, 0, 0, 0, 0, 0], 2: [-7.5, 0, 0, 0, 0, 0]}   # robot id -> [f; m]
     seeds: [0, 1, 2]                   # or seed: 0 (default [0])
     sweep:                             # a grid over any option, in this order, x seeds
       delay_steps: [0, 10, 20]         #   aliases: delay_steps, loss, burst (of impairments.
       loss: [0.0, 0.25, 0.5]           #   default); otherwise a dotted path: gains.k_o
 
-Unknown keys are rejected; every problem is one ConfigError line naming the file and the field.
+Unknown keys are rejected; every problem is one ConfigError line naming the file and the field
+(the topology files and the desired internal wrenches of every point are checked at load too).
 An override `--set a.b=v` parses v as YAML (`--set loss=0.2`, `--set seeds=[0,1]`,
 `--set control=kinematic`, `--set sweep.loss=[0,0.5]`) and sets it before validation.
 """
@@ -118,7 +120,7 @@ def parse_experiment(data: Any, source: str, overrides: Iterable[str] = ()) -> E
         path = key.split(".") if key.startswith("sweep.") else _path(key)
         _set(data, path, value, source)
     version = data.get("version")
-    if version not in SUPPORTED_VERSIONS:
+    if isinstance(version, bool) or version not in SUPPORTED_VERSIONS:
         raise ConfigError(f"{source}: field 'version': {version!r} is not supported "
                           f"(supported: {', '.join(map(str, SUPPORTED_VERSIONS))})")
     name = data.get("name", Path(source).stem)
@@ -136,8 +138,33 @@ def parse_experiment(data: Any, source: str, overrides: Iterable[str] = ()) -> E
     exp = Experiment(name=name, source=source, base=base, seeds=seeds, sweep=sweep,
                      description=str(description))
     exp.options()
-    exp.points()  # every point validated now, not half-way through a sweep
+    _check_scenarios(exp.points(), source)  # every point now, not half-way through a sweep
     return exp
+
+
+def _check_scenarios(points: list[Point], source: str) -> None:
+    """What only a built scenario can check: each topology file once, and each distinct
+    desired internal wrench against its team (build_scenario, ~20 ms each)."""
+    from coop.errors import TopologyError
+    from coop.scenarios import build_scenario
+    from coop.topology import load_topology
+
+    for topology in sorted({p.options.topology for p in points}):
+        load_topology(topology)
+    seen = set()
+    for p in points:
+        o = p.options
+        key = (o.scenario, o.topology, o.control_mode, repr(o.h_int_d))
+        if o.h_int_d is None or key in seen:
+            continue
+        seen.add(key)
+        try:
+            build_scenario(o)
+        except TopologyError:
+            raise
+        except ConfigError as exc:
+            where = source + (f" (sweep point {p.values})" if p.values else "")
+            raise ConfigError(f"{where}: {str(exc).removeprefix('options: ')}") from None
 
 
 def parse_override(text: str) -> tuple[str, Any]:

@@ -307,6 +307,8 @@ class HeldLink:
         for s in range(self._decided + 1, k - self.latency + 1):
             message = self._arrived.pop(s)
             at = self.impairment.fate(s)
+            if message is _NOT_SENT:
+                continue
             if at is None:
                 self.stats.dropped += 1
                 continue
@@ -326,6 +328,39 @@ class HeldLink:
         self.stats.age_sum += age
         self.stats.age_max = max(self.stats.age_max, age)
         return self.held_step, self.held
+
+    def received(self) -> bool:
+        """Whether any message waits to be used (a joining receiver needs one)."""
+        return bool(self._arrived)
+
+    def not_sent(self, s: int) -> None:
+        """Sent step s will never come (the server held its sender's torque at that step: the
+        sender was lost): the link moves past it, neither delivered nor dropped."""
+        if s > self._contiguous and s not in self._arrived:
+            self._arrived[s] = _NOT_SENT
+            while self._contiguous + 1 in self._arrived:
+                self._contiguous += 1
+
+    def join(self) -> int:
+        """For a receiver that joins a running team: the oldest message that has arrived
+        becomes the link's first (always delivered at once), as the priors are at a start.
+        Returns its sent step."""
+        if not self._arrived:
+            raise ValueError("no message has arrived on this link yet")
+        first = min(self._arrived)
+        self.impairment = LinkImpairment(self.impairment.config, self.impairment._loss_rng,
+                                         self.impairment._delay_rng, self.latency, first)
+        self._contiguous = self._decided = first - 1
+        while self._contiguous + 1 in self._arrived:
+            self._contiguous += 1
+        self._decided = first
+        at = self.impairment.fate(first)
+        self.stats.delivered += 1
+        heapq.heappush(self._in_flight, (at, first, self._arrived.pop(first)))
+        return first
+
+
+_NOT_SENT = object()  # HeldLink: a step its sender never sent (held by the server)
 
 
 def held_link(config: ImpairmentConfig, channel: str, seed: int, receiver: int,

@@ -45,6 +45,11 @@ def ready_key(run: str, agent_id: int) -> str:
     return f"{PREFIX}/{_check_run(run)}/@/ready/{agent_id}"
 
 
+def fault_key(run: str, agent_id: int) -> str:
+    """Control plane, agent -> server: the agent's step failed (Control 'fault', the reason)."""
+    return f"{PREFIX}/{_check_run(run)}/@/fault/{agent_id}"
+
+
 def control_key(run: str) -> str:
     """Control plane, server -> agents: start / stop."""
     return f"{PREFIX}/{_check_run(run)}/@/control"

@@ -18,7 +18,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -81,27 +81,29 @@ def run_distributed(options: ScenarioOptions, *, deadline: float = 5.0,
                     port: int | None = None, run: str | None = None,
                     progress: Callable[[int, int], None] | None = None,
                     on_started: Callable[[dict[int, int]], None] | None = None,
-                    record_dir: Path | None = None) -> dict:
+                    record_dir: Path | None = None,
+                    server_args: Sequence[str] = (),
+                    agent_args: dict[int, Sequence[str]] | None = None,
+                    on_children: Callable[[dict[str, int]], None] | None = None) -> dict:
     """Run `options` with one OS process per robot plus the physics server; return the summary
     (the same object as the in-process run's). Raises RunFailed on any fault. With
-    `record_dir`, the server writes the per-step record (coop.record) into it.
+    `record_dir`, the server writes the per-step record (coop.record) into it. `server_args`
+    go to `coop server` as they are (e.g. the agent-loss policy), `agent_args[i]` to agent i's.
 
     on_started({agent_id: pid}) is called once the processes exist (tests use it to inject
-    faults)."""
+    faults); on_children({"server": pid, "agent <id>": pid, ...}) then too (`coop bench load`
+    samples their memory)."""
     topology = load_topology(options.topology)
     port = port if port is not None else free_port_block(max(topology.ids) + 1)
     run = run or f"run{os.getpid()}x{secrets.token_hex(3)}"
     logdir = Path(tempfile.mkdtemp(prefix="coop-run-"))
-    # Only the fields set: a default written out counts as set when read back, and a scenario
-    # may resolve unset fields (e.g. its own k1), so the processes would run another run.
-    opts_json = options.model_dump_json(exclude_unset=True)
-    common = ["--options-json", opts_json, "--run", run, "--port", str(port)]
+    common = _common_args(options, run, port)
     children: list[Child] = []
     pgid = None
     try:
         server_log = logdir / "server.log"
         server = subprocess.Popen(
-            _cli() + ["server", *common, "--deadline", str(deadline), "--jsonl"]
+            _cli() + ["server", *common, "--deadline", str(deadline), "--jsonl", *server_args]
             + (["--record-dir", str(Path(record_dir).resolve())] if record_dir is not None
                else []),
             stdout=subprocess.PIPE, stderr=server_log.open("w"), stdin=subprocess.DEVNULL,
@@ -110,12 +112,16 @@ def run_distributed(options: ScenarioOptions, *, deadline: float = 5.0,
         children.append(Child("server", server, server_log))
         for agent_id in topology.ids:
             log = logdir / f"agent{agent_id}.log"
-            proc = subprocess.Popen(_cli() + ["agent", "--id", str(agent_id), *common],
+            argv = agent_argv(options, agent_id, run, port) + list(
+                (agent_args or {}).get(agent_id, ()))
+            proc = subprocess.Popen(argv,
                                     stdout=log.open("w"), stderr=subprocess.STDOUT,
                                     stdin=subprocess.DEVNULL, process_group=pgid)
             children.append(Child(f"agent {agent_id}", proc, log))
         if on_started is not None:
             on_started({int(c.name.split()[1]): c.proc.pid for c in children[1:]})
+        if on_children is not None:
+            on_children({c.name: c.proc.pid for c in children})
         summary, error = None, None
         for line in server.stdout:
             try:
@@ -138,6 +144,21 @@ def run_distributed(options: ScenarioOptions, *, deadline: float = 5.0,
         raise RunFailed("interrupted (Ctrl-C): all processes stopped") from None
     finally:
         _kill_group(pgid, children)
+
+
+def _common_args(options: ScenarioOptions, run: str, port: int) -> list[str]:
+    # Only the fields set: a default written out counts as set when read back, and a scenario
+    # may resolve unset fields (e.g. its own k1), so the processes would run another run.
+    return ["--options-json", options.model_dump_json(exclude_unset=True), "--run", run,
+            "--port", str(port)]
+
+
+def agent_argv(options: ScenarioOptions, agent_id: int, run: str, port: int,
+               rejoin: bool = False) -> list[str]:
+    """The command line of agent `agent_id` of a run (with `rejoin`: a restarted agent that
+    takes its robot back from a server holding it)."""
+    return _cli() + ["agent", "--id", str(agent_id), *_common_args(options, run, port)] + (
+        ["--rejoin"] if rejoin else [])
 
 
 def _wait_all(children: list[Child], timeout: float) -> None:

@@ -12,6 +12,18 @@
   z in 1-6 s, then held; h_int_d = [2.5 (N-1), 0, ...] for robot 1 and [-2.5, 0, ...] for the
   others ([7.5, ...] and [-2.5, ...] for N = 4, as in the paper).
 
+Desired internal wrenches. `h_int_d` (robot id -> [f; m]) replaces case 2's squeeze. It is
+checked against the paper's two conditions, each a ConfigError naming the field and the
+residual: the wrenches are internal, G h_int_d = sum_i G_i h_int_d,i = 0 with G_i = [I 0;
+[r_i]x I] moving robot i's wrench from its controlled point to the object point (eq. (33);
+r_i = 0 in case 2, where every x_i is the object point: the wrenches sum to zero), and the
+motion/force compatibility J_sigma h_int_d = 0 of Theorem 6.1 (case 1's square J_sigma leaves
+only zero).
+
+Clocks. `dt` is the control period; the physics steps `dt / physics_dt` times per control
+period with the torques held (default physics_dt = dt: one step). physics_dt must divide dt and
+seconds must be a whole number of control periods (to PERIOD_TOL relative), else ConfigError.
+
 References are sums of 7th-order polynomial steps (C^3: velocity, acceleration and jerk vanish
 at both ends), as the paper requires sigma_d three times differentiable.
 """
@@ -23,7 +35,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, field_validator, model_validator
 
 from agents import tasks
 from coop.config import Gains, NoiseConfig, _Frozen
@@ -36,6 +48,8 @@ from coop.topology import Topology, load_topology
 TOPOLOGY_DIR = Path(__file__).resolve().parent.parent / "topologies"
 SCENARIOS = ("case1", "case2")
 CONTROL_MODES = ("kinematic", "interaction")
+PERIOD_TOL = 1e-9  # [-] relative distance of dt / physics_dt and seconds / dt from an integer
+Wrench = tuple[float, float, float, float, float, float]  # [f; m] [N, N m]
 
 
 def smoothstep7(tau: float) -> tuple[float, float, float]:
@@ -96,16 +110,63 @@ class ScenarioOptions(_Frozen):
     noise: NoiseConfig = NoiseConfig()
     seed: int = Field(0, ge=0)
     geometry_error: float = Field(0.0, description="case1: planned box size error along x [m]")
-    dt: float = Field(1e-3, gt=0, le=0.01, description="control period = physics step [s]")
+    dt: float = Field(1e-3, gt=0, le=0.01, description="control period [s]")
+    physics_dt: float | None = Field(None, gt=0, description="physics step [s]; must divide "
+                                     "dt (dt / physics_dt substeps per control period); "
+                                     "default: dt")
     param_error: float = Field(0.15, ge=0, lt=1, description="relative error of pi_hat(0)")
     prior_error: float = Field(0.05, ge=0, description="sd of the agents' prior error on the "
                                "others' initial x_j [m, rad]")
     standoff: float = Field(0.1, ge=0, description="case1: approach distance [m]")
     h_int_d_magnitude: float = Field(2.5, description="case2: |h_int_d| of robots 2..N [N]")
+    h_int_d: dict[int, Wrench] | None = Field(
+        None, description="interaction control: robot id -> desired internal wrench [f; m] "
+        "[N, N m], world axes, at its controlled point (case2: the object point); robots left "
+        "out get zeros; must satisfy G h_int_d = 0 and J_sigma h_int_d = 0; default: case2's "
+        "h_int_d_magnitude squeeze, zeros in case1")
     gains: Gains = Gains()
     impairments: ImpairmentConfig | None = Field(
         None, description="per-link delay and loss (coop.impairments); None: the topology "
         "file's `impairments:` block, if any, else none")
+
+    @field_validator("h_int_d", mode="before")
+    @classmethod
+    def _wrench_numbers(cls, value):
+        if isinstance(value, dict):
+            for agent_id, wrench in value.items():
+                if isinstance(wrench, list | tuple) and any(isinstance(v, bool) for v in wrench):
+                    raise ValueError(f"robot {agent_id}: expected 6 numbers [N, N m], got "
+                                     f"{wrench!r}")
+        return value
+
+    @model_validator(mode="after")
+    def _whole_periods(self):
+        if self.physics_dt is not None:
+            ratio = self.dt / self.physics_dt
+            if ratio < 1 - PERIOD_TOL or abs(ratio - round(ratio)) > PERIOD_TOL * ratio:
+                raise ValueError(
+                    f"field 'physics_dt': {self.physics_dt:g} s does not divide dt = "
+                    f"{self.dt:g} s (dt / physics_dt = {ratio:.6g}); valid: dt / n for a whole "
+                    f"n >= 1, e.g. {self.dt / 2:g} or {self.dt / 4:g}")
+        if self.seconds is not None:
+            periods = self.seconds / self.dt
+            if round(periods) < 1 or abs(periods - round(periods)) > PERIOD_TOL * periods:
+                raise ValueError(
+                    f"field 'seconds': {self.seconds:g} s is not a whole number >= 1 of control "
+                    f"periods dt = {self.dt:g} s (seconds / dt = {periods:.6g})")
+        return self
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per control period, dt / physics_dt."""
+        if self.physics_dt is None:
+            return 1
+        return int(round(self.dt / self.physics_dt))
+
+    @property
+    def physics_step(self) -> float:
+        """The physics step [s] (physics_dt, default dt)."""
+        return self.dt if self.physics_dt is None else self.physics_dt
 
     @property
     def duration(self) -> float:
@@ -185,11 +246,66 @@ def build_scenario(options: ScenarioOptions) -> Scenario:
     impairments.check_links(topology.edges, "options")
     if options.scenario == "case1":
         layout = plan_layout(robots, box, standoff=options.standoff)
-        return replace(_case1(options, topology, layout), impairments=impairments)
-    if options.scenario == "case2":
+        scenario = _case1(options, topology, layout)
+    elif options.scenario == "case2":
         layout = plan_layout(robots, box, standoff=0.0)
-        return replace(_case2(options, topology, layout), impairments=impairments)
-    raise ConfigError(f"unknown scenario '{options.scenario}' (valid: {', '.join(SCENARIOS)})")
+        scenario = _case2(options, topology, layout)
+    else:
+        raise ConfigError(f"unknown scenario '{options.scenario}' "
+                          f"(valid: {', '.join(SCENARIOS)})")
+    return replace(scenario, impairments=impairments, h_int_d=_desired_internal_wrenches(scenario))
+
+
+def _desired_internal_wrenches(scenario: Scenario) -> np.ndarray:
+    """(N, 6) h_int_d of the run: the options' `h_int_d`, checked, else the scenario's own."""
+    options, topology = scenario.options, scenario.topology
+    given = options.h_int_d
+    if given is None:
+        return scenario.h_int_d
+    where = "options: field 'h_int_d'"
+    if options.control_mode != "interaction":
+        raise ConfigError(f"{where}: only interaction control regulates internal wrenches; "
+                          f"this run's control is '{options.control_mode}' (set control: "
+                          "interaction, or leave h_int_d out)")
+    unknown = sorted(set(given) - set(topology.ids))
+    if unknown:
+        raise ConfigError(f"{where}: unknown robot id(s) {', '.join(map(str, unknown))}; ids of "
+                          f"topology '{topology.name}': {', '.join(map(str, topology.ids))}")
+    h_int_d = np.zeros((topology.n, 6))
+    for agent_id, wrench in given.items():
+        h_int_d[topology.index_of(agent_id)] = wrench
+    tol = tasks.COMPATIBILITY_TOL * max(1.0, float(np.max(np.abs(h_int_d))))
+    residual = grasp_residual(h_int_d, _controlled_points(scenario) - scenario.layout.box.center)
+    if not float(np.max(np.abs(residual))) <= tol:
+        raise ConfigError(
+            f"{where}: the desired wrenches are not internal: G h_int_d = "
+            f"[{', '.join(f'{v:.6g}' for v in residual)}] [N, N m] about the object point, "
+            f"max {float(np.max(np.abs(residual))):.6g} > tol {tol:.3g}; internal wrenches lie "
+            "in the null space of the grasp matrix G (they sum to zero about the object point)")
+    try:
+        tasks.check_compatibility(scenario.J_sigma, h_int_d.ravel(), tol)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+    return h_int_d
+
+
+def _controlled_points(scenario: Scenario) -> np.ndarray:
+    """(N, 3) where each robot's wrench acts when grasping [m]: the object point for virtual
+    sticks, else its planned tool position at the grasp."""
+    layout = scenario.layout
+    if scenario.frame == "stick":
+        return np.tile(np.asarray(layout.box.center, dtype=float), (scenario.n, 1))
+    return np.array([r.p_grasp for r in layout.robots], dtype=float)
+
+
+def grasp_residual(h: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """G h = sum_i G_i h_i: the net wrench [f; m] about the object point [N, N m] of the
+    wrenches h (N, 6) [f; m] applied at the points r (N, 3) [m] relative to it (eq. (33),
+    G_i = [I 0; [r_i]x I]). Zero for internal wrenches."""
+    h = np.asarray(h, dtype=float)
+    force = h[:, :3].sum(axis=0)
+    moment = (h[:, 3:] + np.cross(np.asarray(r, dtype=float), h[:, :3])).sum(axis=0)
+    return np.concatenate([force, moment])
 
 
 def _case1(options: ScenarioOptions, topology: Topology, layout: Layout) -> Scenario:

@@ -6,7 +6,8 @@ endpoints. Peers with gossip off do not forward for each other, so every pair of
 exchanges messages gets its own link: the server listens on tcp/127.0.0.1:<port>; agent i
 listens on <port + i>, connects to the server and to each neighbour with a smaller id (so every
 edge of the topology is one TCP link). Across hosts, point every process at a Zenoh router
-instead (`--connect tcp/<router>:7447`, or a config file / ZENOH_CONFIG), which routes for them.
+instead (`--connect tcp/<router>:7447`, or a config file / ZENOH_CONFIG), which routes for them;
+a router with access control (coop.acl) wants each process's user and password (usrpwd).
 
 Lockstep traffic is published reliable with congestion control BLOCK: the default DROP lost
 half the messages at high rate on these machines. Subscriptions deliver through a callback that
@@ -33,6 +34,14 @@ ROUTER_PORT = 7447  # Zenoh's customary router port
 ROUTER_LISTEN = f"tcp/0.0.0.0:{ROUTER_PORT}"  # `coop router` default: every interface
 DEFAULT_ROUTER = f"tcp/{LOOPBACK}:{ROUTER_PORT}"  # where `coop health` looks by default
 
+USER_ENV, PASSWORD_ENV = "COOP_ZENOH_USER", "COOP_ZENOH_PASSWORD"  # credentials for a router
+
+
+def credentials_from_env() -> tuple[str | None, str | None]:
+    """(user, password) for a router with access control, from COOP_ZENOH_USER and
+    COOP_ZENOH_PASSWORD (None where unset)."""
+    return os.environ.get(USER_ENV) or None, os.environ.get(PASSWORD_ENV) or None
+
 
 @dataclass(frozen=True)
 class ZenohSettings:
@@ -43,15 +52,30 @@ class ZenohSettings:
     connect: tuple[str, ...] = ()
     config_file: str | None = None  # a Zenoh JSON5 config; listen/connect are added to it
     gossip: bool = False
+    # usrpwd credentials for a router with access control (coop.acl). Only for links to such a
+    # router: Zenoh 1.10 refuses a link on which one side sends credentials and the other has
+    # no dictionary (measured), so the embedded peer layout must go without.
+    user: str | None = None
+    password: str | None = field(default=None, repr=False)
+    extra: tuple[tuple[str, str], ...] = ()  # (config path, JSON value) inserted after the file
 
     def to_config(self) -> zenoh.Config:
         path = self.config_file or os.environ.get("ZENOH_CONFIG")
         try:
             config = zenoh.Config.from_file(path) if path else zenoh.Config()
+            for key, value in self.extra:
+                config.insert_json5(key, value)
         except Exception as exc:  # zenoh raises ZError with a multi-line message
-            raise ConfigError(f"Zenoh config '{path}': {str(exc).splitlines()[0]}") from None
+            where = f"'{path}'" if path else "entries"
+            raise ConfigError(f"Zenoh config {where}: {str(exc).splitlines()[0]}") from None
         if self.mode not in ("peer", "client", "router"):
             raise ConfigError(f"Zenoh mode '{self.mode}' (valid: peer, client, router)")
+        if bool(self.user) != bool(self.password):
+            raise ConfigError(f"Zenoh credentials need both a user and a password ({USER_ENV} "
+                              f"and {PASSWORD_ENV})")
+        if self.user:
+            config.insert_json5("transport/auth/usrpwd/user", json.dumps(self.user))
+            config.insert_json5("transport/auth/usrpwd/password", json.dumps(self.password))
         config.insert_json5("mode", json.dumps(self.mode))
         config.insert_json5("scouting/multicast/enabled", "false")
         config.insert_json5("scouting/gossip/enabled", json.dumps(self.gossip))
@@ -89,7 +113,9 @@ def probe_liveliness(connect: Sequence[str], key: str | None,
     (healthy, why): healthy when a router answers and, if `key` is given, at least one
     liveliness token matching `key` is alive in the network it routes for. `timeout` [s]
     bounds the connection and the query each. Never raises for an unreachable router."""
-    config = ZenohSettings(mode="client", connect=tuple(connect)).to_config()
+    user, password = credentials_from_env()
+    config = ZenohSettings(mode="client", connect=tuple(connect), user=user,
+                           password=password).to_config()
     # A client that cannot reach its router fails the open after `timeout` instead of
     # retrying for ever (the default for sessions that wait for a router to appear).
     config.insert_json5("connect/timeout_ms", json.dumps(int(timeout * 1000)))

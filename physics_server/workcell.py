@@ -73,6 +73,7 @@ acceleration-stage pass and the integration; `mj_step` alone is about 47 us).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -462,6 +463,10 @@ class WorkCell:
         self._weld_eq_ids = np.array([ix.eq_id for ix in self.index.values()])
         self._weld_data0 = m.eq_data[self._weld_eq_ids].copy()
         self._stale = True  # derived quantities (kinematics, forces, sensors) out of date
+        # Views into mjData (its buffers never move): numpy re-wraps them on every attribute
+        # access, which costs more than the per-step checks that read them.
+        self._qpos, self._sensordata = self.data.qpos, self.data.sensordata
+        self._warning_counts = self.data.warning.number
         self.reset()
 
     # -- state -------------------------------------------------------------------------------
@@ -618,6 +623,46 @@ class WorkCell:
             raise PhysicsError(f"non-finite velocities at t = {d.time:.4f} s")
         mujoco.mj_forward(m, d)
         self._stale = False
+
+    # -- numerical health --------------------------------------------------------------------
+
+    def state_is_finite(self) -> bool:
+        """Whether qpos and the sensors are finite (qvel is checked by `step`). Two dot
+        products, ~1 us: a NaN or inf anywhere makes them non-finite (so would a value above
+        ~1e154, which is no state either)."""
+        qpos, sensors = self._qpos, self._sensordata
+        return math.isfinite(qpos.dot(qpos) + sensors.dot(sensors))
+
+    def nonfinite_parts(self) -> list[tuple[str, str]]:
+        """(owner, quantity) of every non-finite part of the state, robots in config order, then
+        the box: owner 'robot <id>' or 'box', quantity 'qpos', 'qvel', 'qacc' or 'wrench
+        sensor'. For the message of a fault, not for every step."""
+        d = self.data
+        parts = [(f"robot {ix.agent_id}", ix.qpos, ix.qvel,
+                  np.r_[ix.force_adr:ix.force_adr + 3, ix.torque_adr:ix.torque_adr + 3])
+                 for ix in self.index.values()]
+        parts.append(("box", slice(self._box_qpos, self._box_qpos + 7),
+                      slice(self._box_dof, self._box_dof + 6), None))
+        found = []
+        for owner, qpos, qvel, sensors in parts:
+            for quantity, values in (("qpos", d.qpos[qpos]), ("qvel", d.qvel[qvel]),
+                                     ("qacc", d.qacc[qvel]),
+                                     ("wrench sensor", None if sensors is None
+                                      else d.sensordata[sensors])):
+                if values is not None and not np.all(np.isfinite(values)):
+                    found.append((owner, quantity))
+        return found
+
+    def warnings(self) -> list[str]:
+        """MuJoCo's warnings raised so far ('CNSTRFULL: 1 time(s), last info 1234', ...): empty
+        unless the simulation is in trouble (a full arena drops constraints; a bad control is
+        zeroed). About 1 us when empty."""
+        if not self._warning_counts.any():
+            return []
+        return [f"{w.name.removeprefix('mjWARN_')}: {int(self.data.warning[int(w)].number)} "
+                f"time(s), last info {int(self.data.warning[int(w)].lastinfo)}"
+                for w in mujoco.mjtWarning.__members__.values()
+                if w.name.startswith("mjWARN_") and self.data.warning[int(w)].number > 0]
 
     # -- readings ----------------------------------------------------------------------------
 

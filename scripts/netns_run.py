@@ -87,7 +87,24 @@ def nodes(agent_ids: list[int]) -> dict[str, str]:
     return out
 
 
-def setup(layout: dict[str, str], rto_min_ms: float | None = None) -> None:
+def drop_rules(probability: float) -> str:
+    """An nftables ruleset that drops each packet leaving eth0 with `probability` (netem is not
+    in this kernel); it lives in the namespace and goes with it."""
+    per_mille = round(probability * 1000)
+    return ("table inet cooploss {\n  chain out {\n"
+            "    type filter hook output priority 0; policy accept;\n"
+            f'    oifname "eth0" numgen random mod 1000 < {per_mille} counter drop\n  }}\n}}\n')
+
+
+def dropped_packets(name: str) -> int:
+    """Packets the drop rule of namespace `name` has dropped so far."""
+    out = subprocess.run(["ip", "netns", "exec", f"{PREFIX}-{name}", "nft", "list", "table",
+                          "inet", "cooploss"], capture_output=True, text=True, check=True).stdout
+    return int(out.split("counter packets", 1)[1].split()[0])
+
+
+def setup(layout: dict[str, str], rto_min_ms: float | None = None,
+          drop: dict[str, float] | None = None) -> None:
     _ip("link", "add", BRIDGE, "type", "bridge")
     _ip("link", "set", BRIDGE, "up")
     for name, addr in layout.items():
@@ -99,6 +116,9 @@ def setup(layout: dict[str, str], rto_min_ms: float | None = None) -> None:
         _ip("-n", ns, "link", "set", "lo", "up")
         _ip("-n", ns, "addr", "add", f"{addr}/{PREFIX_LEN}", "dev", "eth0")
         _ip("-n", ns, "link", "set", "eth0", "up")
+        if (drop or {}).get(name):
+            subprocess.run(["ip", "netns", "exec", ns, "nft", "-f", "-"], check=True, text=True,
+                           input=drop_rules(drop[name]), capture_output=True)
         if rto_min_ms is not None:
             _ip("-n", ns, "route", "change", f"{SUBNET_PREFIX}.0/{PREFIX_LEN}", "dev", "eth0",
                 "proto", "kernel", "scope", "link", "src", addr, "rto_min", f"{rto_min_ms}ms")
@@ -144,10 +164,11 @@ class Processes:
 
 
 @contextmanager
-def namespaces(layout: dict[str, str], rto_min_ms: float | None = None):
+def namespaces(layout: dict[str, str], rto_min_ms: float | None = None,
+               drop: dict[str, float] | None = None):
     cleanup()
     try:
-        setup(layout, rto_min_ms)
+        setup(layout, rto_min_ms, drop)
         yield
     finally:
         cleanup()
@@ -171,25 +192,37 @@ def _wait_router(procs: Processes, router: str) -> None:
 
 
 def run(scenario: str, seconds: float, topology: str | None, ping: int = 0,
-        rto_min_ms: float | None = None) -> dict:
-    """Run `scenario` across namespaces; return {"summary": ..., "ping_ms": {...} | None}."""
+        rto_min_ms: float | None = None, realtime: float = 0.0,
+        drop: dict[str, float] | None = None) -> dict:
+    """Run `scenario` across namespaces; return {"summary": ..., "ping_ms": {...} | None}.
+    `realtime` > 0 paces the server to wall-clock time (coop server --realtime); `drop`
+    {namespace name (router, server, a<i>): probability} drops that share of the packets it
+    sends (nftables)."""
+    for name, prob in (drop or {}).items():
+        if not 0 <= prob <= 1:
+            raise NetnsError(f"--drop {name}={prob}: the probability must be in [0, 1]")
+    if drop and shutil.which("nft") is None:
+        raise NetnsError("--drop needs nftables (`nft`): apt-get install nftables")
     from coop.scenarios import TOPOLOGY_DIR
     from coop.topology import load_topology
 
     topo_path = Path(topology) if topology else TOPOLOGY_DIR / "ring4.yaml"
     ids = list(load_topology(topo_path).ids)
     layout = nodes(ids)
+    unknown = sorted(set(drop or {}) - set(layout))
+    if unknown:
+        raise NetnsError(f"--drop: no node {', '.join(unknown)} (nodes: {', '.join(layout)})")
     router = f"tcp/{layout['router']}:{ROUTER_PORT}"
     common = [scenario, "--seconds", str(seconds), "--topology", str(topo_path.resolve()),
               "--run", f"netns{os.getpid()}", "--connect", router]
     logdir = Path(tempfile.mkdtemp(prefix="coop-netns-"))
-    with namespaces(layout, rto_min_ms):
+    with namespaces(layout, rto_min_ms, drop):
         procs = Processes(logdir)
         try:
             procs.start("router", "router", _cli() + ["router", "--listen", router])
             _wait_router(procs, router)
-            server = procs.start("server", "server", _cli() + ["server", *common, "--json"],
-                                 stdout=subprocess.PIPE)
+            server = procs.start("server", "server", _cli() + [
+                "server", *common, "--json", "--realtime", str(realtime)], stdout=subprocess.PIPE)
             for i in ids:
                 procs.start(f"agent{i}", f"a{i}", _cli() + ["agent", "--id", str(i), *common])
             try:
@@ -199,8 +232,10 @@ def run(scenario: str, seconds: float, topology: str | None, ping: int = 0,
             if server.returncode != 0:
                 raise NetnsError(f"the server exited {server.returncode}\n" + procs.logs())
             summary = json.loads(out.strip().splitlines()[-1])
+            dropped = {name: dropped_packets(name) for name in drop or {}}
             rtt = _ping(procs, router, ids[0], ids[1], ping) if ping else None
-            return {"summary": summary, "ping_ms": rtt, "layout": layout}
+            return {"summary": summary, "ping_ms": rtt, "layout": layout,
+                    "dropped_packets": dropped}
         finally:
             procs.close()
             shutil.rmtree(logdir, ignore_errors=True)
@@ -283,6 +318,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ping", type=int, default=0, metavar="N",
                    help="then measure N Zenoh round trips agent 1 -> router -> agent 2 -> back")
     p.add_argument("--rto-min-ms", type=float, help="TCP rto_min on every namespace's route")
+    p.add_argument("--realtime", type=float, default=0.0, metavar="RATE",
+                   help="pace the server to wall-clock time at RATE (1: real time; 0: lockstep)")
+    p.add_argument("--drop", action="append", default=[], metavar="NODE=P",
+                   help="drop the share P of the packets NODE sends (router, server, a<i>; "
+                   "nftables random drop; repeatable)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--cleanup", action="store_true", help="only remove leftovers and exit")
     a = p.parse_args(argv)
@@ -293,7 +333,14 @@ def main(argv: list[str] | None = None) -> int:
         cleanup()
         return 0
     try:
-        result = run(a.scenario, a.seconds, a.topology, a.ping, a.rto_min_ms)
+        drop = {}
+        for item in a.drop:
+            name, _, prob = item.partition("=")
+            try:
+                drop[name] = float(prob)
+            except ValueError:
+                raise NetnsError(f"--drop '{item}': expected NODE=PROBABILITY") from None
+        result = run(a.scenario, a.seconds, a.topology, a.ping, a.rto_min_ms, a.realtime, drop)
     except NetnsError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
@@ -303,6 +350,14 @@ def main(argv: list[str] | None = None) -> int:
         s = result["summary"]
         print(f"{s['scenario']}: {s['steps']} steps over {len(result['layout'])} namespaces, "
               f"{s['steps_per_s']:.0f} steps/s, state_hash {s['state_hash']}")
+        for link, lat in s.get("command_latency", {}).items():
+            print(f"{link}: Sensing(k) -> Command(k) p50 {lat['p50_ms']:.2f} ms, "
+                  f"p99 {lat['p99_ms']:.2f} ms")
+        if s.get("realtime"):
+            print(f"wall-clock mode at rate {s['realtime']:g}: {s['commands_late']} late "
+                  "commands (previous torque kept)")
+        for name, n in result["dropped_packets"].items():
+            print(f"{name}: {n} packets dropped by nftables")
         if result["ping_ms"]:
             r = result["ping_ms"]
             print(f"zenoh round trip agent->router->agent ({r['count']} x 64 B): "

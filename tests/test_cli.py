@@ -62,3 +62,27 @@ def test_simulate_json_has_the_documented_keys():
     assert len(summary["internal_force_final"]) == 4
     assert all(len(row) == 6 for row in summary["internal_force_final"])
     assert summary["steps"] == 50
+
+
+def test_bench_lists_its_load_and_soak_commands_and_keeps_its_own_options():
+    result = runner.invoke(app, ["bench", "--help"])
+    assert result.exit_code == 0, result.output
+    for word in ("load", "soak", "--agents", "--seconds"):
+        assert word in result.output, word
+
+
+@pytest.mark.slow
+def test_bench_soak_json_reports_steps_memory_per_process_and_step_windows():
+    from coop.launcher import free_port_block
+
+    port = free_port_block(5, start=7800)  # away from the other distributed tests' 7650
+    result = runner.invoke(app, ["bench", "soak", "--seconds", "0.5", "--window", "1",
+                                 "--port", str(port), "--json"])
+    assert result.exit_code == 0, result.output
+    out = json.loads(result.output)
+    assert out["steps"] == out["steps_expected"] == 500 and out["lost_steps"] == 0
+    assert out["error"] is None and out["torque_reused"] == 0  # no impairments: nothing held
+    assert out["step_us_window_medians"] and out["step_drift"] > 0
+    assert set(out["memory"]) >= {"server", "agent 1", "agent 4"}  # sampled once a second
+    for fig in out["memory"].values():
+        assert fig["peak_rss_mb"] >= fig["rss_end_mb"] > 0

@@ -148,9 +148,13 @@ def test_hung_agent_ends_the_run_within_the_deadline():
     assert not any(_alive(p) for p in pids.values())
 
 
-def test_agents_exit_when_the_server_goes_away(tmp_path):
-    """Start the processes by hand (as a user on several terminals would), kill the server
-    mid-run: every agent exits on its own within a few seconds."""
+@pytest.mark.parametrize(("sig", "message"), [
+    (signal.SIGKILL, "server went away"), (signal.SIGSTOP, "no sensing from the server for 5 s")])
+def test_agents_exit_when_the_server_goes_away(sig, message):
+    """Start the processes by hand (as a user on several terminals would), kill (or hang) the
+    server mid-run: every agent exits on its own within a few seconds (a hung server keeps its
+    liveliness token: the agents' 5 s silence timeout catches it), with a clear message, and
+    no agent process is left."""
     opts = _options("ring4", 30.0)
     port = free_port_block(5)
     common = ["--options-json", opts.model_dump_json(), "--run", "orphans", "--port", str(port)]
@@ -163,15 +167,16 @@ def test_agents_exit_when_the_server_goes_away(tmp_path):
     try:
         time.sleep(6.0)  # start-up plus a few seconds of run
         assert server.poll() is None, "server ended early"
-        server.kill()
-        server.wait()
+        server.send_signal(sig)
         t0 = time.monotonic()
         for a in agents:
             a.wait(timeout=15.0)
         elapsed = time.monotonic() - t0
         assert elapsed < 10.0, f"agents took {elapsed:.1f} s to notice"
         for a in agents:
-            assert "server went away" in a.stderr.read()
+            err = a.stderr.read()
+            assert message in err and err.count("\n") == 1, err
+        assert not any(_alive(a.pid) for a in agents)
     finally:
         for p in [server, *agents]:
             if p.poll() is None:

@@ -43,8 +43,7 @@ def test_forged_and_non_neighbour_estimates_are_dropped_and_counted(scenario):
     transport.publish(keys.estimate_key("t", 2), forged.encode())
     transport.publish(keys.estimate_key("t", 2), b"not msgpack")
     assert not node.has_priors()
-    assert node.counters.dropped_nonneighbour == 1
-    assert node.counters.dropped_invalid == 1
+    assert node.dropped == {"sender": 1, "undecodable": 1}
 
 
 def test_agents_use_their_neighbours_estimates_of_the_previous_step(scenario):

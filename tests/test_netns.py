@@ -64,6 +64,39 @@ def test_case2_across_namespaces_equals_the_inprocess_run(netns):
     distributed = result["summary"]
     assert distributed["steps"] == inprocess["steps"] == 2000
     assert distributed["state_hash"] == inprocess["state_hash"]
+    assert set(distributed["command_latency"]) == {f"server<->{i}" for i in (1, 2, 3, 4)}
+    assert all(0 < v["p50_ms"] <= v["p99_ms"] for v in distributed["command_latency"].values())
+
+
+@pytest.mark.skipif(shutil.which("nft") is None, reason="needs nftables (`nft`)")
+def test_real_packet_loss_on_a_link_changes_timing_not_the_result(netns):
+    """nftables drops 5 % of the packets agent 1's namespace sends; TCP retransmits them (rto_min
+    5 ms on every route): the run is slower, its result is the in-process run's, bit for bit."""
+    from coop.engine import run_inprocess
+    from coop.scenarios import TOPOLOGY_DIR, ScenarioOptions, build_scenario
+
+    proc = subprocess.run([sys.executable, str(SCRIPT), "case2", "--seconds", "1", "--drop",
+                           "a1=0.05", "--rto-min-ms", "5", "--json"],
+                          capture_output=True, text=True, timeout=900, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert netns.leftovers() == ([], [])
+    assert result["dropped_packets"]["a1"] > 0
+    opts = ScenarioOptions(scenario="case2", topology=str(TOPOLOGY_DIR / "ring4.yaml"),
+                           seconds=1.0)
+    assert result["summary"]["state_hash"] == \
+        run_inprocess(build_scenario(opts)).summary["state_hash"]
+
+
+def test_wall_clock_mode_across_namespaces_reports_late_commands_and_latency(netns):
+    proc = subprocess.run([sys.executable, str(SCRIPT), "case2", "--seconds", "0.5",
+                           "--realtime", "0.25", "--json"],
+                          capture_output=True, text=True, timeout=900, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads(proc.stdout)["summary"]
+    assert s["steps"] == 500 and s["realtime"] == 0.25 and s["wall_s"] >= 0.5 / 0.25 * 0.98
+    assert s["commands_late"] == sum(s["commands_late_by_agent"].values())
+    assert set(s["command_latency"]) == {f"server<->{i}" for i in (1, 2, 3, 4)}
 
 
 def test_setup_failure_leaves_nothing_behind(netns):
