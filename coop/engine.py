@@ -15,6 +15,12 @@ then uses, from each neighbour, the newest estimate its link lets it use at step
 hold). The server does the same with each robot's sensing (it may send a held, older reading)
 and each robot's command (a lost command: it applies that robot's previous torque). Without
 impairments this is exactly "use Estimate(k-1)", bit for bit.
+
+Bad messages never reach the math: a payload that does not decode (coop.messages), has array
+sizes other than the receiver's, a sender other than the owner of its key, or a step outside
+the lockstep's window (sensing: the next step; estimates: one its link can still use, at most
+one step ahead of the receiver; commands: step k, the first one) is dropped and counted per
+reason (`dropped`, coop.messages.DROP_REASONS); the agents report theirs in their Final.
 """
 
 from __future__ import annotations
@@ -519,6 +525,9 @@ def finish_summary(server: ServerNode, wall: float, finals: dict[int, Final] | N
     Without `finals` (a run that ended on a fault) there is no state hash."""
     scenario = server.scenario
     summary = base_summary(scenario, server.k, wall)
+    if server.k == 0:  # ended before its first step: nothing was measured
+        summary["state_hash"] = None
+        return summary
     summary.update(server.metrics.summary())
     summary["torque_saturations"] = sum(server.core.saturations.values())
     summary.update(_server_link_summary(server))

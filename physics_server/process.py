@@ -168,7 +168,6 @@ def run_server(options: ScenarioOptions, settings: ZenohSettings, run: str,
         for i in ids:
             transport.publisher(keys.sensing_key(run, i))
 
-        _start_barrier(transport, node, team.readies, team.alive, startup_timeout)
         t0 = time.perf_counter()
         slot = options.dt / realtime if realtime else 0.0  # [s] wall time of one step
         clock0 = None  # wall-clock mode: step k's slot is [clock0 + k slot, + slot); step 0
@@ -176,6 +175,8 @@ def run_server(options: ScenarioOptions, settings: ZenohSettings, run: str,
         steps = node.steps
         error = None
         try:
+            _start_barrier(transport, node, team, startup_timeout)
+            t0 = time.perf_counter()
             while node.k < steps:
                 if on_agent_loss == "hold":
                     team.admit_rejoined()
@@ -238,19 +239,22 @@ def run_server(options: ScenarioOptions, settings: ZenohSettings, run: str,
         transport.close()
 
 
-def _start_barrier(transport: ZenohTransport, node: ServerNode, readies, alive,
+def _start_barrier(transport: ZenohTransport, node: ServerNode, team: _Team,
                    startup_timeout: float) -> None:
     run, ids = node.run, node.ids
     ready: set[int] = set()
     t_end = time.monotonic() + startup_timeout
     while True:
-        for i, inbox in readies.items():
+        for i, inbox in team.readies.items():
             for payload in inbox.drain():
                 try:
                     if Ready.decode(payload).sender == i:
                         ready.add(i)
                 except SchemaError as exc:
                     node.dropped[exc.reason] += 1
+        for _agent, why in team.faults():
+            raise AgentLost(f"{why.replace(' at step 0', '')} before the run started")
+        alive = team.alive
         if all(alive.get(i) for i in ids) and ready == set(ids) and all(
                 transport.matched(keys.sensing_key(run, i)) for i in ids):
             return

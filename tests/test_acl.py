@@ -331,7 +331,6 @@ def test_an_intruder_without_acl_changes_nothing_and_its_forgeries_are_counted(t
             _kill(proc)
     sent = json.loads(out)
     inprocess = run_inprocess(build_scenario(opts)).summary
-    print("EVIDENCE", sent, distributed["messages_dropped_by_reason"], distributed["state_hash"], inprocess["state_hash"])  # TEMP
     assert sent["forged"] > 0 and sent["future"] > 0
     assert distributed["state_hash"] == inprocess["state_hash"]
     assert distributed["messages_dropped_nonneighbour"] > 0  # the agents, sender reason

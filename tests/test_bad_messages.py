@@ -195,6 +195,25 @@ def test_nan_or_inf_anywhere_in_an_array_is_non_finite(cls, data):
     assert _decode(cls, _packb(body)) == "non_finite"
 
 
+def test_every_finite_float_is_accepted_and_nan_and_inf_are_not():
+    """The finiteness check scans the top byte of each float64 (sign, 7 exponent bits): the
+    finite values that share it with NaN and inf (|x| >= 2**1009) must still pass."""
+    edge = [2.0**1009, -(2.0**1009), np.nextafter(2.0**1009, 0), np.finfo(float).max,
+            -np.finfo(float).max, 5e-324, -0.0, 0.0]
+    x_hat = np.array(edge)
+    msg = Estimate(sender=1, step=0, x_hat=x_hat, zeta_hat=x_hat[::-1], zeta_hat_dot=x_hat)
+    assert Estimate.decode(msg.encode()).x_hat.tobytes() == x_hat.tobytes()
+    for bad in (np.nan, np.inf, -np.inf, -np.nan):
+        for at in range(len(edge)):
+            x = x_hat.copy()
+            x[at] = bad
+            forged = Estimate(sender=1, step=0, x_hat=np.zeros(3), zeta_hat=x,
+                              zeta_hat_dot=np.zeros(2))
+            with pytest.raises(SchemaError, match="zeta_hat") as err:
+                Estimate.decode(forged.encode())
+            assert err.value.reason == "non_finite"
+
+
 @each_type
 def test_each_malformed_payload_names_its_reason(cls):
     msg = _example(cls)

@@ -102,29 +102,21 @@ def test_ring8_completes_and_converges():
 
 
 def _fault_run(sig: int, deadline: float):
+    """Send `sig` to agent 3 once the run is at step 400 (from the server's progress)."""
     opts = _options("ring4", 20.0)
     pids: dict[int, int] = {}
     victim = 3
+    struck = []
 
-    def inject(p: dict[int, int]) -> None:
-        pids.update(p)
+    def strike(k: int, _n: int) -> None:
+        if k >= 400 and not struck:
+            os.kill(pids[victim], sig)
+            struck.append(k)
 
     t0 = time.monotonic()
-    killer = None
     with pytest.raises(RunFailed) as info:
-        import threading
-
-        def strike() -> None:
-            while not pids:
-                time.sleep(0.05)
-            time.sleep(3.0)  # well into the run (start-up takes ~1-2 s)
-            os.kill(pids[victim], sig)
-
-        killer = threading.Thread(target=strike, daemon=True)
-        killer.start()
-        run_distributed(opts, deadline=deadline, on_started=inject)
+        run_distributed(opts, deadline=deadline, on_started=pids.update, progress=strike)
     elapsed = time.monotonic() - t0
-    killer.join(1.0)
     return info.value, pids, elapsed, victim
 
 
