@@ -85,6 +85,7 @@ class MetricsRecorder:
         and the agents' Commands of step k in topology order."""
         sc = self.scenario
         t = k * sc.options.dt
+        self.box_pos_last = np.array(box_pos)  # the object's true position at the last step
         x, x_dot = self.truth(q_list, q_dot_list)
         x_flat = x.ravel()
         sigma_d, sigma_d_dot, _ = sc.reference(t)

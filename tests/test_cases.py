@@ -83,11 +83,14 @@ def test_case1_pick_and_place_converges_noise_off():
 
 @pytest.mark.slow
 def test_case1_box_ends_at_the_place_position():
-    """The box is carried 3 m along x and set down on the place table."""
+    """The box is carried 3 m along x and set down on the place table: its final true position
+    is the pick position + (3, 0, 0) within 1 cm, and the tools' centroid follows sigma_d."""
     result = _run("case1", 25.0)
-    # the true centroid of the tools follows sigma_d; the box sits between them at release
     m = result.metrics
     assert m.task_error[m.count - 1] < 1e-3
+    box = build_scenario(ScenarioOptions(scenario="case1")).layout.box
+    place = np.asarray(box.center) + np.array([3.0, 0.0, 0.0])
+    assert np.linalg.norm(m.box_pos_last - place) < 0.01, (m.box_pos_last, place)
 
 
 @pytest.mark.slow
