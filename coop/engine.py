@@ -311,7 +311,10 @@ class ServerNode:
         # waits for neither their command nor their estimates, and applies their last torque.
         self.held: set[int] = set()
         self.commands_late = {i: 0 for i in self.ids}  # wall-clock mode: slot ended first
-        self.command_wait_us: dict[int, list[float]] = {i: [] for i in self.ids}
+        # [us] Sensing(k) published -> Command(k) received, per step and robot (NaN: late or
+        # held); allocated for the whole run, as the metrics are
+        self.command_wait_us = np.full((scenario.options.steps, len(self.ids)), np.nan)
+        self._column = {i: c for c, i in enumerate(self.ids)}
         self._last_command: dict[int, Command] = {}
         self._timed: set[int] = set()  # robots whose Command(k) arrival time is recorded
         self._silent: frozenset[int] = frozenset()  # robots held at step k - 1
@@ -368,9 +371,10 @@ class ServerNode:
         received [ms], p50 and p99 (the round trip, the agent's step and its wait for its
         neighbours included); and the late commands of the wall-clock mode."""
         links = {}
-        for i, waits in self.command_wait_us.items():
-            if waits:
-                w = np.asarray(waits) / 1e3
+        for i, c in self._column.items():
+            w = self.command_wait_us[:self.k, c]
+            w = w[np.isfinite(w)] / 1e3
+            if w.size:
                 links[f"server<->{i}"] = {"p50_ms": float(np.percentile(w, 50)),
                                           "p99_ms": float(np.percentile(w, 99))}
         return {"command_latency": links, "commands_late": sum(self.commands_late.values()),
@@ -414,7 +418,7 @@ class ServerNode:
                     self.dropped[exc.reason] += 1
         now = time.perf_counter()
         for i in self._received.keys() - self._timed:
-            self.command_wait_us[i].append((now - self._t_step) * 1e6)
+            self.command_wait_us[self.k, self._column[i]] = (now - self._t_step) * 1e6
             self._timed.add(i)
         if self.missing():
             return False

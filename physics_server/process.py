@@ -20,8 +20,10 @@ wall-clock step deadline (hung). The policy `on_agent_loss` decides:
 Wall-clock mode (`realtime` > 0): step k is published at t0 + k dt / realtime; a command that
 has not arrived when its step's slot ends is late: the robot keeps its previous torque for that
 step (counted per robot, `commands_late`) and the late command is dropped when it comes. Agents
-still run in lockstep with each other. In both modes the summary reports, per server <-> agent
-link, the wall time from publishing Sensing(k) to receiving Command(k) (p50, p99).
+still run in lockstep with each other. A step the server itself starts over a tenth of a slot
+late (it could not keep the pace) is counted in `realtime_overruns`. In both modes the summary
+reports, per server <-> agent link, the wall time from publishing Sensing(k) to receiving
+Command(k) (p50, p99).
 """
 
 from __future__ import annotations
@@ -170,6 +172,7 @@ def run_server(options: ScenarioOptions, settings: ZenohSettings, run: str,
 
         t0 = time.perf_counter()
         slot = options.dt / realtime if realtime else 0.0  # [s] wall time of one step
+        overruns = 0  # wall-clock mode: steps the server itself started late
         clock0 = None  # wall-clock mode: step k's slot is [clock0 + k slot, + slot); step 0
         # (the controllers' first, slowest step) has none: the clock starts when it is done
         steps = node.steps
@@ -207,8 +210,12 @@ def run_server(options: ScenarioOptions, settings: ZenohSettings, run: str,
                 if realtime:
                     if clock0 is None:
                         clock0 = time.perf_counter() - slot
-                    while (ahead := clock0 + node.k * slot - time.perf_counter()) > 0:
+                    ahead = clock0 + node.k * slot - time.perf_counter()
+                    if ahead < -0.1 * slot:  # the next slot began a while ago: server late
+                        overruns += 1
+                    while ahead > 0:
                         time.sleep(ahead)  # the next step's slot starts on time, not early
+                        ahead = clock0 + node.k * slot - time.perf_counter()
                 if progress is not None and (node.k % 100 == 0 or node.k == steps):
                     progress(node.k, steps)
         except CoopError as exc:
@@ -232,6 +239,7 @@ def run_server(options: ScenarioOptions, settings: ZenohSettings, run: str,
         summary["on_agent_loss"] = on_agent_loss
         summary["agent_holds"] = [h.report() for h in team.holds]
         summary["realtime"] = realtime
+        summary["realtime_overruns"] = overruns
         if error is not None:
             summary["error"] = error
         return ServerResult(summary=summary, error=error, node=node)
