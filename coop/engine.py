@@ -119,6 +119,10 @@ def agent_config(scenario, agent_id: int) -> AgentConfig:
         h_int_d=scenario.h_int_d[k], param_error=opts.param_error, seed=opts.seed)
 
 
+class AgentHeldOut(CoopError):
+    """The server holds this agent's robot (it was lost): a new process must --rejoin."""
+
+
 class AgentNode:
     """Agent i's message logic: its own sensing and its neighbours' estimates in, torque and
     estimate out. `poll()` does whatever the inbox allows and returns the steps it completed.
@@ -235,6 +239,9 @@ class AgentNode:
             sensing = self._sensing_queue[0]
             k = sensing.step
             rejoining = self._joining
+            if not rejoining and self.id in sensing.held:
+                raise AgentHeldOut(f"agent {self.id}: the server holds this robot at step {k} "
+                                   "(it was lost); restart it with --rejoin")
             if rejoining:
                 if self.id in sensing.held:  # the server does not count this robot yet
                     self._sensing_queue.popleft()
@@ -243,8 +250,8 @@ class AgentNode:
                     for link in self.links.values():
                         link.join()
                     self._joined_links = True
-            for j in sensing.silent:
-                if int(j) in self.links:  # the server held j at k - 1: it sent no estimate
+            for j in sensing.silent:  # no Command(k - 1) of j was used: nor its Estimate(k - 1)
+                if int(j) in self.links:
                     self.links[int(j)].not_sent(k - 1)
             if not all(link.ready(k) for link in self.links.values()):
                 break
@@ -317,7 +324,9 @@ class ServerNode:
         self._column = {i: c for c, i in enumerate(self.ids)}
         self._last_command: dict[int, Command] = {}
         self._timed: set[int] = set()  # robots whose Command(k) arrival time is recorded
-        self._silent: frozenset[int] = frozenset()  # robots held at step k - 1
+        self._filled: set[int] = set()  # held robots whose Command(k) did not come
+        self._silent: frozenset[int] = frozenset()  # the robots filled at step k - 1
+        self.last_heard: dict[int, float] = {}  # wall time of each robot's last command
         self.k = 0
         self.dropped: Counter[str] = Counter()  # messages dropped, per reason (DROP_REASONS)
         self._command_sizes, self._final_sizes = _expected_sizes(scenario)
@@ -362,7 +371,7 @@ class ServerNode:
             self.commands_late[i] += 1
             self.torque_reused[i] += 1
             self._received[i] = self._last_command[i]
-            self._timed.add(i)
+            self._timed.add(i)  # not silent: its Estimate(k) was sent, the team waits for it
         if not self.try_advance():
             raise AssertionError("advance_late: commands still missing")
 
@@ -416,15 +425,19 @@ class ServerNode:
                     self._received[i] = self._usable_command(i, payload)
                 except SchemaError as exc:
                     self.dropped[exc.reason] += 1
+                    if exc.reason == "stale":  # a late command: its agent is alive
+                        self.last_heard[i] = time.perf_counter()
         now = time.perf_counter()
         for i in self._received.keys() - self._timed:
             self.command_wait_us[self.k, self._column[i]] = (now - self._t_step) * 1e6
+            self.last_heard[i] = now
             self._timed.add(i)
         if self.missing():
             return False
-        for i in self.held:
+        for i in self.held - self._received.keys():  # a real Command(k) of theirs is used
             self._received[i] = self._last_command[i]
             self.torque_reused[i] += 1
+            self._filled.add(i)
         self._last_command.update(self._received)
         commands = [self._received[i] for i in self.ids]
         qs, qds, wrenches, box_pos = self.core.truth()
@@ -434,7 +447,8 @@ class ServerNode:
         self.core.advance(self.k, self._applied_torques(commands))
         self._received.clear()
         self._timed.clear()
-        self._silent = frozenset(self.held)
+        self._silent = frozenset(self._filled)
+        self._filled.clear()
         self.k += 1
         self.step_us.append((time.perf_counter() - self._t_step) * 1e6)
         return True

@@ -334,9 +334,10 @@ class HeldLink:
         return bool(self._arrived)
 
     def not_sent(self, s: int) -> None:
-        """Sent step s will never come (the server held its sender's torque at that step: the
-        sender was lost): the link moves past it, neither delivered nor dropped."""
-        if s > self._contiguous and s not in self._arrived:
+        """Step s of this sender does not count (the server used no Command(s) of it: lost or
+        late): the link moves past it, neither delivered nor dropped, whether or not the
+        message has arrived, so every receiver decides alike whatever the timing."""
+        if s > self._decided:
             self._arrived[s] = _NOT_SENT
             while self._contiguous + 1 in self._arrived:
                 self._contiguous += 1

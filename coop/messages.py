@@ -160,8 +160,8 @@ class Sensing(_Message):
     q_dot: np.ndarray  # [m/s, rad/s]
     wrench: np.ndarray  # (6,) tool on object, world frame, about the tool point [N, N m]
     # Lost agents (policy "hold"): the ids of the robots whose torque the server holds at step
-    # k (it does not wait for their Command(k)), and of those that gave no Command(k - 1), so
-    # that no Estimate(k - 1) of theirs is to be waited for.
+    # k (it does not wait for their Command(k)), and of the held ones whose Command(k - 1) did
+    # not come: their Estimate(k - 1) is not used.
     held: np.ndarray = field(default_factory=lambda: _NONE)
     silent: np.ndarray = field(default_factory=lambda: _NONE)
 

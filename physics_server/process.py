@@ -103,11 +103,16 @@ class _Team:
             i = self._lost.pop(0)
             out.append((i, f"agent {i} died at step {self.node.k} (its liveliness token "
                            "vanished)"))
-        held = self.node.held
-        return [(i, why) for i, why in out if i not in held]
+        first: dict[int, str] = {}  # one reason per agent: a fault report and its token
+        for i, why in out:        # vanishing often come together
+            if i not in self.node.held:
+                first.setdefault(i, why)
+        return list(first.items())
 
     def hold(self, agent: int, reason: str, hold_steps: int) -> None:
         node = self.node
+        if agent in node.held:
+            return
         if not node.can_hold(agent):
             raise AgentLost(f"{reason}; it never sent a torque to hold")
         node.held.add(agent)
@@ -126,6 +131,7 @@ class _Team:
                     continue
             if ready and i in self.node.held and self.alive.get(i):
                 self.node.held.discard(i)
+                self.node.last_heard[i] = time.perf_counter()
                 hold = next(h for h in reversed(self.holds) if h.agent == i)
                 hold.to_step = self.node.k
                 print(f"server: agent {i} rejoined at step {self.node.k}", file=sys.stderr,
@@ -186,13 +192,29 @@ def run_server(options: ScenarioOptions, settings: ZenohSettings, run: str,
                 node.publish_sensing()
                 t_deadline = time.monotonic() + deadline
                 t_slot_end = clock0 + (node.k + 1) * slot if clock0 is not None else None
+                ended_late = False
                 while not node.try_advance():
                     for agent, why in team.faults():
                         if on_agent_loss == "abort":
                             raise AgentLost(why)
                         team.hold(agent, why, hold_steps)
                     if t_slot_end is not None and time.perf_counter() >= t_slot_end:
+                        # late is not lost, but silent past the deadline is (a hung agent)
+                        # (agents wait for each other: the one silent longest stopped first)
+                        now = time.perf_counter()
+                        silent = {i: now - node.last_heard.get(i, now) for i in node.missing()}
+                        hung = [max(silent, key=silent.get)] if silent and max(
+                            silent.values()) > deadline else []
+                        for agent in hung:
+                            why = (f"agent {agent} sent no command for {deadline:g} s (step "
+                                   f"{node.k})")
+                            if on_agent_loss == "abort":
+                                raise AgentLost(why)
+                            team.hold(agent, why, hold_steps)
+                        if hung:
+                            continue
                         node.advance_late()
+                        ended_late = True
                         break
                     remaining = t_deadline - time.monotonic()
                     if remaining <= 0:
@@ -211,7 +233,7 @@ def run_server(options: ScenarioOptions, settings: ZenohSettings, run: str,
                     if clock0 is None:
                         clock0 = time.perf_counter() - slot
                     ahead = clock0 + node.k * slot - time.perf_counter()
-                    if ahead < -0.1 * slot:  # the next slot began a while ago: server late
+                    if ahead < -0.1 * slot and not ended_late:  # the server itself was late
                         overruns += 1
                     while ahead > 0:
                         time.sleep(ahead)  # the next step's slot starts on time, not early

@@ -126,3 +126,18 @@ def test_realtime_mode_faster_than_the_team_counts_late_commands_and_finishes():
     assert summary["steps"] == 300 and summary["state_hash"] is not None
     assert summary["commands_late"] > 0 and summary["torque_reused"] == summary["commands_late"]
     assert summary["wall_s"] >= 0.3 * 0.98
+
+
+def test_a_hung_agent_is_lost_in_wall_clock_mode_too():
+    """Late is not lost: in wall-clock mode a command that misses its slot keeps the previous
+    torque, but an agent silent for the whole deadline (SIGSTOP) ends the run, named."""
+    pids = {}
+
+    def hang_agent_3(k: int, _n: int) -> None:
+        if k >= 300 and pids.get(3):
+            os.kill(pids.pop(3), signal.SIGSTOP)
+
+    with pytest.raises(RunFailed) as info:
+        run_distributed(_options(5.0), on_started=pids.update, progress=hang_agent_3,
+                        deadline=1.0, server_args=["--realtime", "0.2"])
+    assert "agent 3 sent no command for 1 s" in str(info.value), str(info.value)
