@@ -88,6 +88,9 @@ def run_agent(options: ScenarioOptions, agent_id: int, settings: ZenohSettings, 
                 except SchemaError as exc:
                     node.dropped[exc.reason] += 1
                     continue
+                if msg.sender != SERVER_ID:  # only the server ends a run
+                    node.dropped["sender"] += 1
+                    continue
                 if msg.command == "finish":
                     _send_final(node, transport, run)
                     return AgentOutcome(node.steps_done, "finished")
