@@ -340,17 +340,17 @@ class ServerNode:
     def publish_sensing(self) -> None:
         self._t_step = time.perf_counter()
         k = self.k
+        lost = {"held": np.array(sorted(self.held), float),
+                "silent": np.array(sorted(self._silent), float)} if self.held or self._silent \
+            else {}
         for i, msg in self.core.sense(k).items():
             link = self.sensing_links[i]
             link.offer(k, msg)
-            s, held = link.use(k)
-            if s != k:  # a delayed or lost reading: the newest one this link lets through
-                msg = Sensing(sender=msg.sender, step=k, q=held.q, q_dot=held.q_dot,
-                              wrench=held.wrench)
-            if self.held or self._silent:
-                msg = Sensing(sender=msg.sender, step=k, q=msg.q, q_dot=msg.q_dot,
-                              wrench=msg.wrench, held=np.array(sorted(self.held), float),
-                              silent=np.array(sorted(self._silent), float))
+            s, reading = link.use(k)
+            # a delayed or lost reading (the newest one this link lets through), or lost agents
+            if s != k or lost:
+                msg = Sensing(sender=msg.sender, step=k, q=reading.q, q_dot=reading.q_dot,
+                              wrench=reading.wrench, **lost)
             self.transport.publish(self._sensing_keys[i], msg.encode())
 
     def missing(self) -> tuple[int, ...]:

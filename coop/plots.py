@@ -83,6 +83,10 @@ def figure_specs(run) -> list[FigureSpec]:
     t = run.t
     ids = run.ids
     h_true = run["h_int_true"]
+
+    def per_robot(values: np.ndarray) -> tuple[Series, ...]:  # (steps, N) -> one per robot
+        return tuple(Series(f"robot {i}", t, values[:, a]) for a, i in enumerate(ids))
+
     specs = [FigureSpec(
         name="errors", title="Observer, task and task-rate errors", paper="Figs. 5, 8",
         panels=(
@@ -125,22 +129,17 @@ def figure_specs(run) -> list[FigureSpec]:
         specs.append(FigureSpec(
             name="internal_force_estimation_error",
             title="Internal-wrench estimation error ||h_int_hat,i - h_int,i||", paper="Fig. 9",
-            panels=(Panel("||h_int_hat,i - h_int,i|| [N, N m]",
-                          tuple(Series(f"robot {i}", t, est[:, a]) for a, i in enumerate(ids)),
-                          log=True),)))
+            panels=(Panel("||h_int_hat,i - h_int,i|| [N, N m]", per_robot(est), log=True),)))
     track = np.linalg.norm(h_true - desired[None], axis=2)
     specs.append(FigureSpec(
         name="internal_force_tracking_error",
         title="Internal-wrench tracking error ||h_int,i - h_int,i^d||", paper="Fig. 10",
-        panels=(Panel("||h_int,i - h_int,i^d|| [N, N m]",
-                      tuple(Series(f"robot {i}", t, track[:, a]) for a, i in enumerate(ids)),
-                      log=True),)))
+        panels=(Panel("||h_int,i - h_int,i^d|| [N, N m]", per_robot(track), log=True),)))
     kappa = run["kappa"]
     if run.header.control == "interaction":  # kinematic control has no kappa (it stays 0)
         specs.append(FigureSpec(
             name="kappa", title="kappa_i (eq. 45)", paper="Fig. 12",
-            panels=(Panel("kappa_i [-]", tuple(Series(f"robot {i}", t, kappa[:, a])
-                                               for a, i in enumerate(ids))),)))
+            panels=(Panel("kappa_i [-]", per_robot(kappa)),)))
 
     if has_impairments(run):
         age = (run["link_used"] - run["link_sent"]) * run.dt * 1e3

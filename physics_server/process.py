@@ -71,11 +71,14 @@ class _Team:
     """What the server knows of the agent processes: alive (liveliness), faults they
     reported, Ready messages of rejoining ones, and the holds under the "hold" policy."""
 
-    def __init__(self, transport: ZenohTransport, node: ServerNode, run: str):
+    def __init__(self, transport: ZenohTransport, node: ServerNode, run: str,
+                 on_agent_loss: str = "abort", hold_steps: int = 0):
         self.node = node
+        self.on_agent_loss = on_agent_loss
+        self.hold_steps = hold_steps
         self.alive: dict[int, bool] = {}
         self._lost: list[int] = []
-        self.readies = {i: transport.subscribe(keys.ready_key(run, i)) for i in node.ids}
+        self._readies = {i: transport.subscribe(keys.ready_key(run, i)) for i in node.ids}
         self._faults = {i: transport.subscribe(keys.fault_key(run, i)) for i in node.ids}
         self.holds: list[_Hold] = []
         transport.watch_liveliness(keys.liveliness_key(run, "*"), self._on_liveliness)
@@ -109,6 +112,24 @@ class _Team:
                 first.setdefault(i, why)
         return list(first.items())
 
+    def ready_senders(self) -> set[int]:
+        """The agents whose valid Ready arrived since the last call (bad ones counted)."""
+        ready = set()
+        for i, inbox in self._readies.items():
+            for payload in inbox.drain():
+                try:
+                    if Ready.decode(payload).sender == i:
+                        ready.add(i)
+                except SchemaError as exc:
+                    self.node.dropped[exc.reason] += 1
+        return ready
+
+    def lose(self, agent: int, reason: str) -> None:
+        """Agent `agent` is lost: abort the run, or hold its torque, by the policy."""
+        if self.on_agent_loss == "abort":
+            raise AgentLost(reason)
+        self.hold(agent, reason, self.hold_steps)
+
     def hold(self, agent: int, reason: str, hold_steps: int) -> None:
         node = self.node
         if agent in node.held:
@@ -122,14 +143,8 @@ class _Team:
 
     def admit_rejoined(self) -> None:
         """A held agent that is alive again and has said Ready counts again from this step."""
-        for i, inbox in self.readies.items():
-            ready = False
-            for payload in inbox.drain():
-                try:
-                    ready |= Ready.decode(payload).sender == i
-                except CoopError:
-                    continue
-            if ready and i in self.node.held and self.alive.get(i):
+        for i in self.ready_senders():
+            if i in self.node.held and self.alive.get(i):
                 self.node.held.discard(i)
                 self.node.last_heard[i] = time.perf_counter()
                 hold = next(h for h in reversed(self.holds) if h.agent == i)
@@ -171,7 +186,7 @@ def run_server(options: ScenarioOptions, settings: ZenohSettings, run: str,
         node.recorder = recorder
         ids = node.ids
         finals = {i: transport.subscribe(keys.final_key(run, i)) for i in ids}
-        team = _Team(transport, node, run)
+        team = _Team(transport, node, run, on_agent_loss, hold_steps)
         transport.declare_alive(keys.liveliness_key(run, SERVER_ID))
         for i in ids:
             transport.publisher(keys.sensing_key(run, i))
@@ -195,9 +210,7 @@ def run_server(options: ScenarioOptions, settings: ZenohSettings, run: str,
                 ended_late = False
                 while not node.try_advance():
                     for agent, why in team.faults():
-                        if on_agent_loss == "abort":
-                            raise AgentLost(why)
-                        team.hold(agent, why, hold_steps)
+                        team.lose(agent, why)
                     if t_slot_end is not None and time.perf_counter() >= t_slot_end:
                         # late is not lost, but silent past the deadline is (a hung agent)
                         # (agents wait for each other: the one silent longest stopped first)
@@ -206,11 +219,8 @@ def run_server(options: ScenarioOptions, settings: ZenohSettings, run: str,
                         hung = [max(silent, key=silent.get)] if silent and max(
                             silent.values()) > deadline else []
                         for agent in hung:
-                            why = (f"agent {agent} sent no command for {deadline:g} s (step "
-                                   f"{node.k})")
-                            if on_agent_loss == "abort":
-                                raise AgentLost(why)
-                            team.hold(agent, why, hold_steps)
+                            team.lose(agent, f"agent {agent} sent no command for "
+                                             f"{deadline:g} s (step {node.k})")
                         if hung:
                             continue
                         node.advance_late()
@@ -221,10 +231,8 @@ def run_server(options: ScenarioOptions, settings: ZenohSettings, run: str,
                         missing = node.missing()
                         why = (f"agent {', '.join(map(str, missing))} did not answer step "
                                f"{node.k} within the {deadline:g} s deadline")
-                        if on_agent_loss == "abort":
-                            raise AgentLost(why)
                         for agent in missing:
-                            team.hold(agent, why, hold_steps)
+                            team.lose(agent, why)
                         continue
                     transport.wait(min(WAIT_SLICE, remaining) if t_slot_end is None else
                                    max(min(t_slot_end - time.perf_counter(), WAIT_SLICE), 1e-4))
@@ -275,13 +283,7 @@ def _start_barrier(transport: ZenohTransport, node: ServerNode, team: _Team,
     ready: set[int] = set()
     t_end = time.monotonic() + startup_timeout
     while True:
-        for i, inbox in team.readies.items():
-            for payload in inbox.drain():
-                try:
-                    if Ready.decode(payload).sender == i:
-                        ready.add(i)
-                except SchemaError as exc:
-                    node.dropped[exc.reason] += 1
+        ready |= team.ready_senders()
         for _agent, why in team.faults():
             raise AgentLost(f"{why.replace(' at step 0', '')} before the run started")
         alive = team.alive
