@@ -14,7 +14,7 @@ from typing import Annotated
 
 import typer
 
-from coop.errors import ConfigError, CoopError
+from coop.core.errors import ConfigError, CoopError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_show_locals=False,
                   help="Distributed adaptive control of networked cooperative mobile manipulators.")
@@ -32,7 +32,7 @@ def _main(debug: Annotated[bool, typer.Option("--debug", help="show tracebacks")
 @contextmanager
 def _errors():
     """Project errors -> one line on stderr and the error's exit code. Numpy's floating-point
-    warnings are off: the explicit checks (coop.errors.NumericalFault) name a non-finite value,
+    warnings are off: the explicit checks (coop.core.errors.NumericalFault) name a non-finite value,
     robot, quantity and step, in one line."""
     import numpy as np
 
@@ -100,8 +100,8 @@ RunDirArg = Annotated[Path, typer.Argument(help="a run directory (from simulate,
 def _options(scenario: str | None, topology: Path | None, seconds: float | None,
              control: str | None, noise: bool, seed: int, geometry_error: float,
              options_json: str | None = None):
-    from coop.config import NoiseConfig, validated
-    from coop.scenarios import SCENARIOS, ScenarioOptions
+    from coop.core.config import NoiseConfig, validated
+    from coop.scenario.scenarios import SCENARIOS, ScenarioOptions
 
     if options_json is not None:
         try:
@@ -132,7 +132,7 @@ def _zenoh_settings(role_settings, connect, listen, zenoh_config, mode=None):
     routes everything for its clients. COOP_ZENOH_USER / COOP_ZENOH_PASSWORD authenticate the
     process to a router with access control (`coop router --acl-from`); the embedded layout
     has no router and ignores them."""
-    from coop.zenoh_transport import ZenohSettings, credentials_from_env
+    from coop.wire.zenoh_transport import ZenohSettings, credentials_from_env
 
     if mode is not None and mode not in ("peer", "client"):
         raise ConfigError(f"--zenoh-mode '{mode}' (valid: peer, client)")
@@ -191,7 +191,7 @@ def _open_run_dir(out: Path | None, opts, command: str, no_record: bool = False,
                   quiet: bool = False) -> Path | None:
     """Create the run directory (config, topology copy, versions) unless --no-record, and say
     where it is (on stderr; not with --json). `opts` are resolved options (_resolved)."""
-    from coop.rundir import create_run_dir, default_run_dir
+    from coop.results.rundir import create_run_dir, default_run_dir
 
     if no_record:
         if out is not None:
@@ -207,8 +207,8 @@ def _resolved(opts):
     """The options with the defaults their scenario resolves written out: what the run dir
     records, and what a distributed run hands its processes, so that both describe the run
     `coop simulate` makes of `opts`."""
-    from coop.rundir import resolved_options
-    from coop.scenarios import build_scenario
+    from coop.results.rundir import resolved_options
+    from coop.scenario.scenarios import build_scenario
 
     return resolved_options(build_scenario(opts))
 
@@ -220,7 +220,7 @@ def _recorder(run_dir: Path | None):
     if run_dir is None:
         yield None
         return
-    from coop.record import RECORD_FILE, StepRecorder
+    from coop.results.record import RECORD_FILE, StepRecorder
 
     with StepRecorder(run_dir / RECORD_FILE) as recorder:
         yield recorder
@@ -229,7 +229,7 @@ def _recorder(run_dir: Path | None):
 def _close_run_dir(run_dir: Path | None, summary: dict | None) -> None:
     if run_dir is None or summary is None:
         return
-    from coop.rundir import write_summary
+    from coop.results.rundir import write_summary
 
     write_summary(run_dir, summary)
 
@@ -259,8 +259,8 @@ def _experiment_sets(sets, topology, seconds, control) -> list[str]:
 def _run_experiment(path: Path, sets: list[str], mode: str, as_json: bool, deadline: float,
                     out: Path | None, no_record: bool) -> None:
     """`coop run EXPERIMENT.yaml`: one run of the experiment (its first seed, no sweep)."""
-    from coop.experiment import load_experiment
-    from coop.sweep import MODES, run_options
+    from coop.scenario.experiment import load_experiment
+    from coop.run.sweep import MODES, run_options
 
     with _errors():
         if mode not in MODES:
@@ -302,7 +302,7 @@ def _run_distributed_recorded(opts, deadline: float, progress, run_dir, as_json:
                               server_args: tuple[str, ...] = ()) -> dict:
     """run_distributed into `run_dir`; on a fault the run dir keeps the partial summary and
     --json still prints it before the error."""
-    from coop.launcher import run_distributed
+    from coop.run.launcher import run_distributed
 
     with _summary_on_fault(run_dir, as_json):
         return run_distributed(opts, deadline=deadline, progress=progress, record_dir=run_dir,
@@ -316,9 +316,9 @@ def simulate(scenario: ScenarioArg, topology: TopologyOpt = None, seconds: Secon
              no_record: NoRecordOpt = False) -> None:
     """Run a scenario in one process (server and agents over the in-memory transport), recording
     every step into a run directory."""
-    from coop.engine import run_inprocess
-    from coop.rundir import resolved_options
-    from coop.scenarios import build_scenario
+    from coop.run.inprocess import run_inprocess
+    from coop.results.rundir import resolved_options
+    from coop.scenario.scenarios import build_scenario
 
     with _errors():
         opts = _options(scenario, topology, seconds, control, noise, seed, geometry_error)
@@ -353,7 +353,7 @@ def run(scenario: ScenarioArg, topology: TopologyOpt = None, seconds: SecondsOpt
         opts = _resolved(_options(scenario, topology, seconds, control, noise, seed,
                                   geometry_error))
         run_dir = _open_run_dir(out, opts, "run", no_record, quiet=as_json)
-        from physics_server.process import check_policy
+        from physics_server.team import check_policy
 
         check_policy(on_agent_loss, hold_steps, realtime)
         server_args = ("--on-agent-loss", on_agent_loss, "--hold-steps", str(hold_steps),
@@ -369,9 +369,9 @@ def run(scenario: ScenarioArg, topology: TopologyOpt = None, seconds: SecondsOpt
 def demo(out: OutOpt = None) -> None:
     """`coop run case2` with the paper's settings: 4 robots, 5 processes; prints the summary,
     then draws the paper's figures from the run's record and says where they are."""
-    from coop.launcher import RunFailed, run_distributed
-    from coop.plots import plot_run
-    from coop.rundir import load_run
+    from coop.run.launcher import RunFailed, run_distributed
+    from coop.results.plots import plot_run
+    from coop.results.rundir import load_run
 
     with _errors():
         opts = _resolved(_options("case2", None, None, None, True, 0, 0.0))
@@ -408,7 +408,8 @@ def server(scenario: Annotated[str | None, typer.Argument(help="case1 or case2")
                "(or at --out), as `coop run` does")] = False,
            out: OutOpt = None) -> None:
     """Run the physics server of a distributed run (waits for every agent of the topology)."""
-    from coop.zenoh_transport import server_settings
+    from coop.wire.zenoh_transport import server_settings
+    from coop.scenario.scenarios import build_scenario
     from physics_server.process import run_server
 
     with _errors():
@@ -428,7 +429,7 @@ def server(scenario: Annotated[str | None, typer.Argument(help="case1 or case2")
 
         try:
             with _recorder(record_dir) as recorder:
-                result = run_server(opts, settings, run_name, deadline=deadline,
+                result = run_server(build_scenario(opts), settings, run_name, deadline=deadline,
                                     progress=progress if jsonl else None, recorder=recorder,
                                     on_agent_loss=on_agent_loss, hold_steps=hold_steps,
                                     realtime=realtime)
@@ -468,8 +469,9 @@ def agent(agent_id: Annotated[int, typer.Option("--id", envvar="COOP_AGENT_ID",
           options_json: OptionsJsonOpt = None) -> None:
     """Run one robot's controller process (subscribes to its neighbours only)."""
     from agents.process import run_agent
-    from coop.topology import load_topology
-    from coop.zenoh_transport import agent_settings
+    from coop.scenario.scenarios import agent_config, build_scenario
+    from coop.scenario.topology import load_topology
+    from coop.wire.zenoh_transport import agent_settings
 
     with _errors():
         opts = _options(scenario, topology, seconds, control, noise, seed, geometry_error,
@@ -480,7 +482,9 @@ def agent(agent_id: Annotated[int, typer.Option("--id", envvar="COOP_AGENT_ID",
                               f"(ids: {', '.join(map(str, topo.ids))})")
         settings = _zenoh_settings(agent_settings(agent_id, topo.neighbours(agent_id), port),
                                    connect, listen, zenoh_config, zenoh_mode)
-        outcome = run_agent(opts, agent_id, settings, run_name, server_timeout=server_timeout,
+        scenario = build_scenario(opts)
+        outcome = run_agent(agent_config(scenario, agent_id), settings, run_name,
+                            scenario.impairments, opts.seed, server_timeout=server_timeout,
                             rejoin=rejoin, fail_at_step=fail_at_step)
     typer.echo(f"agent {agent_id}: {outcome.reason} after {outcome.steps} steps", err=True)
     if outcome.reason != "finished":
@@ -492,7 +496,7 @@ def router(listen: ListenOpt = None,
            acl_from: Annotated[Path | None, typer.Option(
                "--acl-from", help="topology YAML: only authenticated processes may connect, "
                "each may publish only its own keys and subscribe only to its neighbours' "
-               "(coop.acl); processes set COOP_ZENOH_USER / COOP_ZENOH_PASSWORD")] = None,
+               "(coop.wire.acl); processes set COOP_ZENOH_USER / COOP_ZENOH_PASSWORD")] = None,
            run_name: RunOpt = "coop",
            credentials: Annotated[Path | None, typer.Option(
                "--credentials", help="with --acl-from: the user:password file, created with "
@@ -506,7 +510,7 @@ def router(listen: ListenOpt = None,
     """Open a Zenoh router (default tcp/0.0.0.0:7447) for agents on other hosts; Ctrl-C stops."""
     import time
 
-    from coop.zenoh_transport import ROUTER_LISTEN, ZenohSettings, ZenohTransport
+    from coop.wire.zenoh_transport import ROUTER_LISTEN, ZenohSettings, ZenohTransport
 
     with _errors():
         endpoints = tuple(listen or [ROUTER_LISTEN])
@@ -515,8 +519,8 @@ def router(listen: ListenOpt = None,
             if credentials is not None or write_acl is not None or print_acl:
                 raise ConfigError("--credentials, --write-acl and --print-acl need --acl-from")
         else:
-            from coop import acl
-            from coop.topology import load_topology
+            from coop.wire import acl
+            from coop.scenario.topology import load_topology
 
             topo = load_topology(acl_from)
             credentials = credentials or Path(f"coop-{run_name}-credentials.txt")
@@ -557,8 +561,8 @@ def health(connect: ConnectOpt = None,
     """Exit 0 if a Zenoh router answers at --connect (default tcp/127.0.0.1:7447) and, with
     --id or --key, a matching liveliness token is alive there; else 1 (a container
     healthcheck)."""
-    from coop.keys import liveliness_key
-    from coop.zenoh_transport import DEFAULT_ROUTER, probe_liveliness
+    from coop.wire.keys import liveliness_key
+    from coop.wire.zenoh_transport import DEFAULT_ROUTER, probe_liveliness
 
     with _errors():
         if key is None and agent_id is not None:
@@ -584,7 +588,7 @@ def bench(ctx: typer.Context,
     watch one long distributed run for lost steps, memory growth and step-time drift."""
     if ctx.invoked_subcommand is not None:
         return
-    from coop.bench import bench as run_bench
+    from coop.run.bench import bench as run_bench
 
     with _errors():
         result = run_bench(agents, seconds)
@@ -620,7 +624,7 @@ def bench_load(topology: BenchTopologyOpt = None,
     simulated): steps done against expected, steps/s, and per process the peak RSS, RSS at
     10 % of the steps against the end, and its slope over the second half [MB/min] beside the
     growth the per-step series explain. Exit 1 on a lost step."""
-    from coop.scenarios import TOPOLOGY_DIR
+    from coop.scenario.scenarios import TOPOLOGY_DIR
 
     _bench_watched(topology or TOPOLOGY_DIR / "ring16.yaml", seconds, window, port, as_json)
 
@@ -635,14 +639,14 @@ def bench_soak(topology: BenchTopologyOpt = None,
     """The demo's run (case 2, default topologies/ring4.yaml, no impairments: nothing held)
     kept going: the lockstep step-time median per --window of wall time, the drift (last
     window / first), and the memory figures of `bench load`. Exit 1 on a lost step."""
-    from coop.scenarios import TOPOLOGY_DIR
+    from coop.scenario.scenarios import TOPOLOGY_DIR
 
     _bench_watched(topology or TOPOLOGY_DIR / "ring4.yaml", seconds, window, port, as_json)
 
 
 def _bench_watched(topology: Path, seconds: float, window: float, port: int | None,
                    as_json: bool) -> None:
-    from coop.bench import load
+    from coop.run.bench import load
 
     with _errors():
         opts = _options("case2", topology, seconds, None, True, 0, 0.0)
@@ -697,8 +701,8 @@ def sweep(experiment: Annotated[Path, typer.Argument(help="experiment YAML with 
     an interrupted sweep."""
     from datetime import UTC, datetime
 
-    from coop.experiment import load_experiment
-    from coop.sweep import run_sweep, write_sweep
+    from coop.scenario.experiment import load_experiment
+    from coop.run.sweep import run_sweep, write_sweep
 
     with _errors():
         exp = load_experiment(experiment, sets or [])
@@ -732,8 +736,8 @@ def plot(run_dir: RunDirArg,
                                                   "go (default: the run directory)")] = None,
          dpi: Annotated[int, typer.Option("--dpi", min=20, help="PNG resolution")] = 80) -> None:
     """Draw the paper's figures from a run's record: PNGs in figures/ and an index report.md."""
-    from coop.plots import plot_run
-    from coop.rundir import load_run
+    from coop.results.plots import plot_run
+    from coop.results.rundir import load_run
 
     with _errors():
         result = plot_run(load_run(run_dir), out, dpi=dpi)
@@ -751,8 +755,8 @@ def export(run_dir: RunDirArg,
            out: Annotated[Path | None, typer.Option("--out", help="output directory (default "
                                                     "<run>/csv)")] = None) -> None:
     """Write a run's record in formats other tools read."""
-    from coop.export import export_csv
-    from coop.rundir import load_run
+    from coop.results.export import export_csv
+    from coop.results.rundir import load_run
 
     with _errors():
         if not csv:
@@ -773,11 +777,11 @@ def render(run_dir: RunDirArg,
                                                     "the run directory)")] = None) -> None:
     """Replay a run's recorded motion in MuJoCo offscreen: a video and four snapshots (Fig. 4)."""
     with _errors():
-        from coop.render import select_gl_backend
+        from coop.results.render import select_gl_backend
 
         select_gl_backend()  # before MuJoCo is imported
-        from coop.render import render_run
-        from coop.rundir import load_run
+        from coop.results.render import render_run
+        from coop.results.rundir import load_run
 
         result = render_run(load_run(run_dir), out, fps=fps, width=width, height=height,
                             fmt=video_format)
@@ -792,8 +796,8 @@ def render(run_dir: RunDirArg,
 def replay(run_dir: RunDirArg, as_json: JsonOpt = False) -> None:
     """Re-run a run directory's configuration in-process; exit 0 if its state hash matches the
     recorded one, 1 if not (and say at which step and field the records part)."""
-    from coop.replay import replay_run
-    from coop.rundir import load_run
+    from coop.run.replay import replay_run
+    from coop.results.rundir import load_run
 
     with _errors():
         run_ = load_run(run_dir)
@@ -826,8 +830,8 @@ def replay(run_dir: RunDirArg, as_json: JsonOpt = False) -> None:
 def topology_check(path: Annotated[Path, typer.Argument(help="topology YAML")]) -> None:
     """Validate a topology file; print its Laplacian spectrum, lambda_L and the gain report."""
     from agents.gains import gain_report
-    from coop.config import Gains
-    from coop.topology import load_topology, spectrum
+    from coop.core.config import Gains
+    from coop.scenario.topology import load_topology, spectrum
 
     with _errors():
         topo = load_topology(path)
@@ -848,7 +852,7 @@ def _jacobian_bound(topo):
     import pinocchio as pin
 
     from agents.model import build_model, tool_frame_id
-    from coop.robots import get_robot_type
+    from coop.core.robots import get_robot_type
 
     rng = np.random.default_rng(0)
     alpha = 0.0

@@ -17,7 +17,7 @@ J^T h_A = J_geo^T h_geo, so the torque is the same in either.
 
 Numerical faults. Every step ends with one cheap screen of its outputs (tau, the estimates it
 publishes, h_int_hat, u_f, kappa, pi_hat, the telemetry's norms): one concatenation and one dot
-product, a few us. If any is NaN or inf, the step raises coop.errors.NumericalFault naming the
+product, a few us. If any is NaN or inf, the step raises coop.core.errors.NumericalFault naming the
 robot, the first non-finite quantity (its inputs first: a fault that arrives in the sensing or
 a neighbour's estimate is named there) and the step, e.g. "robot 3: non-finite tau at step
 1234". There is no recovery: a non-finite estimate would reach every neighbour within a step.
@@ -43,7 +43,8 @@ from agents.adaptive import (
 )
 from agents.kinematics import EndEffectorKinematics, EndEffectorState, shift_wrench
 from agents.linalg import right_pinv, right_pinv_dot
-from agents.model import BasePose, add_offset_frame, build_model, tool_frame_id
+from coop.core.types import BasePose
+from agents.model import add_offset_frame, build_model, tool_frame_id
 from agents.nullspace import joint_limits, null_space_velocity_from_limits
 from agents.observer import observer_rate_from_sum
 from agents.reference import (
@@ -54,9 +55,9 @@ from agents.reference import (
 )
 from agents.regressor import SlotineLiRegressor, parameter_vector
 from agents.tasks import pseudo_inverse
-from coop.config import Gains
-from coop.errors import ConfigError, NumericalFault
-from coop.robots import get_robot_type
+from coop.core.config import Gains
+from coop.core.errors import ConfigError, NumericalFault
+from coop.core.robots import get_robot_type
 
 POSE = 6  # p: size of x_i
 

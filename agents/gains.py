@@ -27,8 +27,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.observer import lambda_L as observer_lambda_L
-from coop.config import Gains
-from coop.errors import ConfigError
+from coop.core.config import Gains
+from coop.core.errors import ConfigError
 
 FloatArray = NDArray[np.float64]
 

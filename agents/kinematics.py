@@ -1,6 +1,6 @@
 """End-effector pose in the paper's coordinates and its analytic Jacobian.
 
-x_i = [p; phi] with phi ZYX Euler angles (coop.rotations). Pinocchio gives the geometric
+x_i = [p; phi] with phi ZYX Euler angles (coop.core.rotations). Pinocchio gives the geometric
 Jacobian J_g in LOCAL_WORLD_ALIGNED form (twist = [p_dot; omega], world axes, at the frame
 origin). With omega = T(phi) phi_dot, the analytic Jacobian is J = E J_g, E = blkdiag(I_3, T^-1),
 and its time derivative J_dot = E_dot J_g + E J_g_dot, E_dot = blkdiag(0, -T^-1 T_dot T^-1).
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from coop.rotations import (
+from coop.core.rotations import (
     euler_rate_matrix,
     euler_rate_matrix_inv,
     euler_rate_matrix_inv_dot,

@@ -1,30 +1,19 @@
 """The controller's robot model: the generated URDF of a robot type loaded in Pinocchio, with the
-armature and viscous friction of `coop.robots`, placed in the world at the robot's base pose.
+armature and viscous friction of `coop.core.robots`, placed in the world at the robot's base pose.
 One Model per robot (per process), each caller owns its Data."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import pinocchio as pin
 
-from coop.robots import TOOL_LINK, RobotType, get_robot_type
+from coop.core.types import BasePose
+from coop.core.robots import TOOL_LINK, RobotType, get_robot_type
 
 
-@dataclass(frozen=True)
-class BasePose:
-    """Where a robot's base origin sits in the world: on the floor plane [m, rad]."""
-
-    x: float = 0.0
-    y: float = 0.0
-    z: float = 0.0
-    yaw: float = 0.0
-
-    def se3(self) -> pin.SE3:
-        c, s = np.cos(self.yaw), np.sin(self.yaw)
-        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        return pin.SE3(R, np.array([self.x, self.y, self.z]))
+def base_se3(base: BasePose) -> pin.SE3:
+    """The world pose of the base origin as a Pinocchio SE3."""
+    return pin.SE3(base.rotation(), base.translation())
 
 
 def build_model(robot: str | RobotType, base: BasePose | None = None) -> pin.Model:
@@ -37,7 +26,7 @@ def build_model(robot: str | RobotType, base: BasePose | None = None) -> pin.Mod
     model.armature = rt.armature.copy()
     model.damping = rt.damping.copy()
     if base is not None:
-        T = base.se3()
+        T = base_se3(base)
         model.jointPlacements[1] = T * model.jointPlacements[1]
         for frame in model.frames:
             if frame.parentJoint == 0 and frame.name != "universe":

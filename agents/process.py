@@ -3,7 +3,7 @@
 Lifecycle: open the session, subscribe (own sensing, each neighbour's estimate, the control
 key, the server's liveliness), declare this agent's liveliness token, then keep publishing the
 priors (Estimate(-1)) until every neighbour's priors have arrived, and `Ready` until the first
-sensing arrives. Then step whenever the inbox allows (coop.engine.AgentNode). The run ends on the
+sensing arrives. Then step whenever the inbox allows (coop.run.inprocess.AgentNode). The run ends on the
 server's `finish` (reply with `Final`), its `abort`, the loss of its liveliness token, or no
 message from it for `server_timeout` seconds (a hung server keeps its token for Zenoh's 10 s
 lease).
@@ -22,13 +22,13 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-from agents.controller import Agent
-from coop import keys
-from coop.engine import AgentNode, agent_config
-from coop.errors import CoopError, LockstepTimeout, SchemaError
-from coop.messages import SERVER_ID, Control, Ready
-from coop.scenarios import ScenarioOptions, build_scenario
-from coop.zenoh_transport import ZenohSettings, ZenohTransport
+from agents.controller import Agent, AgentConfig
+from agents.node import AgentNode
+from coop.core.errors import CoopError, LockstepTimeout, SchemaError
+from coop.wire import keys
+from coop.wire.impairments import NO_IMPAIRMENTS, ImpairmentConfig
+from coop.wire.messages import SERVER_ID, Control, Ready
+from coop.wire.zenoh_transport import ZenohSettings, ZenohTransport
 
 HANDSHAKE_PERIOD = 0.05  # [s] priors and Ready are re-sent this often until the run starts
 
@@ -43,22 +43,20 @@ class AgentOutcome:
     reason: str  # "finished", or why the agent stopped
 
 
-def run_agent(options: ScenarioOptions, agent_id: int, settings: ZenohSettings, run: str,
+def run_agent(config: AgentConfig, settings: ZenohSettings, run: str,
+              impairments: ImpairmentConfig = NO_IMPAIRMENTS, seed: int = 0,
               server_timeout: float = 5.0, startup_timeout: float = 60.0,
               rejoin: bool = False, fail_at_step: int | None = None) -> AgentOutcome:
-    """Run agent `agent_id` of the scenario `options` until the server ends the run.
+    """Run robot `config.agent_id`'s controller until the server ends the run. `impairments`
+    and `seed` decide what its incoming links let it use (the run's; coop.wire.impairments).
     `fail_at_step` (fault drills and tests) makes the controller raise at that step."""
-    scenario = build_scenario(options)
-    if agent_id not in scenario.topology.ids:
-        raise CoopError(f"agent id {agent_id} is not in topology '{scenario.topology.name}' "
-                        f"(ids: {', '.join(map(str, scenario.topology.ids))})")
-    agent = Agent(agent_config(scenario, agent_id))
+    agent_id = config.agent_id
+    agent = Agent(config)
     if fail_at_step is not None:
-        agent.step = _failing_at(agent.step, fail_at_step)
+        agent.step = _failing_at(agent.step, fail_at_step)  # type: ignore[method-assign]
     transport = ZenohTransport(settings)
     try:
-        node = AgentNode(agent, transport, run, scenario.impairments, options.seed,
-                         joining=rejoin)
+        node = AgentNode(agent, transport, run, impairments, seed, joining=rejoin)
         control = transport.subscribe(keys.control_key(run))
         server = {"alive": False, "lost": False}
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from coop.errors import ConfigError
+from coop.core.errors import ConfigError
 
 FloatArray = NDArray[np.float64]
 

@@ -1,2 +1,19 @@
-"""Shared pieces of the cooperative-manipulation project that belong to neither the agents nor
-the physics server: robot models, topology files, configuration, message schemas, the errors."""
+"""What both sides share, in layers; each subpackage may import only the ones above it:
+
+- `coop.core`: errors, typed configuration, rotation conventions, the robot-type registry,
+  small shared types. Imports no other part of the project.
+- `coop.wire`: what crosses the network: message schemas, key expressions, the Transport
+  protocol and its in-memory and Zenoh implementations, the router's ACL, link impairments.
+  Imports coop.core.
+- `coop.scenario`: what a run is: topology files, the layout of the robots around the box, the
+  paper's scenarios, experiment files. Imports coop.core, coop.wire, agents (the task library
+  and the robot model, for the layout's inverse kinematics).
+- `coop.results`: what a run leaves: the record, run directories, export, figures, video.
+  Imports the above and physics_server (the work-cell, to render).
+- `coop.run`: how a run is made: the in-process loop, the launcher of the distributed run,
+  sweeps, replay, benchmarks, and the body of every CLI command. Imports everything.
+
+agents/ and physics_server/ sit between coop.scenario and coop.results: each may import
+coop.core and coop.wire (physics_server also coop.scenario); nothing below them imports them
+(tests/test_architecture.py).
+"""

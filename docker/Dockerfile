@@ -4,7 +4,7 @@
 #   docker build -f docker/Dockerfile -t coop-manipulation .     (from the repository root)
 #
 # The source stays in /app and is installed editable, because the scenarios find
-# topologies/ next to the package (coop.scenarios.TOPOLOGY_DIR); relative paths in the
+# topologies/ next to the package (coop.scenario.scenarios.TOPOLOGY_DIR); relative paths in the
 # compose files (topologies/ring4.yaml, experiments/...) are relative to /app.
 FROM python:3.11-slim
 

@@ -1,2 +1,15 @@
-"""The MuJoCo work-cell: N mobile manipulators around a grasped box, with force/torque sensors
-and seeded sensor noise. It owns the clock."""
+"""The physics side: the MuJoCo work-cell that owns the clock, and the lockstep server around it.
+
+- `robot`, `workcell`: the cell (N mobile manipulators attached with MjSpec, the box, welds,
+  force/torque sensors), no IO.
+- `core`: PhysicsCore, the server's step with no IO: sensing of step k (with the seeded noise),
+  torques applied, physics advanced.
+- `metrics`, `summary`: the run's errors from the true state, and its summary.
+- `node`: ServerNode, the server's message logic over a coop.wire Transport.
+- `team`: what the server decides about the agent processes (alive, lost, abort or hold,
+  rejoin); `pacer`: the wall-clock pacing. Plain classes, testable without Zenoh.
+- `process`: the thin Zenoh shell of the server process.
+
+May import: coop.core, coop.wire, coop.scenario, agents (its math: the metrics use the
+controller's kinematics), mujoco.
+"""

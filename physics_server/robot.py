@@ -1,12 +1,12 @@
 """The work-cell's robot model: the generated URDF of a robot type compiled by MuJoCo, with the
-same armature and viscous friction the controller's Pinocchio model has (see coop.robots)."""
+same armature and viscous friction the controller's Pinocchio model has (see coop.core.robots)."""
 
 from __future__ import annotations
 
 import mujoco
 
-from coop.errors import RobotModelError
-from coop.robots import RobotType, get_robot_type
+from coop.core.errors import RobotModelError
+from coop.core.robots import RobotType, get_robot_type
 
 
 def robot_spec(robot: str | RobotType) -> mujoco.MjSpec:

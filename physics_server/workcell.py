@@ -80,10 +80,10 @@ from typing import NamedTuple
 import mujoco
 import numpy as np
 
-from agents.model import BasePose
-from coop.config import NoiseConfig
-from coop.errors import ConfigError, PhysicsError, RobotModelError
-from coop.robots import TOOL_LINK, get_robot_type
+from coop.core.types import BasePose
+from coop.core.config import NoiseConfig
+from coop.core.errors import ConfigError, PhysicsError, RobotModelError
+from coop.core.robots import TOOL_LINK, get_robot_type
 from physics_server.robot import robot_spec
 
 # Names inside one robot copy (before the r{id}_ prefix) and in the cell.
@@ -264,7 +264,7 @@ class CellConfig:
 def _base_quat(base: BasePose) -> np.ndarray:
     """MuJoCo quaternion (wxyz) of the base frame, from the one definition in BasePose.se3."""
     quat = np.zeros(4)
-    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(base.se3().rotation).ravel())
+    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(base.rotation()).ravel())
     return quat
 
 
@@ -361,7 +361,7 @@ def build_cell_spec(cfg: CellConfig) -> mujoco.MjSpec:
 
 @dataclass(frozen=True)
 class RobotReading:
-    """What robot i senses: q [m, rad], q_dot [m/s, rad/s] in coop.robots joint order, and
+    """What robot i senses: q [m, rad], q_dot [m/s, rad/s] in coop.core.robots joint order, and
     wrench_tool = [force [N]; torque [N m]] the robot exerts on the object (nothing: zero, when
     not grasped) at the tool point, world frame."""
 
@@ -408,7 +408,7 @@ class RobotIndex:
 
     agent_id: int
     robot: str
-    joint_names: tuple[str, ...]  # unprefixed, coop.robots order
+    joint_names: tuple[str, ...]  # unprefixed, coop.core.robots order
     qpos: slice
     qvel: slice
     ctrl: slice
@@ -511,7 +511,7 @@ class WorkCell:
         self.forward()
 
     def set_robot_state(self, agent_id: int, q: np.ndarray, q_dot: np.ndarray) -> None:
-        """Joint positions [m, rad] and velocities [m/s, rad/s] of one robot (coop.robots
+        """Joint positions [m, rad] and velocities [m/s, rad/s] of one robot (coop.core.robots
         order). Call `forward` (or read, or step: both refresh) afterwards."""
         ix = self._ix(agent_id)
         n = len(ix.joint_names)

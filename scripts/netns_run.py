@@ -203,8 +203,8 @@ def run(scenario: str, seconds: float, topology: str | None, ping: int = 0,
             raise NetnsError(f"--drop {name}={prob}: the probability must be in [0, 1]")
     if drop and shutil.which("nft") is None:
         raise NetnsError("--drop needs nftables (`nft`): apt-get install nftables")
-    from coop.scenarios import TOPOLOGY_DIR
-    from coop.topology import load_topology
+    from coop.scenario.scenarios import TOPOLOGY_DIR
+    from coop.scenario.topology import load_topology
 
     topo_path = Path(topology) if topology else TOPOLOGY_DIR / "ring4.yaml"
     ids = list(load_topology(topo_path).ids)
@@ -255,7 +255,7 @@ def _ping(procs: Processes, router: str, a: int, b: int, count: int) -> dict:
 
 # ---- the ping-pong pair (run inside a namespace) ------------------------------------------------
 def _session(connect: str):
-    from coop.zenoh_transport import ZenohSettings, ZenohTransport
+    from coop.wire.zenoh_transport import ZenohSettings, ZenohTransport
 
     return ZenohTransport(ZenohSettings(mode="client", connect=(connect,)))
 

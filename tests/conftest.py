@@ -5,7 +5,7 @@ import dataclasses
 import pinocchio as pin
 
 from agents.model import build_model
-from coop.robots import get_robot_type
+from coop.core.robots import get_robot_type
 
 
 def mobile_ur5_model(armature: float = 0.1) -> pin.Model:

@@ -1,0 +1,208 @@
+"""Agent i's node: its message logic, transport-agnostic (own sensing and the neighbours'
+estimates in, torque and estimate out), around its controller (agents.controller.Agent).
+
+The same node runs over the in-memory transport (coop.run.inprocess) and over Zenoh
+(agents.process); payloads are the same bytes, so the two are bit-identical.
+
+Protocol of step k (docs/architecture in README): the server publishes each robot's Sensing(k)
+on that robot's key; agent i waits for it and for every neighbour's Estimate(k-1), steps,
+publishes Estimate(k) and Command(k). Before step 0 every agent publishes its priors as
+Estimate(-1).
+
+Impairments (coop.wire.impairments) are applied at the receiving side, in simulation time: the
+sender always sends; agent i still waits until it has *received* every neighbour's Estimate(k-1),
+then uses, from each neighbour, the newest estimate its link lets it use at step k (zero-order
+hold). Without impairments this is exactly "use Estimate(k-1)", bit for bit.
+
+Bad messages never reach the math: a payload that does not decode (coop.wire.messages), has
+array sizes other than this robot's, a sender other than the owner of its key, or a step
+outside the lockstep's window (sensing: the next step; estimates: one its link can still use,
+at most one step ahead) is dropped and counted per reason (`dropped`,
+coop.wire.messages.DROP_REASONS); the counts go to the server in the agent's Final.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter, deque
+
+import numpy as np
+
+from agents.controller import POSE, Agent, EstimateOut
+from coop.core.errors import CoopError, SchemaError
+from coop.wire import keys
+from coop.wire.impairments import FIRST_STEP, NO_IMPAIRMENTS, HeldLink, ImpairmentConfig, held_link
+from coop.wire.messages import SERVER_ID, Command, Estimate, Final, Sensing, check_sizes, drop_counts
+from coop.wire.transport import Transport
+
+
+class AgentHeldOut(CoopError):
+    """The server holds this agent's robot (it was lost): a new process must --rejoin."""
+
+
+class AgentNode:
+    """Agent i's message logic: its own sensing and its neighbours' estimates in, torque and
+    estimate out. `poll()` does whatever the inbox allows and returns the steps it completed.
+    `impairments` and `seed` decide what each incoming link lets it use (coop.wire.impairments)."""
+
+    def __init__(self, agent: Agent, transport: Transport, run: str,
+                 impairments: ImpairmentConfig = NO_IMPAIRMENTS, seed: int = 0,
+                 joining: bool = False):
+        self.agent = agent
+        self.id = agent.cfg.agent_id
+        self.neighbours = agent.cfg.neighbours
+        self.transport = transport
+        self.run = run
+        self.dropped: Counter[str] = Counter()  # messages dropped, per reason (DROP_REASONS)
+        e = agent.estimate()
+        self._estimate_sizes = {"x_hat": e.x_hat.size, "zeta_hat": e.zeta_hat.size,
+                                "zeta_hat_dot": e.zeta_hat_dot.size}
+        self._sensing_sizes = {"q": agent.model.nq, "q_dot": agent.model.nv, "wrench": POSE}
+        self._sensing = transport.subscribe(keys.sensing_key(run, self.id))
+        self._estimates = {j: transport.subscribe(keys.estimate_key(run, j))
+                           for j in self.neighbours}
+        self._estimate_key = keys.estimate_key(run, self.id)
+        self._command_key = keys.command_key(run, self.id)
+        self.links: dict[int, HeldLink] = {
+            j: held_link(impairments, "estimate", seed, self.id, j) for j in self.neighbours}
+        self._sensing_queue: deque[Sensing] = deque()
+        self.step_us: list[float] = []
+        self.k = -1  # the last step taken
+        # Joining a running team (agents.process, rejoin): no priors; the first step not held
+        # for this robot re-initialises the controller from the neighbours' newest estimates.
+        self._joining = joining
+        self._joined_links = False
+        # The step of the next Sensing: the server sends every step in order (joining: from
+        # whichever comes first).
+        self._sensing_next: int | None = None if joining else 0
+
+    @property
+    def steps_done(self) -> int:
+        return len(self.step_us)
+
+    def announce(self) -> None:
+        """Publish the priors as Estimate(-1) (before step 0; idempotent)."""
+        if self.steps_done == 0:
+            self._publish_estimate(-1, self.agent.estimate())
+
+    def has_priors(self) -> bool:
+        """Whether every neighbour's Estimate(-1) has arrived (joining: any estimate)."""
+        self._receive()
+        if self._joining:
+            return all(link.received() for link in self.links.values())
+        return all(link.ready(0) for link in self.links.values())
+
+    def _publish_estimate(self, k: int, e: EstimateOut) -> None:
+        msg = Estimate(sender=self.id, step=k, x_hat=e.x_hat, zeta_hat=e.zeta_hat,
+                       zeta_hat_dot=e.zeta_hat_dot)
+        self.transport.publish(self._estimate_key, msg.encode())
+
+    def _receive(self) -> None:
+        """Queue the usable sensing, offer the usable estimates to their links; drop and count
+        (self.dropped) the rest: it never reaches the controller."""
+        for payload in self._sensing.drain():
+            try:
+                self._sensing_queue.append(self._usable_sensing(payload))
+            except SchemaError as exc:
+                self.dropped[exc.reason] += 1
+        for j, inbox in self._estimates.items():
+            for payload in inbox.drain():
+                try:
+                    self._offer_estimate(j, payload)
+                except SchemaError as exc:
+                    self.dropped[exc.reason] += 1
+
+    def _usable_sensing(self, payload: bytes) -> Sensing:
+        """The Sensing in `payload` if it is the server's, of this robot's sizes, for the next
+        step; else SchemaError with the reason."""
+        msg = Sensing.decode(payload)
+        if msg.sender != SERVER_ID:
+            raise SchemaError(f"sensing claims sender {msg.sender}, not the server", "sender")
+        check_sizes(msg, self._sensing_sizes)
+        expected = self._sensing_next
+        if msg.step < (0 if expected is None else expected):
+            raise SchemaError(f"sensing of step {msg.step}, expected {expected}", "stale")
+        if expected is not None and msg.step > expected:
+            raise SchemaError(f"sensing of step {msg.step}, expected {expected}", "future")
+        self._sensing_next = msg.step + 1
+        return msg
+
+    def _offer_estimate(self, j: int, payload: bytes) -> None:
+        """Offer the Estimate in `payload` to neighbour j's link if it is j's, of the team's
+        sizes, and of a step the link can still use; else SchemaError with the reason.
+
+        The lockstep bounds the step from above: j's Estimate(s) needs the server's Sensing(s),
+        which needs this robot's Command(s - 1), so s <= self.k + 1 (a joining robot does not
+        know the team's step yet). The priors Estimate(-1) are re-sent until the run starts
+        (agents.process): their copies are not counted."""
+        msg = Estimate.decode(payload)
+        if msg.sender != j:
+            raise SchemaError(f"estimate on agent {j}'s key claims sender {msg.sender}",
+                              "sender")
+        check_sizes(msg, self._estimate_sizes)
+        s, priors = msg.step, FIRST_STEP["estimate"]
+        if s < priors:
+            raise SchemaError(f"estimate of agent {j} for step {s}", "stale")
+        if not self._joining and s > self.k + 1:
+            raise SchemaError(f"estimate of agent {j} for step {s}, this robot's last step is "
+                              f"{self.k}", "future")
+        if not self.links[j].offer(s, msg) and s != priors:
+            raise SchemaError(f"estimate of agent {j} for step {s}: already received", "stale")
+
+    def poll(self) -> int:
+        self._receive()
+        done = 0
+        while self._sensing_queue:
+            sensing = self._sensing_queue[0]
+            k = sensing.step
+            rejoining = self._joining
+            if not rejoining and self.id in sensing.held:
+                raise AgentHeldOut(f"agent {self.id}: the server holds this robot at step {k} "
+                                   "(it was lost); restart it with --rejoin")
+            if rejoining:
+                if self.id in sensing.held:  # the server does not count this robot yet
+                    self._sensing_queue.popleft()
+                    continue
+                if not self._joined_links:
+                    for link in self.links.values():
+                        link.join()
+                    self._joined_links = True
+            for j in sensing.silent:  # no Command(k - 1) of j was used: nor its Estimate(k - 1)
+                if int(j) in self.links:
+                    self.links[int(j)].not_sent(k - 1)
+            if not all(link.ready(k) for link in self.links.values()):
+                break
+            self._sensing_queue.popleft()
+            neighbours = []
+            used = np.empty(len(self.neighbours))
+            dropped = np.empty(len(self.neighbours))
+            for n, j in enumerate(self.neighbours):
+                link = self.links[j]
+                used[n], e = link.use(k)
+                dropped[n] = link.stats.dropped
+                neighbours.append(EstimateOut(e.x_hat, e.zeta_hat, e.zeta_hat_dot))
+            if rejoining:
+                self.agent.rejoin(sensing.q, sensing.q_dot, neighbours)
+                self._joining = False
+            self.k = k
+            t0 = time.perf_counter()
+            tau, estimate, tel = self.agent.step(k, sensing.q, sensing.q_dot, sensing.wrench,
+                                                 neighbours)
+            self.step_us.append((time.perf_counter() - t0) * 1e6)
+            self._publish_estimate(k, estimate)
+            cmd = Command(sender=self.id, step=k, tau=tau, x_hat=tel.x_hat, zeta_hat=tel.zeta_hat,
+                          h_int_hat=tel.h_int_hat, u_f=tel.u_f, kappa=tel.kappa,
+                          pi_error=tel.pi_error, s_norm=tel.s_norm, estimate_step=used,
+                          estimate_dropped=dropped)
+            self.transport.publish(self._command_key, cmd.encode())
+            done += 1
+        return done
+
+    def final(self) -> Final:
+        """The end-of-run report: state bytes, counters, step times, each link's statistics."""
+        us = np.asarray(self.step_us) if self.step_us else np.zeros(1)
+        stats = [self.links[j].stats.as_array() for j in self.neighbours]
+        return Final(sender=self.id, step=self.steps_done - 1, state=self.agent.state_bytes(),
+                     step_us_median=float(np.median(us)), step_us_p99=float(np.percentile(us, 99)),
+                     link_stats=np.concatenate(stats) if stats else np.zeros(0),
+                     dropped=drop_counts(self.dropped))

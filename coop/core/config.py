@@ -1,0 +1,129 @@
+"""Typed, validated configuration. The paper's values (Marino 2018, Section VII) are the named
+defaults; every number the controller or the work-cell uses lives here, not in the code."""
+
+from __future__ import annotations
+
+import re
+import types
+import typing
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from coop.core.errors import ConfigError
+
+
+class _Frozen(BaseModel):
+    """Base of every configuration model: immutable, unknown keys rejected, numbers finite
+    (no NaN or inf), and a bool is not accepted where a number is expected (pydantic would
+    read `seconds: true` as 1.0)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_bool_for_a_number(cls, data: Any) -> Any:
+        # A model validator, not a field one: pydantic refuses "before" field validators on
+        # the discriminator fields of coop.wire.impairments. `validated` moves the field named in
+        # the message into the error's location.
+        if isinstance(data, dict):
+            for name, info in cls.model_fields.items():
+                key = info.alias if info.alias is not None and info.alias in data else name
+                value = data.get(key)
+                if isinstance(value, bool) and _is_numeric(info.annotation):
+                    raise ValueError(f"field '{key}': expected a number, got the bool {value}")
+        return data
+
+
+class Gains(_Frozen):
+    """Controller gains. Defaults: the paper's Section VII, except k1, k2 (not given there)."""
+
+    k_o: float = Field(10.0, gt=0, description="observer gain, eq. (17) [1/s]")
+    k_sigma: float = Field(4.0, gt=0, description="task gain, eqs. (14), (18) [1/s]")
+    k_pi: float = Field(150.0, gt=0, description="K_pi = k_pi I, adaptation gain inverse, (25)")
+    k_q: float = Field(80.0, gt=0, description="velocity-error feedback, eq. (24) [N m s/rad]")
+    k_n: float = Field(5.0, ge=0, description="null-space joint-limit gain, eq. (50) [1/s]")
+    k_f: float = Field(0.01, gt=0, description="internal-force integral gain, eq. (41)")
+    k_momentum: float = Field(300.0, gt=0, description="K = k_momentum I_6, eq. (36) [1/s]")
+    eps: float = Field(1e-3, gt=0, description="kappa denominator floor, eq. (45)")
+    # Layer 0: the paper cites the estimator without values. k1 must exceed sup |zeta_d_ddot|
+    # (about 1.1 for case 1's reference, 0.3 for case 2's); in discrete time zeta_hat_dot
+    # chatters by about k1 * dt. The sign() term is the only damping and acts as dry friction
+    # on the position error: zeta_hat can stop where k2 |e|^0.5 <= k1 + |zeta_d_ddot|. Small k1
+    # leaves the loop nearly undamped (k1 = 2, k2 = 100: 20 s to converge on case 1); k2 above
+    # ~300 makes the discrete loop unstable at dt = 1 ms. k1 = 10, k2 = 100 converge in ~2 s to
+    # a band of ~1e-3 (measured on both scenarios; tests/test_reference.py). Scenarios may pick
+    # their own k1 (coop/scenarios.py SCENARIO_K1) unless it is given explicitly.
+    k1: float = Field(10.0, gt=0, description="sign gain of the reference estimator, eq. (15)")
+    k2: float = Field(100.0, gt=0, description="sig^0.5 gain of the reference estimator, (15)")
+    boundary_layer: float = Field(
+        0.0, ge=0, description="optional boundary layer replacing sign() (0 = the paper's law)"
+    )
+
+
+class NoiseConfig(_Frozen):
+    """Zero-mean Gaussian sensor noise, standard deviations as in the paper (Section VII)."""
+
+    enabled: bool = True
+    q_sd: float = Field(0.02, ge=0, description="joint positions [m or rad]")
+    qd_sd: float = Field(0.02, ge=0, description="joint velocities [m/s or rad/s]")
+    wrench_sd: float = Field(0.2, ge=0, description="force/torque readings [N, N m]")
+
+
+def validated(model: type[BaseModel], data: dict, where: str) -> BaseModel:
+    """Build `model` from `data`, turning pydantic's report into a one-line ConfigError."""
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        errors = exc.errors()
+        # A union reports a type mismatch for every branch but the one meant; prefer the
+        # error that says what is wrong with the value over "should be a valid integer".
+        first = next((e for e in errors if not e["type"].endswith(_MISMATCH)), errors[0])
+        loc = [str(p) for p in first["loc"] if "[" not in str(p)]  # no union schema names
+        msg = _one_line(first["msg"]).removeprefix("Value error, ")
+        inner = _FIELD_IN_MESSAGE.match(msg) if first["type"] == "value_error" else None
+        if inner:  # a model validator naming the field: report it where it is
+            loc.append(inner["field"])
+            msg = inner["msg"]
+        elif not loc and first["type"] == "value_error":
+            raise ConfigError(f"{where}: {msg}") from None
+        field = ".".join(loc) or "(root)"
+        raise ConfigError(f"{where}: field '{field}': {msg}") from None
+
+
+_MISMATCH = ("_type", "_parsing")
+_FIELD_IN_MESSAGE = re.compile(r"^field '(?P<field>[^']+)': (?P<msg>.*)$")
+
+
+def _is_numeric(annotation: Any) -> bool:
+    """Whether a field annotation is a number (int or float), possibly in a union."""
+    if annotation in (int, float):
+        return True
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        return any(_is_numeric(arg) for arg in typing.get_args(annotation))
+    return False
+
+
+def read_yaml_file(path: str | Path, what: str, error: type[ConfigError] = ConfigError) -> Any:
+    """The parsed content of the YAML file `path` (a `what` file), or `error` with one line
+    naming the file and the problem (not found, unreadable, malformed at line L)."""
+    source = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise error(f"{source}: {what} file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise error(f"{source}: cannot read {what} file: {_one_line(exc)}") from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise error(f"{source}: malformed YAML{where}: {_one_line(problem)}") from None
+
+
+def _one_line(text: Any) -> str:
+    return " ".join(str(text).split())

@@ -1,0 +1,55 @@
+"""The project's exceptions: one root, one subclass per concern. Messages name what is wrong and,
+where there is a finite set of valid choices, list them."""
+
+
+class CoopError(Exception):
+    """Root of every error this project raises on purpose."""
+
+    exit_code = 1
+
+
+class ConfigError(CoopError):
+    """A configuration value (gain, scenario option, file) is invalid."""
+
+    exit_code = 2
+
+
+class TopologyError(ConfigError):
+    """A topology file is malformed or describes an unusable graph."""
+
+
+class RobotModelError(ConfigError):
+    """A robot type is unknown or its model cannot be built."""
+
+
+class SchemaError(CoopError):
+    """A message does not decode, does not match its schema, or is not one its receiver can use.
+    `reason` is a short tag (one of coop.wire.messages.DROP_REASONS) by which receivers count drops."""
+
+    def __init__(self, message: str, reason: str = "field"):
+        super().__init__(message)
+        self.reason = reason
+
+
+class PhysicsError(CoopError):
+    """The simulation produced a non-finite or otherwise unusable state."""
+
+
+class NumericalFault(PhysicsError):
+    """A controller output or the simulated state turned non-finite: the message names the
+    robot (or the box), the quantity and the step, e.g. "robot 3: non-finite tau at step 1234".
+    The run stops there (exit code 1); what was recorded up to the fault is kept."""
+
+
+class LockstepTimeout(CoopError):
+    """An agent did not answer within the step deadline."""
+
+
+class RecordError(CoopError):
+    """A run directory or its per-step record is missing, unreadable or of another format."""
+
+    exit_code = 2
+
+
+class RenderError(CoopError):
+    """Offscreen rendering or video encoding is not available or failed."""

@@ -1,0 +1,328 @@
+"""The paper's figures from a run's record, and the run's report page.
+
+`figure_specs(run)` is pure: it computes every plotted series from the recorded arrays (what
+each figure shows, with units), so what a figure claims can be checked against the record.
+`draw` turns one spec into a PNG with matplotlib (Agg, no display) and returns the data of the
+lines it drew; `plot_run` writes every figure and `report.md`.
+
+Figures (Marino 2018, Section VII): errors ||x_tilde*||, ||sigma_tilde||, ||sigma_tilde_dot||
+(Figs. 5, 8); joint torques per robot (Figs. 6, 13); internal forces per robot (Figs. 7, 11);
+internal-force estimation error per robot (Fig. 9); internal-force tracking error per robot
+(Fig. 10); kappa_i (Fig. 12); communication ages per link, only when the record has delays or
+losses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from coop.core.robots import get_robot_type
+
+FORCE_AXES = ("x", "y", "z")
+REPORT_FILE = "report.md"
+FIGURE_DIR = "figures"
+DPI = 80
+LEGEND_INSIDE_MAX = 4  # panels with more lines get their legend to the right
+FIT_FROM = 1.0  # [s] internal-force axes fit the data from here on (after the grasp transient)
+TRANSIENT_RATIO = 3.0  # ... when the data before it reach this many times further
+LOG_DECADES = 7  # log axes show at most this many decades below their top
+
+
+@dataclass(frozen=True)
+class Series:
+    label: str
+    x: np.ndarray
+    y: np.ndarray
+    dashed: bool = False
+    colour: int | None = None  # matplotlib's C<n> cycle colour; None: the next one
+
+
+@dataclass(frozen=True)
+class Panel:
+    """One axes. `fit_from` [s]: fit the y-axis to the data from that time on when an earlier
+    transient would otherwise flatten it (the lines still hold all the data; the title says
+    how far the transient goes)."""
+
+    ylabel: str
+    series: tuple[Series, ...]
+    title: str = ""
+    log: bool = False
+    fit_from: float | None = None
+
+
+@dataclass(frozen=True)
+class FigureSpec:
+    """One figure file: `name`.png, its title, the paper's figure numbers, its panels."""
+
+    name: str
+    title: str
+    paper: str
+    panels: tuple[Panel, ...]
+    xlabel: str = "time t [s]"
+    notes: tuple[str, ...] = field(default=())
+
+
+def _joint_units(robot: str) -> tuple[str, ...]:
+    """Per joint 'N' (the prismatic base joints) or 'N m' (revolute)."""
+    rt = get_robot_type(robot)
+    return tuple("N" if k < 2 else "N m" for k in range(len(rt.joint_names)))
+
+
+def has_impairments(run) -> bool:
+    """Whether any estimate arrived late or was lost. In lockstep every estimate used is one
+    step old and none is lost."""
+    age = run["link_used"] - run["link_sent"]
+    return bool(np.any(age != 1) or np.any(run["link_dropped"] != 0))
+
+
+def figure_specs(run) -> list[FigureSpec]:
+    """Every figure of `run` as data (see the module docstring)."""
+    t = run.t
+    ids = run.ids
+    h_true = run["h_int_true"]
+
+    def per_robot(values: np.ndarray) -> tuple[Series, ...]:  # (steps, N) -> one per robot
+        return tuple(Series(f"robot {i}", t, values[:, a]) for a, i in enumerate(ids))
+
+    specs = [FigureSpec(
+        name="errors", title="Observer, task and task-rate errors", paper="Figs. 5, 8",
+        panels=(
+            Panel("||x_tilde*|| [m, rad]", (Series("observer", t, run["observer_error"]),),
+                  title="observer error (all agents)", log=True),
+            Panel("||sigma_tilde|| [m, rad]", (Series("task", t, run["task_error"]),),
+                  title="task error", log=True),
+            Panel("||sigma_tilde_dot|| [m/s, rad/s]",
+                  (Series("task rate", t, run["task_rate_error"]),),
+                  title="task-rate error", log=True)))]
+
+    torque_panels = []
+    for i, robot in zip(ids, run.header.robots, strict=True):
+        names = get_robot_type(robot).joint_names
+        units = _joint_units(robot)
+        tau = run.tau[i]
+        torque_panels.append(Panel(
+            "tau [N m]; base joints [N]",
+            tuple(Series(f"{names[j]} [{units[j]}]", t, tau[:, j]) for j in range(tau.shape[1])),
+            title=f"robot {i} ({robot})"))
+    specs.append(FigureSpec(name="torques", title="Commanded joint torques",
+                            paper="Figs. 6, 13", panels=tuple(torque_panels)))
+
+    desired = run.header.h_int_d
+    show_desired = bool(np.any(desired[:, :3] != 0))
+    force_panels = []
+    for a, i in enumerate(ids):
+        series = [Series(f"f_{ax}", t, h_true[:, a, c], colour=c)
+                  for c, ax in enumerate(FORCE_AXES)]
+        if show_desired:
+            series += [Series(f"f_{ax} desired", t, np.full(t.shape, desired[a, c]), dashed=True,
+                              colour=c) for c, ax in enumerate(FORCE_AXES)]
+        force_panels.append(Panel("internal force [N]", tuple(series), title=f"robot {i}",
+                                  fit_from=FIT_FROM))
+    specs.append(FigureSpec(name="internal_forces", title="Internal forces h_int,i (true)",
+                            paper="Figs. 7, 11", panels=tuple(force_panels)))
+
+    if run.header.control == "interaction":
+        est = np.linalg.norm(run["h_int_hat"] - h_true, axis=2)
+        specs.append(FigureSpec(
+            name="internal_force_estimation_error",
+            title="Internal-wrench estimation error ||h_int_hat,i - h_int,i||", paper="Fig. 9",
+            panels=(Panel("||h_int_hat,i - h_int,i|| [N, N m]", per_robot(est), log=True),)))
+    track = np.linalg.norm(h_true - desired[None], axis=2)
+    specs.append(FigureSpec(
+        name="internal_force_tracking_error",
+        title="Internal-wrench tracking error ||h_int,i - h_int,i^d||", paper="Fig. 10",
+        panels=(Panel("||h_int,i - h_int,i^d|| [N, N m]", per_robot(track), log=True),)))
+    kappa = run["kappa"]
+    if run.header.control == "interaction":  # kinematic control has no kappa (it stays 0)
+        specs.append(FigureSpec(
+            name="kappa", title="kappa_i (eq. 45)", paper="Fig. 12",
+            panels=(Panel("kappa_i [-]", per_robot(kappa)),)))
+
+    if has_impairments(run):
+        age = (run["link_used"] - run["link_sent"]) * run.dt * 1e3
+        dropped = run["link_dropped"]
+        specs.append(FigureSpec(
+            name="communication_ages", title="Age of the neighbour estimate used, per link",
+            paper="not in the paper",
+            panels=(Panel("age [ms]",
+                          tuple(Series(f"{j}->{i}", t, age[:, c].astype(float))
+                                for c, (j, i) in enumerate(run.header.links))),
+                    Panel("messages dropped [-]",
+                          tuple(Series(f"{j}->{i}", t, np.cumsum(dropped[:, c]).astype(float))
+                                for c, (j, i) in enumerate(run.header.links)),
+                          title="cumulative drops"))))
+    return specs
+
+
+def draw(spec: FigureSpec, path: Path, dpi: int = DPI) -> list[list[tuple[str, np.ndarray,
+                                                                         np.ndarray]]]:
+    """Write `spec` as a PNG at `path`; return, per panel, (label, x, y) of every line drawn
+    (matplotlib's own Line2D data)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(spec.panels)
+    wide = any(len(p.series) > LEGEND_INSIDE_MAX for p in spec.panels)
+    fig, axes = plt.subplots(n, 1, figsize=(10.0 if wide else 8.0, 1.9 + 1.9 * n), sharex=True,
+                             squeeze=False)
+    drawn = []
+    try:
+        for ax, panel in zip(axes[:, 0], spec.panels, strict=True):
+            for s in panel.series:
+                ax.plot(s.x, s.y, "--" if s.dashed else "-", label=s.label, linewidth=1.0,
+                        **({} if s.colour is None else {"color": f"C{s.colour}"}))
+            title = panel.title
+            if panel.log:
+                ax.set_yscale("log")
+                _log_limits(ax, panel)
+            elif panel.fit_from is not None:
+                note = _fit(ax, panel)
+                title = f"{title} ({note})" if note and title else (note or title)
+            ax.set_ylabel(panel.ylabel)
+            if title:
+                ax.set_title(title, fontsize=10)
+            ax.grid(True, alpha=0.3)
+            if len(panel.series) > LEGEND_INSIDE_MAX:
+                ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+            elif len(panel.series) > 1:
+                ax.legend(fontsize=7, ncol=len(panel.series), loc="best")
+            drawn.append([(line.get_label(), np.asarray(line.get_xdata()),
+                           np.asarray(line.get_ydata())) for line in ax.get_lines()])
+        axes[-1, 0].set_xlabel(spec.xlabel)
+        fig.suptitle(f"{spec.title} ({spec.paper})", fontsize=11)
+        fig.tight_layout()
+        fig.savefig(path, dpi=dpi)
+    finally:
+        plt.close(fig)
+    return drawn
+
+
+def _log_limits(ax, panel: Panel) -> None:
+    """Keep exact zeros and round-off (1e-16 at a start on the reference) from stretching a
+    log axis over ten decades of nothing."""
+    ys = np.concatenate([np.asarray(s.y, float).ravel() for s in panel.series])
+    ys = ys[np.isfinite(ys) & (ys > 0)]
+    if ys.size:
+        top = float(ys.max())
+        bottom = max(float(ys.min()), top * 10.0**-LOG_DECADES)
+        ax.set_ylim(bottom / 1.5, top * 1.5)
+
+
+def _fit(ax, panel: Panel) -> str:
+    """Fit the y-axis to t >= fit_from when the earlier data reach TRANSIENT_RATIO times
+    further; returns the note for the title ('' if not fitted)."""
+    late, early = [], []
+    for s in panel.series:
+        x, y = np.asarray(s.x), np.asarray(s.y, float)
+        late.append(y[x >= panel.fit_from])
+        early.append(y[x < panel.fit_from])
+    late, early = np.concatenate(late), np.concatenate(early)
+    if late.size < 2 or early.size == 0:
+        return ""
+    lo, hi = float(late.min()), float(late.max())
+    span = max(hi - lo, 1e-9)
+    lo, hi = lo - 0.15 * span, hi + 0.15 * span
+    peak = float(np.abs(early).max())
+    if peak <= TRANSIENT_RATIO * max(abs(lo), abs(hi)):
+        return ""
+    ax.set_ylim(lo, hi)
+    return f"axis fitted to t >= {panel.fit_from:g} s; before: |value| up to {peak:.3g}"
+
+
+@dataclass(frozen=True)
+class PlotResult:
+    report: Path
+    figures: dict[str, Path]
+    drawn: dict[str, list]  # figure name -> what `draw` returned
+    skipped: tuple[str, ...]
+
+
+def plot_run(run, out: Path | None = None, dpi: int = DPI) -> PlotResult:
+    """Every figure of `run` under out/figures/ and out/report.md (out: the run directory)."""
+    out = Path(out) if out is not None else run.path
+    fig_dir = out / FIGURE_DIR
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    figures, drawn, entries = {}, {}, []
+    for spec in figure_specs(run):
+        path = fig_dir / f"{spec.name}.png"
+        drawn[spec.name] = draw(spec, path, dpi)
+        figures[spec.name] = path
+        entries.append((spec, path.relative_to(out)))
+    skipped = () if "communication_ages" in figures else (
+        "communication ages per link (no delays or losses in this record)",)
+    report = out / REPORT_FILE
+    report.write_text(report_markdown(run, entries, skipped))
+    return PlotResult(report=report, figures=figures, drawn=drawn, skipped=skipped)
+
+
+_KEY_NUMBERS = (
+    ("observer_error_final", "||x_tilde*||, max over the last second [m, rad]"),
+    ("task_error_final", "||sigma_tilde||, max over the last second [m, rad]"),
+    ("task_rate_error_final", "||sigma_tilde_dot||, max over the last second [m/s, rad/s]"),
+    ("internal_force_error_final", "max_i ||h_int,i - h_int,i^d||, last second [N, N m]"),
+    ("internal_force_estimation_error_final",
+     "max_i ||h_int_hat,i - h_int,i||, last second [N, N m]"),
+    ("internal_force_peak", "peak internal force [N]"),
+    ("internal_force_carry_max", "peak internal force while carrying [N]"),
+    ("kappa_peak", "peak kappa_i [-]"),
+    ("pi_error_max", "max ||pi_hat - pi|| / ||pi|| [-]"),
+    ("observer_settle_s", "observer error < 1e-3 from [s]"),
+    ("task_settle_s", "task error < 1e-3 from [s]"),
+    ("force_settle_s", "internal-force error < 0.1 N from [s]"),
+    ("torque_saturations", "torque saturations [joint steps]"),
+    ("steps_per_s", "speed [steps/s of wall time]"),
+    ("state_hash", "state hash"),
+)
+
+
+def _fmt(value) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def _cell(text: str) -> str:
+    """Markdown table cell text: the norm bars must not end the cell."""
+    return text.replace("|", "\\|")
+
+
+def report_markdown(run, figures: list[tuple[FigureSpec, Path]],
+                    skipped: tuple[str, ...] = ()) -> str:
+    """The index page: what the run was, its key numbers, every figure."""
+    h = run.header
+    opts = run.options
+    lines = [f"# Run {run.path.name}", ""]
+    desc = f"{h.scenario}, {h.control} control, {len(h.ids)} agents"
+    if opts is not None:
+        desc += (f", topology {Path(opts.topology).name}, noise "
+                 f"{'on' if opts.noise.enabled else 'off'}, seed {opts.seed}, "
+                 f"k_pi {opts.gains.k_pi:g}")
+    lines += [desc + ".", "",
+              f"Recorded: {run.n} steps of {h.dt:g} s (t = 0 to {run.t[-1] if run.n else 0:.3f} s)"
+              + ("" if run.complete else "; the record ends in a torn chunk (killed run)") + ".",
+              ""]
+    summary = run.summary
+    if summary is None:
+        lines += ["No summary: the run did not finish. Last recorded values: "
+                  f"||x_tilde*|| {_fmt(float(run['observer_error'][-1]) if run.n else None)}, "
+                  f"||sigma_tilde|| {_fmt(float(run['task_error'][-1]) if run.n else None)}.",
+                  ""]
+    else:
+        if summary.get("error"):
+            lines += [f"The run ended on a fault: {summary['error']}", ""]
+        lines += ["| quantity | value |", "|---|---|"]
+        lines += [f"| {_cell(text)} | {_fmt(summary.get(key))} |" for key, text in _KEY_NUMBERS
+                  if key in summary]
+        lines.append("")
+    for spec, rel in figures:
+        lines += [f"## {spec.title} ({spec.paper})", "", f"![{spec.name}]({rel.as_posix()})", ""]
+    for text in skipped:
+        lines += [f"Not drawn: {text}.", ""]
+    return "\n".join(lines)

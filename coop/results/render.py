@@ -1,0 +1,302 @@
+"""`coop render`: replay a run's recorded joint trajectories and box pose in the MuJoCo work-cell,
+offscreen, into a video and four snapshots (as the paper's Fig. 4).
+
+The cell is the server's own (`physics_server.core.cell_config` of the recorded scenario);
+only its colours and headlight are changed for the picture, never its physics, and nothing is
+simulated: each frame sets q and the box pose of one recorded step and draws.
+
+Frames: `frame_steps` picks, for frame f at t_f = f / fps, the recorded step nearest t_f, for
+every t_f below the recorded duration n dt: floor(n dt fps) frames. Each frame carries its time
+as text, which also keeps GIF writers from merging frames that look alike.
+Snapshots: for a scenario with a grasp, a release and a carry window (case 1) the instants
+approach (half way to the grasp), grasp, carry (middle of the carry window) and released (half
+way from the release to the end); otherwise (case 2) four evenly spaced instants 0, T/3, 2T/3,
+T. `fig4.png` puts the four in a 2 x 2 grid.
+
+Video: MP4 (H.264) through imageio-ffmpeg's bundled ffmpeg when that package is installed
+(`pip install -e '.[video]'`), else an animated GIF through Pillow.
+
+MuJoCo reads MUJOCO_GL when it is first imported: `select_gl_backend` must run before that.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from coop.core.errors import RecordError, RenderError
+
+GL_BACKENDS = ("egl", "osmesa")  # headless OpenGL, in order of preference
+FORMATS = ("auto", "mp4", "gif")
+DEFAULT_SIZE = {"mp4": (640, 480), "gif": (480, 360)}  # [px] width, height
+SNAPSHOT_DIR = "snapshots"
+CAMERA_DISTANCE = 3.4  # [m] from the box
+CAMERA_AZIMUTH = 60.0  # [deg]
+CAMERA_ELEVATION = -30.0  # [deg]
+MONTAGE_FILE = "fig4.png"  # the four snapshots side by side in a 2 x 2 grid
+_PROBE = ("import mujoco; mujoco.Renderer(mujoco.MjModel.from_xml_string('<mujoco/>'), 8, 8)"
+          ".close()")
+# Colours (RGBA) of the picture.
+_ROBOT_COLOURS = ((0.12, 0.47, 0.71), (1.0, 0.50, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16),
+                  (0.58, 0.40, 0.74), (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.50, 0.50, 0.50))
+_BOX_RGBA = (0.95, 0.75, 0.10, 1.0)
+_TABLE_RGBA = (0.55, 0.40, 0.25, 1.0)
+_FLOOR_RGBA = (0.80, 0.82, 0.85, 1.0)
+
+
+def select_gl_backend() -> str:
+    """The MUJOCO_GL to render with: the environment's when set, else the first of
+    GL_BACKENDS that opens a context in a child process (then set in os.environ)."""
+    chosen = os.environ.get("MUJOCO_GL")
+    if chosen:
+        return chosen
+    if "mujoco" in sys.modules:
+        raise RenderError("MuJoCo was imported before a GL backend was chosen: set MUJOCO_GL "
+                          f"(valid headless choices: {', '.join(GL_BACKENDS)})")
+    for backend in GL_BACKENDS:
+        env = dict(os.environ, MUJOCO_GL=backend)
+        try:
+            probe = subprocess.run([sys.executable, "-c", _PROBE], env=env, timeout=60,
+                                   capture_output=True)
+        except subprocess.TimeoutExpired:
+            continue
+        if probe.returncode == 0:
+            os.environ["MUJOCO_GL"] = backend
+            return backend
+    raise RenderError(f"no headless OpenGL backend works here (tried {', '.join(GL_BACKENDS)}); "
+                      "install Debian's libegl1 and libgl1-mesa-dri (EGL) or libosmesa6")
+
+
+def frame_steps(n_steps: int, dt: float, fps: float) -> np.ndarray:
+    """Recorded step of each video frame: floor(n dt fps) frames at t_f = f / fps."""
+    if fps <= 0:
+        raise RenderError(f"fps must be > 0, got {fps}")
+    count = int(np.floor(n_steps * dt * fps + 1e-9))
+    times = np.arange(count) / fps
+    return np.minimum(np.rint(times / dt).astype(np.int64), n_steps - 1)
+
+
+def snapshot_instants(scenario, t_end: float) -> list[tuple[str, float]]:
+    """(label, t [s]) of the four snapshots (module docstring), clamped to [0, t_end]."""
+    grasps = [e.t for e in scenario.events if e.grasp]
+    releases = [e.t for e in scenario.events if not e.grasp]
+    T = scenario.options.duration
+    if grasps and releases and scenario.carry_window is not None:
+        c0, c1 = scenario.carry_window
+        picks = [("approach", grasps[0] / 2), ("grasp", grasps[0]), ("carry", (c0 + c1) / 2),
+                 ("released", (releases[-1] + T) / 2)]
+    else:
+        picks = [("", k * t_end / 3) for k in range(4)]
+    return [(label, min(max(t, 0.0), t_end)) for label, t in picks]
+
+
+@dataclass(frozen=True)
+class RenderResult:
+    video: Path
+    frames: int
+    fps: float
+    snapshots: tuple[Path, ...]
+    snapshot_note: str
+    gl: str
+
+
+class CellView:
+    """The recorded scenario's work-cell and an offscreen renderer looking at it."""
+
+    def __init__(self, scenario, box_path: np.ndarray, width: int, height: int):
+        """box_path: (n, 3) recorded box positions [m]."""
+        import mujoco
+
+        from physics_server.core import cell_config
+        from physics_server.workcell import BOX_GEOM, FLOOR_GEOM, WorkCell, robot_prefix
+
+        self.cell = WorkCell(cell_config(scenario))
+        m = self.cell.model
+        self._style(m, mujoco, BOX_GEOM, FLOOR_GEOM, robot_prefix)
+        m.vis.global_.offwidth = max(width, int(m.vis.global_.offwidth))
+        m.vis.global_.offheight = max(height, int(m.vis.global_.offheight))
+        try:
+            self.renderer = mujoco.Renderer(m, height, width)
+        except Exception as exc:  # MuJoCo/PyOpenGL raise several unrelated types
+            raise RenderError(f"cannot open an offscreen renderer (MUJOCO_GL="
+                              f"{os.environ.get('MUJOCO_GL', '')!r}): {exc}") from None
+        # The camera follows the box in x and y, at the box path's mean height.
+        self.camera = mujoco.MjvCamera()
+        self._z = float(box_path[:, 2].mean())
+        self.camera.distance = CAMERA_DISTANCE
+        self.camera.azimuth = CAMERA_AZIMUTH
+        self.camera.elevation = CAMERA_ELEVATION
+
+    @staticmethod
+    def _style(m, mujoco, box_geom: str, floor_geom: str, robot_prefix) -> None:
+        m.vis.headlight.ambient[:] = 0.45
+        m.vis.headlight.diffuse[:] = 0.65
+        m.vis.headlight.specular[:] = 0.15
+        prefixes = {robot_prefix(i): k for k, i in enumerate(sorted(_agent_ids(m)))}
+        for g in range(m.ngeom):
+            name = m.geom(g).name
+            body = m.body(int(m.geom_bodyid[g])).name
+            if name == box_geom:
+                m.geom_rgba[g] = _BOX_RGBA
+            elif name == floor_geom:
+                m.geom_rgba[g] = _FLOOR_RGBA
+            elif name.startswith("table"):
+                m.geom_rgba[g] = _TABLE_RGBA
+            else:
+                for prefix, k in prefixes.items():
+                    if body.startswith(prefix):
+                        m.geom_rgba[g, :3] = _ROBOT_COLOURS[k % len(_ROBOT_COLOURS)]
+                        m.geom_rgba[g, 3] = 1.0
+                        break
+
+    def draw(self, run, step: int) -> np.ndarray:
+        """(height, width, 3) uint8 picture of recorded step `step`."""
+        for i in run.ids:
+            q = run.q[i][step]
+            self.cell.set_robot_state(i, q, run.q_dot[i][step])
+        box = run["box_pos"][step]
+        self.cell.set_box_pose(box, run["box_quat"][step])
+        self.cell.forward()
+        self.camera.lookat[:] = (box[0], box[1], self._z)
+        self.renderer.update_scene(self.cell.data, self.camera)
+        return self.renderer.render()
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+def _agent_ids(m) -> set[int]:
+    ids = set()
+    for b in range(m.nbody):
+        name = m.body(b).name
+        if name.startswith("r") and "_" in name and name[1:name.index("_")].isdigit():
+            ids.add(int(name[1:name.index("_")]))
+    return ids
+
+
+def _label(img: np.ndarray, text: str):
+    from PIL import Image, ImageDraw, ImageFont
+
+    pic = Image.fromarray(img)
+    draw = ImageDraw.Draw(pic)
+    try:
+        font = ImageFont.load_default(size=max(12, img.shape[0] // 28))
+    except TypeError:  # Pillow < 10.1: the bitmap font has one size
+        font = ImageFont.load_default()
+    draw.text((10, 8), text, fill=(20, 20, 20), font=font)
+    return pic
+
+
+def _video_format(fmt: str) -> str:
+    if fmt not in FORMATS:
+        raise RenderError(f"unknown video format '{fmt}' (valid: {', '.join(FORMATS)})")
+    if fmt != "auto":
+        return fmt
+    try:
+        import imageio_ffmpeg  # noqa: F401
+    except ImportError:
+        return "gif"
+    return "mp4"
+
+
+class _Mp4Writer:
+    def __init__(self, path: Path, size: tuple[int, int], fps: float):
+        try:
+            import imageio_ffmpeg
+        except ImportError:
+            raise RenderError("MP4 needs imageio-ffmpeg (pip install -e '.[video]'); "
+                              "or use --format gif") from None
+        self._gen = imageio_ffmpeg.write_frames(str(path), size, fps=fps, quality=7,
+                                                macro_block_size=1, ffmpeg_log_level="error")
+        self._gen.send(None)
+
+    def add(self, pic) -> None:
+        self._gen.send(np.ascontiguousarray(np.asarray(pic)).tobytes())
+
+    def close(self) -> None:
+        self._gen.close()
+
+
+class _GifWriter:
+    def __init__(self, path: Path, fps: float):
+        self.path, self.fps = path, fps
+        self._frames = []  # palette images: 1 byte per pixel
+
+    def add(self, pic) -> None:
+        from PIL import Image
+
+        self._frames.append(pic.convert("P", palette=Image.Palette.ADAPTIVE, colors=255))
+
+    def close(self) -> None:
+        first, *rest = self._frames
+        first.save(self.path, save_all=True, append_images=rest, loop=0,
+                   duration=1000.0 / self.fps, optimize=False, disposal=1)
+
+
+def _montage(paths: list[Path], out: Path) -> None:
+    from PIL import Image
+
+    tiles = [Image.open(p).convert("RGB") for p in paths]
+    w, h = tiles[0].size
+    sheet = Image.new("RGB", (2 * w, 2 * h), "white")
+    for k, tile in enumerate(tiles):
+        sheet.paste(tile, ((k % 2) * w, (k // 2) * h))
+    sheet.save(out)
+
+
+def render_run(run, out: Path | None = None, fps: float = 30.0, width: int | None = None,
+               height: int | None = None, fmt: str = "auto") -> RenderResult:
+    """Write out/video.{mp4,gif} and out/snapshots/*.png of `run` (out: the run directory)."""
+    from coop.results.rundir import replay_options
+    from coop.scenario.scenarios import build_scenario
+
+    if run.n == 0:
+        raise RecordError(f"{run.path}: the record has no steps to render")
+    fmt = _video_format(fmt)
+    w0, h0 = DEFAULT_SIZE[fmt]
+    width, height = width or w0, height or h0
+    out = Path(out) if out is not None else run.path
+    snap_dir = out / SNAPSHOT_DIR
+    snap_dir.mkdir(parents=True, exist_ok=True)
+    scenario = build_scenario(replay_options(run))
+    if tuple(scenario.topology.ids) != run.ids:
+        raise RecordError(f"{run.path}: the record's agents {run.ids} are not its topology's "
+                          f"{scenario.topology.ids}")
+    steps = frame_steps(run.n, run.dt, fps)
+    if steps.size == 0:
+        raise RenderError(f"{run.n} steps of {run.dt:g} s make no frame at {fps:g} fps")
+    view = CellView(scenario, run["box_pos"], width, height)
+    video = out / f"video.{fmt}"
+    name = f"{run.header.scenario}, {run.header.control} control"
+    try:
+        writer = _Mp4Writer(video, (width, height), fps) if fmt == "mp4" else \
+            _GifWriter(video, fps)
+        try:
+            for s in steps:
+                writer.add(_label(view.draw(run, int(s)), f"{name}   t = {run.t[s]:6.3f} s"))
+        finally:
+            writer.close()
+        snaps = []
+        instants = snapshot_instants(scenario, float(run.t[-1]))
+        for k, (label, t) in enumerate(instants):
+            s = int(min(np.rint(t / run.dt), run.n - 1))
+            stem = label or f"t{run.t[s]:.2f}s"
+            path = snap_dir / f"{k + 1}-{stem}.png"
+            text = f"{label}: t = {run.t[s]:.2f} s" if label else f"t = {run.t[s]:.2f} s"
+            _label(view.draw(run, s), f"{name}   {text}").save(path)
+            snaps.append(path)
+    finally:
+        view.close()
+    montage = snap_dir / MONTAGE_FILE
+    _montage(snaps, montage)
+    snaps.append(montage)
+    evenly = instants[0][0] == ""
+    note = ("four evenly spaced instants (the scenario has no grasp and release)" if evenly
+            else "approach, grasp, carry, released")
+    return RenderResult(video=video, frames=int(steps.size), fps=fps, snapshots=tuple(snaps),
+                        snapshot_note=note, gl=os.environ.get("MUJOCO_GL", ""))

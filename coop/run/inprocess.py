@@ -1,0 +1,57 @@
+"""The in-process run: one ServerNode and N AgentNodes over the in-memory transport, in
+lockstep, in this process (`coop simulate`, tests, sweeps, replay). The same nodes run over
+Zenoh in the distributed runtime (coop.run.launcher); the results are bit-identical.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from agents.controller import Agent
+from agents.node import AgentNode
+from coop.core.errors import CoopError, LockstepTimeout
+from coop.scenario.scenarios import agent_config
+from coop.wire.transport import InMemoryTransport
+from physics_server.metrics import MetricsRecorder
+from physics_server.node import ServerNode
+from physics_server.summary import finish_summary
+
+
+@dataclass
+class RunResult:
+    summary: dict
+    metrics: MetricsRecorder = field(repr=False)
+
+
+def run_inprocess(scenario, progress: Callable[[int, int], None] | None = None,
+                  run: str = "local", recorder=None) -> RunResult:
+    """Run `scenario` in this process: one ServerNode and N AgentNodes over the in-memory
+    transport, in lockstep. `recorder` (a coop.results.record.StepRecorder) gets every step."""
+    transport = InMemoryTransport()
+    server = ServerNode(scenario, transport, run)
+    server.recorder = recorder
+    nodes = [AgentNode(Agent(agent_config(scenario, i)), transport, run,
+                       scenario.impairments, scenario.options.seed) for i in server.ids]
+    for node in nodes:
+        node.announce()
+    steps = server.steps
+    t0 = time.perf_counter()
+    try:
+        for k in range(steps):
+            server.publish_sensing()
+            for node in nodes:
+                node.poll()
+            if not server.try_advance():
+                raise LockstepTimeout(f"in-process lockstep stalled at step {k}: agent "
+                                      f"{', '.join(map(str, server.missing()))} sent no command")
+            if progress is not None and (k % 100 == 0 or k == steps - 1):
+                progress(k + 1, steps)
+    except CoopError as exc:  # a fault: the summary of the steps up to it goes with the error
+        exc.summary = {**finish_summary(server, time.perf_counter() - t0, None),
+                       "error": str(exc)}
+        raise
+    wall = time.perf_counter() - t0
+    finals = {n.id: n.final() for n in nodes}
+    return RunResult(summary=finish_summary(server, wall, finals), metrics=server.metrics)

@@ -1,0 +1,60 @@
+"""Zenoh key expressions: the one module that builds them (README has the table).
+
+Every key lives under `coop/<run>/`, where <run> names one run so that several runs can share a
+router. Per-agent keys name the agent explicitly: an agent subscribes to its own sensing key and
+to each neighbour's estimate key, never to a wildcard over agents. The control plane lives
+under an `@` chunk, which no wildcard `*`/`**` over data keys can match.
+"""
+
+from __future__ import annotations
+
+from coop.core.errors import ConfigError
+
+PREFIX = "coop"
+
+
+def _check_run(run: str) -> str:
+    if not run or any(c in run for c in "/*$?#@ "):
+        raise ConfigError(f"run name '{run}' must be non-empty without '/', '*', '$', '?', '#', "
+                          "'@' or spaces")
+    return run
+
+
+def sensing_key(run: str, agent_id: int) -> str:
+    """Server -> agent: that agent's own sensing (Sensing)."""
+    return f"{PREFIX}/{_check_run(run)}/agent/{agent_id}/sensing"
+
+
+def command_key(run: str, agent_id: int) -> str:
+    """Agent -> server: torque and telemetry (Command)."""
+    return f"{PREFIX}/{_check_run(run)}/agent/{agent_id}/command"
+
+
+def estimate_key(run: str, agent_id: int) -> str:
+    """Agent -> its neighbours: x_hat, zeta_hat, zeta_hat_dot (Estimate)."""
+    return f"{PREFIX}/{_check_run(run)}/agent/{agent_id}/estimate"
+
+
+def final_key(run: str, agent_id: int) -> str:
+    """Agent -> server at the end of a run: its state and counters (Final)."""
+    return f"{PREFIX}/{_check_run(run)}/agent/{agent_id}/final"
+
+
+def ready_key(run: str, agent_id: int) -> str:
+    """Control plane, agent -> server: the agent has subscribed and published its priors."""
+    return f"{PREFIX}/{_check_run(run)}/@/ready/{agent_id}"
+
+
+def fault_key(run: str, agent_id: int) -> str:
+    """Control plane, agent -> server: the agent's step failed (Control 'fault', the reason)."""
+    return f"{PREFIX}/{_check_run(run)}/@/fault/{agent_id}"
+
+
+def control_key(run: str) -> str:
+    """Control plane, server -> agents: start / stop."""
+    return f"{PREFIX}/{_check_run(run)}/@/control"
+
+
+def liveliness_key(run: str, agent_id: int | str) -> str:
+    """Liveliness token of a process: agent id, 0 for the server, or "*" to watch them all."""
+    return f"{PREFIX}/{_check_run(run)}/@/alive/{agent_id}"

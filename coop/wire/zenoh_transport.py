@@ -1,0 +1,229 @@
+"""The Zenoh transport: the `Transport` of coop.run.inprocess over Eclipse Zenoh, and the one place that
+builds Zenoh configurations.
+
+Default (embedded, nothing to install): peer mode on loopback, multicast scouting off, explicit
+endpoints. Peers with gossip off do not forward for each other, so every pair of processes that
+exchanges messages gets its own link: the server listens on tcp/127.0.0.1:<port>; agent i
+listens on <port + i>, connects to the server and to each neighbour with a smaller id (so every
+edge of the topology is one TCP link). Across hosts, point every process at a Zenoh router
+instead (`--connect tcp/<router>:7447`, or a config file / ZENOH_CONFIG), which routes for them;
+a router with access control (coop.wire.acl) wants each process's user and password (usrpwd).
+
+Lockstep traffic is published reliable with congestion control BLOCK: the default DROP lost
+half the messages at high rate on these machines. Subscriptions deliver through a callback that
+only appends the payload to a deque and sets an event; the process loop waits on that event and
+drains the deques itself (no project code runs on Zenoh's threads).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import zenoh
+
+from coop.core.errors import ConfigError
+
+DEFAULT_PORT = 7650  # server endpoint of the embedded configuration; agent i uses PORT + i
+LOOPBACK = "127.0.0.1"
+ROUTER_PORT = 7447  # Zenoh's customary router port
+ROUTER_LISTEN = f"tcp/0.0.0.0:{ROUTER_PORT}"  # `coop router` default: every interface
+DEFAULT_ROUTER = f"tcp/{LOOPBACK}:{ROUTER_PORT}"  # where `coop health` looks by default
+
+USER_ENV, PASSWORD_ENV = "COOP_ZENOH_USER", "COOP_ZENOH_PASSWORD"  # credentials for a router
+
+
+def credentials_from_env() -> tuple[str | None, str | None]:
+    """(user, password) for a router with access control, from COOP_ZENOH_USER and
+    COOP_ZENOH_PASSWORD (None where unset)."""
+    return os.environ.get(USER_ENV) or None, os.environ.get(PASSWORD_ENV) or None
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """How one process joins the Zenoh network."""
+
+    mode: str = "peer"  # "peer" | "client" | "router"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    config_file: str | None = None  # a Zenoh JSON5 config; listen/connect are added to it
+    gossip: bool = False
+    # usrpwd credentials for a router with access control (coop.wire.acl). Only for links to such a
+    # router: Zenoh 1.10 refuses a link on which one side sends credentials and the other has
+    # no dictionary (measured), so the embedded peer layout must go without.
+    user: str | None = None
+    password: str | None = field(default=None, repr=False)
+    extra: tuple[tuple[str, str], ...] = ()  # (config path, JSON value) inserted after the file
+
+    def to_config(self) -> zenoh.Config:
+        path = self.config_file or os.environ.get("ZENOH_CONFIG")
+        try:
+            config = zenoh.Config.from_file(path) if path else zenoh.Config()
+            for key, value in self.extra:
+                config.insert_json5(key, value)
+        except Exception as exc:  # zenoh raises ZError with a multi-line message
+            where = f"'{path}'" if path else "entries"
+            raise ConfigError(f"Zenoh config {where}: {str(exc).splitlines()[0]}") from None
+        if self.mode not in ("peer", "client", "router"):
+            raise ConfigError(f"Zenoh mode '{self.mode}' (valid: peer, client, router)")
+        if bool(self.user) != bool(self.password):
+            raise ConfigError(f"Zenoh credentials need both a user and a password ({USER_ENV} "
+                              f"and {PASSWORD_ENV})")
+        if self.user:
+            config.insert_json5("transport/auth/usrpwd/user", json.dumps(self.user))
+            config.insert_json5("transport/auth/usrpwd/password", json.dumps(self.password))
+        config.insert_json5("mode", json.dumps(self.mode))
+        config.insert_json5("scouting/multicast/enabled", "false")
+        config.insert_json5("scouting/gossip/enabled", json.dumps(self.gossip))
+        if self.listen:
+            config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        if self.connect:
+            config.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+            # Processes start in any order: retry a missing listener quickly (default 1 s).
+            config.insert_json5("connect/retry", json.dumps(
+                {"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}))
+        return config
+
+
+def endpoint(port: int, host: str = LOOPBACK) -> str:
+    return f"tcp/{host}:{port}"
+
+
+def server_settings(port: int = DEFAULT_PORT) -> ZenohSettings:
+    """The physics server of the embedded configuration: listens, connects to no one."""
+    return ZenohSettings(listen=(endpoint(port),))
+
+
+def agent_settings(agent_id: int, neighbours: Sequence[int],
+                   port: int = DEFAULT_PORT) -> ZenohSettings:
+    """Agent `agent_id` of the embedded configuration: its own listener, a link to the server
+    and one to each neighbour with a smaller id."""
+    connect = (endpoint(port),) + tuple(endpoint(port + j) for j in sorted(neighbours)
+                                        if j < agent_id)
+    return ZenohSettings(listen=(endpoint(port + agent_id),), connect=connect)
+
+
+def probe_liveliness(connect: Sequence[str], key: str | None,
+                     timeout: float) -> tuple[bool, str]:
+    """Open a short-lived client session to the router(s) at `connect` and report
+    (healthy, why): healthy when a router answers and, if `key` is given, at least one
+    liveliness token matching `key` is alive in the network it routes for. `timeout` [s]
+    bounds the connection and the query each. Never raises for an unreachable router."""
+    user, password = credentials_from_env()
+    config = ZenohSettings(mode="client", connect=tuple(connect), user=user,
+                           password=password).to_config()
+    # A client that cannot reach its router fails the open after `timeout` instead of
+    # retrying for ever (the default for sessions that wait for a router to appear).
+    config.insert_json5("connect/timeout_ms", json.dumps(int(timeout * 1000)))
+    config.insert_json5("connect/exit_on_failure", "true")
+    try:
+        session = zenoh.open(config)
+    except Exception as exc:
+        why = str(exc).splitlines()[0].split(" at /")[0]  # without Zenoh's Rust source line
+        return False, f"no Zenoh router at {', '.join(connect)}: {why}"
+    try:
+        routers = list(session.info.routers_zid())
+        if not routers:
+            return False, f"no Zenoh router at {', '.join(connect)}"
+        if key is None:
+            return True, f"router {routers[0]} at {', '.join(connect)}"
+        alive = sorted({str(reply.ok.key_expr) for reply in
+                        session.liveliness().get(key, timeout=timeout) if reply.ok is not None})
+        if not alive:
+            return False, f"no liveliness token matches '{key}'"
+        return True, ", ".join(alive)
+    finally:
+        session.close()
+
+
+@dataclass
+class _Inbox:
+    """What one subscription has received and the process has not drained yet."""
+
+    _queue: deque = field(default_factory=deque)
+
+    def drain(self) -> list[bytes]:
+        out = []
+        q = self._queue
+        while q:
+            out.append(q.popleft())
+        return out
+
+
+class ZenohTransport:
+    """publish/subscribe over one Zenoh session, plus liveliness and a wake-up event."""
+
+    def __init__(self, settings: ZenohSettings):
+        try:
+            self.session = zenoh.open(settings.to_config())
+        except ConfigError:
+            raise
+        except Exception as exc:
+            raise ConfigError(f"cannot open a Zenoh session: {str(exc).splitlines()[0]}") from None
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._subscribers: list[zenoh.Subscriber] = []
+        self._tokens: list[zenoh.LivelinessToken] = []
+        self._wake = threading.Event()
+
+    # ---- data plane -------------------------------------------------------------------------
+    def publisher(self, key: str) -> zenoh.Publisher:
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE)
+            self._publishers[key] = pub
+        return pub
+
+    def publish(self, key: str, payload: bytes) -> None:
+        self.publisher(key).put(payload)
+
+    def subscribe(self, key: str) -> _Inbox:
+        inbox = _Inbox()
+        queue, wake = inbox._queue, self._wake
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            queue.append(sample.payload.to_bytes())
+            wake.set()
+
+        self._subscribers.append(self.session.declare_subscriber(key, on_sample))
+        return inbox
+
+    def matched(self, key: str) -> bool:
+        """Whether the publisher on `key` currently reaches at least one subscriber."""
+        return bool(self.publisher(key).matching_status.matching)
+
+    def wait(self, timeout: float) -> bool:
+        """Block until a message arrived since the last call (or `timeout` [s] passed)."""
+        got = self._wake.wait(timeout)
+        self._wake.clear()
+        return got
+
+    def wake(self) -> None:
+        self._wake.set()
+
+    # ---- liveliness ---------------------------------------------------------------------------
+    def declare_alive(self, key: str) -> None:
+        self._tokens.append(self.session.liveliness().declare_token(key))
+
+    def watch_liveliness(self, key: str, on_change: Callable[[str, bool], None]) -> None:
+        """Call on_change(key, alive) for tokens matching `key`, present ones included."""
+        def on_sample(sample: zenoh.Sample) -> None:
+            on_change(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            self._wake.set()
+
+        self._subscribers.append(self.session.liveliness().declare_subscriber(
+            key, on_sample, history=True))
+
+    def close(self) -> None:
+        for token in self._tokens:
+            token.undeclare()
+        self._tokens.clear()
+        try:
+            self.session.close()
+        except Exception:  # closing twice or after the peer vanished is not an error
+            pass

@@ -1,0 +1,229 @@
+"""The server's node: its message logic, transport-agnostic (sensing out, commands in, the
+physics stepped in lockstep), around the physics core (physics_server.core.PhysicsCore).
+
+The same node runs over the in-memory transport (coop.run.inprocess) and over Zenoh
+(physics_server.process). Step k: publish each robot's Sensing(k); collect every Command(k)
+(`try_advance`); when all are in, record the step, apply the torques, step the physics.
+
+Impairments (coop.wire.impairments) act at the receiving side in simulation time: the server may
+send a held, older reading on a robot's sensing link, and apply a robot's previous torque when
+its command link delayed or lost Command(k). Robots whose agent was lost are `held`
+(physics_server.team): the step waits for neither their command nor their estimates.
+
+A Command that does not decode, has other sizes than its robot's, claims another sender than
+its key's owner, or is not the first for step k is dropped and counted per reason (`dropped`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from typing import Protocol
+
+import numpy as np
+
+from agents.controller import POSE
+from coop.core.errors import LockstepTimeout, SchemaError
+from coop.core.robots import get_robot_type
+from coop.wire import keys
+from coop.wire.impairments import LinkStats, held_link
+from coop.wire.messages import DROP_REASONS, SERVER_ID, Command, Final, Sensing, check_sizes
+from coop.wire.transport import Transport
+from physics_server.core import PhysicsCore
+from physics_server.metrics import MetricsRecorder
+
+
+class StepSink(Protocol):
+    """Where each lockstep step goes once its commands are in (coop.results.record.StepRecorder)."""
+
+    def record(self, k: int, commands: list[Command], qs: list[np.ndarray],
+               qds: list[np.ndarray], metrics: MetricsRecorder, core: PhysicsCore) -> None: ...
+
+
+class ServerNode:
+    """The server's message logic: sensing out, commands in, physics stepped in lockstep."""
+
+    def __init__(self, scenario, transport: Transport, run: str):
+        self.scenario = scenario
+        self.core = PhysicsCore(scenario)
+        self.ids = self.core.ids
+        self.transport = transport
+        self.run = run
+        self.metrics = MetricsRecorder(scenario)
+        self.recorder: StepSink | None = None  # the per-step record, once per step
+        self._commands = {i: transport.subscribe(keys.command_key(run, i)) for i in self.ids}
+        self._sensing_keys = {i: keys.sensing_key(run, i) for i in self.ids}
+        self._received: dict[int, Command] = {}
+        impairments = scenario.impairments
+        seed = scenario.options.seed
+        self.sensing_links = {i: held_link(impairments, "sensing", seed, i, SERVER_ID)
+                              for i in self.ids}
+        self.command_links = {i: held_link(impairments, "command", seed, SERVER_ID, i)
+                              for i in self.ids}
+        self.torque_reused = {i: 0 for i in self.ids}  # steps a robot got an older torque
+        # Robots whose torque is held (their agent was lost; physics_server.process): the step
+        # waits for neither their command nor their estimates, and applies their last torque.
+        self.held: set[int] = set()
+        self.commands_late = {i: 0 for i in self.ids}  # wall-clock mode: slot ended first
+        # [us] Sensing(k) published -> Command(k) received, per step and robot (NaN: late or
+        # held); allocated for the whole run, as the metrics are
+        self.command_wait_us = np.full((scenario.options.steps, len(self.ids)), np.nan)
+        self._column = {i: c for c, i in enumerate(self.ids)}
+        self._last_command: dict[int, Command] = {}
+        self._timed: set[int] = set()  # robots whose Command(k) arrival time is recorded
+        self._filled: set[int] = set()  # held robots whose Command(k) did not come
+        self._silent: frozenset[int] = frozenset()  # the robots filled at step k - 1
+        self.last_heard: dict[int, float] = {}  # wall time of each robot's last command
+        self.k = 0
+        self.dropped: Counter[str] = Counter()  # messages dropped, per reason (DROP_REASONS)
+        self._command_sizes, self._final_sizes = _expected_sizes(scenario)
+        self.step_us: list[float] = []  # wall time of each lockstep step [us]
+        self._t_step = 0.0
+
+    @property
+    def steps(self) -> int:
+        return self.scenario.options.steps
+
+    def publish_sensing(self) -> None:
+        self._t_step = time.perf_counter()
+        k = self.k
+        lost = {"held": np.array(sorted(self.held), float),
+                "silent": np.array(sorted(self._silent), float)} if self.held or self._silent \
+            else {}
+        for i, msg in self.core.sense(k).items():
+            link = self.sensing_links[i]
+            link.offer(k, msg)
+            s, reading = link.use(k)
+            # a delayed or lost reading (the newest one this link lets through), or lost agents
+            if s != k or lost:
+                msg = Sensing(sender=msg.sender, step=k, q=reading.q, q_dot=reading.q_dot,
+                              wrench=reading.wrench, **lost)
+            self.transport.publish(self._sensing_keys[i], msg.encode())
+
+    def missing(self) -> tuple[int, ...]:
+        """The robots whose Command(k) the step still waits for."""
+        return tuple(i for i in self.ids if i not in self._received and i not in self.held)
+
+    def can_hold(self, i: int) -> bool:
+        """Whether robot i has a torque to hold (it sent at least one command)."""
+        return i in self._last_command
+
+    def advance_late(self) -> None:
+        """Wall-clock mode: step k's slot has ended; robots whose command has not arrived keep
+        their previous torque (counted in commands_late), then the step advances."""
+        for i in self.missing():
+            if i not in self._last_command:
+                raise LockstepTimeout(f"agent {i} sent no command by the end of step {self.k}'s "
+                                      "slot, and has no earlier torque to hold")
+            self.commands_late[i] += 1
+            self.torque_reused[i] += 1
+            self._received[i] = self._last_command[i]
+            self._timed.add(i)  # not silent: its Estimate(k) was sent, the team waits for it
+        if not self.try_advance():
+            raise AssertionError("advance_late: commands still missing")
+
+    def latency_summary(self) -> dict:
+        """Per server <-> agent link: wall time from Sensing(k) published to Command(k)
+        received [ms], p50 and p99 (the round trip, the agent's step and its wait for its
+        neighbours included); and the late commands of the wall-clock mode."""
+        links = {}
+        for i, c in self._column.items():
+            w = self.command_wait_us[:self.k, c]
+            w = w[np.isfinite(w)] / 1e3
+            if w.size:
+                links[f"server<->{i}"] = {"p50_ms": float(np.percentile(w, 50)),
+                                          "p99_ms": float(np.percentile(w, 99))}
+        return {"command_latency": links, "commands_late": sum(self.commands_late.values()),
+                "commands_late_by_agent": {str(i): n for i, n in self.commands_late.items()}}
+
+    def _usable_command(self, i: int, payload: bytes) -> Command:
+        """The Command in `payload` if it is robot i's, of its sizes, the first for step k;
+        else SchemaError with the reason (a late command of the wall-clock mode: "stale")."""
+        cmd = Command.decode(payload)
+        if cmd.sender != i:
+            raise SchemaError(f"command on agent {i}'s key claims sender {cmd.sender}", "sender")
+        check_sizes(cmd, self._command_sizes[i])
+        if cmd.step < self.k or (cmd.step == self.k and i in self._received):
+            raise SchemaError(f"command of agent {i} for step {cmd.step} at step {self.k}",
+                              "stale")
+        if cmd.step > self.k:
+            raise SchemaError(f"command of agent {i} for step {cmd.step} at step {self.k}",
+                              "future")
+        return cmd
+
+    def usable_final(self, i: int, payload: bytes) -> Final | None:
+        """The Final in `payload` if it is agent i's and of its sizes; else None, counted."""
+        try:
+            msg = Final.decode(payload)
+            if msg.sender != i:
+                raise SchemaError(f"final on agent {i}'s key claims sender {msg.sender}",
+                                  "sender")
+            check_sizes(msg, self._final_sizes[i])
+        except SchemaError as exc:
+            self.dropped[exc.reason] += 1
+            return None
+        return msg
+
+    def try_advance(self) -> bool:
+        """Collect commands of step k; when all are in, record, step the physics, k += 1."""
+        for i, inbox in self._commands.items():
+            for payload in inbox.drain():
+                try:
+                    self._received[i] = self._usable_command(i, payload)
+                except SchemaError as exc:
+                    self.dropped[exc.reason] += 1
+                    if exc.reason == "stale":  # a late command: its agent is alive
+                        self.last_heard[i] = time.perf_counter()
+        now = time.perf_counter()
+        for i in self._received.keys() - self._timed:
+            self.command_wait_us[self.k, self._column[i]] = (now - self._t_step) * 1e6
+            self.last_heard[i] = now
+            self._timed.add(i)
+        if self.missing():
+            return False
+        for i in self.held - self._received.keys():  # a real Command(k) of theirs is used
+            self._received[i] = self._last_command[i]
+            self.torque_reused[i] += 1
+            self._filled.add(i)
+        self._last_command.update(self._received)
+        commands = [self._received[i] for i in self.ids]
+        qs, qds, wrenches, box_pos = self.core.truth()
+        self.metrics.record(self.k, qs, qds, wrenches, box_pos, commands)
+        if self.recorder is not None:
+            self.recorder.record(self.k, commands, qs, qds, self.metrics, self.core)
+        self.core.advance(self.k, self._applied_torques(commands))
+        self._received.clear()
+        self._timed.clear()
+        self._silent = frozenset(self._filled)
+        self._filled.clear()
+        self.k += 1
+        self.step_us.append((time.perf_counter() - self._t_step) * 1e6)
+        return True
+
+
+    def _applied_torques(self, commands: list[Command]) -> dict[int, np.ndarray]:
+        """The torque each robot gets at step k: its Command(k)'s, or, if the command link
+        delayed or lost it, the newest one it let through (the torque interface holds it)."""
+        out = {}
+        for c in commands:
+            link = self.command_links[c.sender]
+            link.offer(self.k, c.tau)
+            s, out[c.sender] = link.use(self.k)
+            if s != self.k:
+                self.torque_reused[c.sender] += 1
+        return out
+
+
+def _expected_sizes(scenario) -> tuple[dict[int, dict[str, int]], dict[int, dict[str, int]]]:
+    """Per robot, the array sizes of its Command and of its Final."""
+    n_pose = scenario.n * POSE
+    m = scenario.J_sigma.shape[0]
+    width = len(LinkStats().as_array())
+    commands, finals = {}, {}
+    for r in scenario.layout.robots:
+        degree = len(scenario.topology.neighbours(r.agent_id))
+        commands[r.agent_id] = {
+            "tau": get_robot_type(r.robot).nv, "x_hat": n_pose, "zeta_hat": m,
+            "h_int_hat": POSE, "u_f": POSE, "estimate_step": degree, "estimate_dropped": degree}
+        finals[r.agent_id] = {"link_stats": degree * width, "dropped": len(DROP_REASONS)}
+    return commands, finals

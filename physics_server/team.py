@@ -1,0 +1,178 @@
+"""The team policy: what the server knows and decides about the agent processes.
+
+An agent is lost when its liveliness token vanishes (killed: ~1 ms), when it reports that its
+step failed (`fault`: an exception, a non-finite value), or when it misses the wall-clock step
+deadline (hung). The policy `on_agent_loss` decides:
+- "abort" (default): the run ends with one line naming the agent and the step; everything
+  recorded up to it is kept.
+- "hold": the server reuses that robot's last torque (as a torque interface does) and tells the
+  team in every Sensing (`held`) that it waits for neither its command nor its estimates; its
+  neighbours hold its newest estimate. A process started with `coop agent --rejoin` takes the
+  robot back: when it is alive and has said Ready, the server waits for it again from the next
+  step. A robot held for more than `hold_steps` steps ends the run as under "abort".
+
+No IO of its own: it reads the ready and fault keys through a coop.wire Transport (the
+in-memory one in tests) and is told of liveliness changes (`on_liveliness`) by the shell.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass
+
+from coop.core.errors import ConfigError, CoopError, SchemaError
+from coop.wire import keys
+from coop.wire.messages import SERVER_ID, Control, Ready
+from coop.wire.transport import Transport
+from physics_server.node import ServerNode
+
+POLICIES = ("abort", "hold")
+
+
+class AgentLost(CoopError):
+    """An agent process died, failed or stopped answering during the run."""
+
+
+@dataclass
+class _Hold:
+    agent: int
+    from_step: int
+    reason: str
+    to_step: int | None = None  # the step from which the agent's commands count again
+
+    def report(self) -> dict:
+        return {"agent": self.agent, "from_step": self.from_step, "to_step": self.to_step,
+                "reason": self.reason}
+
+
+class Team:
+    """What the server knows of the agent processes: alive (liveliness), faults they
+    reported, Ready messages of rejoining ones, and the holds under the "hold" policy."""
+
+    def __init__(self, transport: Transport, node: ServerNode, run: str,
+                 on_agent_loss: str = "abort", hold_steps: int = 0):
+        self.node = node
+        self.on_agent_loss = on_agent_loss
+        self.hold_steps = hold_steps
+        self.alive: dict[int, bool] = {}
+        self._lost: list[int] = []
+        self._readies = {i: transport.subscribe(keys.ready_key(run, i)) for i in node.ids}
+        self._faults = {i: transport.subscribe(keys.fault_key(run, i)) for i in node.ids}
+        self.holds: list[_Hold] = []
+
+    def on_liveliness(self, key: str, is_alive: bool) -> None:
+        """A liveliness token of the run appeared (`is_alive`) or vanished."""
+        agent_id = int(key.rsplit("/", 1)[1])
+        if agent_id == SERVER_ID:
+            return
+        if self.alive.get(agent_id) and not is_alive:
+            self._lost.append(agent_id)
+        self.alive[agent_id] = is_alive
+
+    def lose_faulted(self) -> None:
+        """Every agent newly lost (faults()) is lost by the policy."""
+        for agent, why in self.faults():
+            self.lose(agent, why)
+
+    def faults(self) -> list[tuple[int, str]]:
+        """(agent, why) for every agent newly lost since the last call (held ones excluded)."""
+        out = []
+        for i, inbox in self._faults.items():
+            for payload in inbox.drain():
+                try:
+                    msg = Control.decode(payload)
+                except CoopError:
+                    continue
+                if msg.sender == i and msg.command == "fault":
+                    out.append((i, f"agent {i} failed at step {msg.step}: {msg.reason}"))
+        while self._lost:
+            i = self._lost.pop(0)
+            out.append((i, f"agent {i} died at step {self.node.k} (its liveliness token "
+                           "vanished)"))
+        first: dict[int, str] = {}  # one reason per agent: a fault report and its token
+        for i, why in out:        # vanishing often come together
+            if i not in self.node.held:
+                first.setdefault(i, why)
+        return list(first.items())
+
+    def ready_senders(self) -> set[int]:
+        """The agents whose valid Ready arrived since the last call (bad ones counted)."""
+        ready = set()
+        for i, inbox in self._readies.items():
+            for payload in inbox.drain():
+                try:
+                    if Ready.decode(payload).sender == i:
+                        ready.add(i)
+                except SchemaError as exc:
+                    self.node.dropped[exc.reason] += 1
+        return ready
+
+    def lose(self, agent: int, reason: str) -> None:
+        """Agent `agent` is lost: abort the run, or hold its torque, by the policy."""
+        if self.on_agent_loss == "abort":
+            raise AgentLost(reason)
+        self.hold(agent, reason)
+
+    def hold(self, agent: int, reason: str) -> None:
+        """Hold robot `agent`'s last torque (policy hold); AgentLost if it has none."""
+        node = self.node
+        if agent in node.held:
+            return
+        if not node.can_hold(agent):
+            raise AgentLost(f"{reason}; it never sent a torque to hold")
+        node.held.add(agent)
+        self.holds.append(_Hold(agent, node.k, reason))
+        print(f"server: {reason}: holding its last torque for up to {self.hold_steps} steps",
+              file=sys.stderr, flush=True)
+
+    def admit_rejoined(self) -> None:
+        """A held agent that is alive again and has said Ready counts again from this step."""
+        for i in self.ready_senders():
+            if i in self.node.held and self.alive.get(i):
+                self.node.held.discard(i)
+                self.node.last_heard[i] = time.perf_counter()
+                hold = next(h for h in reversed(self.holds) if h.agent == i)
+                hold.to_step = self.node.k
+                print(f"server: agent {i} rejoined at step {self.node.k}", file=sys.stderr,
+                      flush=True)
+
+    def check_holds(self) -> None:
+        """AgentLost if a robot has been held for more than `hold_steps` steps."""
+        for h in self.holds:
+            if h.to_step is None and self.node.k - h.from_step > self.hold_steps:
+                raise AgentLost(f"{h.reason}; not back after {self.hold_steps} held steps "
+                                f"(step {self.node.k})")
+
+
+    def missed_deadline(self, deadline: float) -> None:
+        """The step's wall-clock deadline passed: every agent it still waits for is lost."""
+        missing = self.node.missing()
+        why = (f"agent {', '.join(map(str, missing))} did not answer step {self.node.k} within "
+               f"the {deadline:g} s deadline")
+        for agent in missing:
+            self.lose(agent, why)
+
+    def lose_hung(self, deadline: float) -> bool:
+        """Wall-clock mode, at the end of a step's slot: a late agent is not lost, but one
+        silent for longer than `deadline` is (hung). Agents wait for each other, so only the one
+        silent longest stopped first. True if it was lost."""
+        now = time.perf_counter()
+        silent = {i: now - self.node.last_heard.get(i, now) for i in self.node.missing()}
+        if not silent:
+            return False
+        agent = max(silent, key=lambda i: silent[i])
+        if silent[agent] <= deadline:
+            return False
+        self.lose(agent, f"agent {agent} sent no command for {deadline:g} s (step {self.node.k})")
+        return True
+
+
+def check_policy(on_agent_loss: str, hold_steps: int, realtime: float) -> None:
+    """The server's fault and pacing options, or a ConfigError naming the bad one."""
+    if on_agent_loss not in POLICIES:
+        raise ConfigError(f"--on-agent-loss '{on_agent_loss}' (valid: {', '.join(POLICIES)})")
+    if hold_steps < 0:
+        raise ConfigError(f"--hold-steps must be >= 0, got {hold_steps}")
+    if not realtime >= 0:
+        raise ConfigError(f"--realtime must be >= 0 (0: as fast as lockstep), got {realtime}")

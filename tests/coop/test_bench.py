@@ -1,0 +1,133 @@
+"""The statistics of `coop bench load` / `soak`: window medians, slopes, step times from progress
+reports, memory figures and /proc parsing, on synthetic data."""
+
+import numpy as np
+import pytest
+
+from coop.run.bench import (
+    MemorySample,
+    memory_figures,
+    parse_status,
+    series_bytes_per_step,
+    slope,
+    step_times,
+    step_windows,
+    window_medians,
+)
+
+
+def test_a_flat_series_has_no_slope_even_with_noise():
+    rng = np.random.default_rng(0)
+    t = np.linspace(0.0, 10.0, 600)
+    y = 300.0 + rng.normal(0.0, 5.0, t.size)
+    assert abs(slope(t, y)) < 0.5  # noise sd 5 over 10 units: the slope's sd is ~0.07
+    assert slope(t, np.full(t.size, 7.0)) == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("rate", [0.0, 0.25, -3.0, 40.0])
+def test_a_linear_growth_slope_is_recovered(rate):
+    rng = np.random.default_rng(1)
+    t = np.sort(rng.uniform(0.0, 20.0, 200))  # irregular sampling
+    y = 120.0 + rate * t + rng.normal(0.0, 0.01, t.size)
+    assert slope(t, y) == pytest.approx(rate, abs=1e-3)
+
+
+def test_slope_of_too_few_points_is_zero():
+    assert slope([], []) == 0.0
+    assert slope([1.0], [5.0]) == 0.0
+    assert slope([2.0, 2.0], [1.0, 9.0]) == 0.0
+
+
+def test_window_medians_of_a_constant_series_are_that_constant_and_drift_is_one():
+    t = np.arange(0.0, 95.0, 0.5)
+    medians = window_medians(t, np.full(t.size, 3500.0), 30.0)
+    assert medians == [3500.0, 3500.0, 3500.0]  # 0-30, 30-60, 60-90: the tail 90-95 is partial
+    assert medians[-1] / medians[0] == 1.0
+
+
+def test_window_medians_follow_a_step_change_and_ignore_outliers():
+    t = np.arange(0.0, 61.0, 0.1)
+    values = np.where(t < 30.0, 1000.0, 1500.0)
+    values[::50] = 1e6  # rare stalls: a median does not see them
+    assert window_medians(t, values, 30.0) == [1000.0, 1500.0]
+
+
+def test_window_medians_of_a_short_or_empty_series():
+    assert window_medians([0.0, 1.0, 2.0], [1.0, 5.0, 3.0], 30.0) == [3.0]
+    assert window_medians([], [], 30.0) == []
+
+
+def test_window_medians_start_at_the_first_time():
+    t = 100.0 + np.arange(0.0, 61.0, 1.0)
+    assert window_medians(t, t - 100.0, 30.0) == [14.5, 44.5]
+
+
+def test_step_times_from_progress_reports():
+    # 100 steps every 0.35 s: 3500 us a step; a repeated report (no new steps) is skipped
+    progress = [(10.0 + 0.35 * i, 100 * (i + 1)) for i in range(5)]
+    progress.insert(3, progress[2])
+    t, us = step_times(progress)
+    np.testing.assert_allclose(us, 3500.0)
+    np.testing.assert_allclose(t, [0.35, 0.70, 1.05, 1.40])
+    assert step_times(progress[:1])[1].size == 0
+
+
+def _samples(rate_kb_per_s: float, steps: int = 1000, seconds: int = 100) -> list[MemorySample]:
+    """A server and an agent sampled once a second; the server grows at the given rate after a
+    start-up jump at 5 % of the run, the agent stays flat; one sample misses the agent."""
+    out = []
+    for i in range(seconds + 1):
+        k = steps * i // seconds
+        server = 200_000 + (50_000 if i >= 5 else 0) + int(rate_kb_per_s * i)
+        rss = {"server": server, "agent 1": 150_000}
+        if i == 50:
+            del rss["agent 1"]
+        out.append(MemorySample(float(i), k, rss, {n: v + 1024 for n, v in rss.items()}))
+    return out
+
+
+def test_memory_figures_of_a_flat_process():
+    fig = memory_figures(_samples(0.0), 1000)["agent 1"]
+    assert fig["slope_mb_per_min"] == pytest.approx(0.0, abs=1e-9)
+    assert fig["growth_mb"] == 0.0 and fig["growth_pct"] == 0.0
+    assert fig["peak_rss_mb"] == pytest.approx((150_000 + 1024) / 1024)
+
+
+def test_memory_figures_recover_a_growth_rate_and_skip_the_start_up():
+    rate = 10.0  # [kB/s]
+    fig = memory_figures(_samples(rate), 1000)["server"]
+    assert fig["slope_mb_per_min"] == pytest.approx(rate * 60 / 1024, rel=1e-3)
+    # early = the sample at 10 % (t = 10 s), past the start-up jump; end = t = 100 s
+    assert fig["growth_mb"] == pytest.approx(rate * 90 / 1024, abs=1e-3)
+    assert fig["rss_early_mb"] == pytest.approx((250_000 + rate * 10) / 1024, abs=1e-3)
+    assert fig["growth_pct"] == pytest.approx(100 * fig["growth_mb"] / fig["rss_early_mb"])
+    assert fig["peak_rss_mb"] == pytest.approx(fig["rss_end_mb"] + 1.0, abs=1e-3)
+
+
+def test_memory_figures_of_a_run_that_ended_in_its_first_half_have_no_slope():
+    early_end = [s for s in _samples(10.0) if s.k < 500]
+    assert memory_figures(early_end, 1000)["server"]["slope_mb_per_min"] is None
+
+
+def test_memory_figures_keep_the_order_processes_appear_in():
+    assert list(memory_figures(_samples(1.0), 1000)) == ["server", "agent 1"]
+    assert memory_figures([], 1000) == {}
+
+
+def test_parse_status_reads_rss_and_peak_in_kb():
+    text = ("Name:\tpython\nVmPeak:\t 1000 kB\nVmHWM:\t  204800 kB\nVmRSS:\t  102400 kB\n"
+            "Threads:\t12\n")
+    assert parse_status(text) == {"VmHWM": 204800, "VmRSS": 102400}
+    assert parse_status("Name:\tpython\nState:\tZ (zombie)\n") == {}
+
+
+def test_series_bytes_per_step_counts_only_arrays_over_the_steps():
+    steps = 500
+    arrays = [np.zeros(steps), np.zeros((steps, 4, 6)), np.zeros(7), 3.0, np.zeros((2, steps))]
+    assert series_bytes_per_step(arrays, steps) == 8 * (1 + 24)
+
+
+def test_step_windows_lay_the_windows_on_the_running_sum_of_the_step_times():
+    us = np.r_[np.full(10_000, 3000.0), np.full(10_000, 6000.0)]  # 30 s at 3 ms, 60 s at 6 ms
+    assert step_windows(us, 30.0) == [3000.0, 6000.0, 6000.0]
+    assert step_windows([], 30.0) == []

@@ -1,0 +1,259 @@
+"""The container deployment (docker/), checked without a Docker engine.
+
+Every compose file is validated against the compose-spec JSON schema that check-jsonschema
+vendors; its cross-references (depends_on, volumes, build files) and its agent services are
+checked against topologies/ring4.yaml. The slow test runs the compose services' own command
+lines and environments as local processes on loopback (the router's host name and port are
+the only things replaced) and checks that the run gives `coop simulate`'s state_hash.
+"""
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from coop.scenario.topology import load_topology
+
+ROOT = Path(__file__).resolve().parents[2]
+DOCKER = ROOT / "docker"
+COMPOSE_FILES = sorted(DOCKER.glob("compose*.yaml"))
+MAIN_COMPOSE = DOCKER / "compose.yaml"
+ROUTER_IN_COMPOSE = "tcp/router:7447"
+ROUTER_LISTEN_IN_COMPOSE = "tcp/0.0.0.0:7447"
+_VAR = re.compile(r"\$\{(\w+)(?::-([^}]*))?\}")
+
+
+def _load(path: Path) -> dict:
+    return yaml.safe_load(path.read_text())  # resolves the x-coop anchors and << merges
+
+
+def _interpolate(value, env: dict[str, str]):
+    """Compose's ${VAR} / ${VAR:-default} interpolation (the subset these files use)."""
+    if isinstance(value, str):
+        return _VAR.sub(lambda m: env.get(m.group(1)) or (m.group(2) or ""), value)
+    if isinstance(value, list):
+        return [_interpolate(v, env) for v in value]
+    if isinstance(value, dict):
+        return {k: _interpolate(v, env) for k, v in value.items()}
+    return value
+
+
+def _agent_services(compose: dict) -> dict[str, dict]:
+    return {name: svc for name, svc in compose["services"].items()
+            if svc.get("command", [None])[0] == "agent"}
+
+
+def test_there_is_a_compose_file():
+    assert MAIN_COMPOSE in COMPOSE_FILES
+
+
+@pytest.mark.parametrize("path", COMPOSE_FILES, ids=lambda p: p.name)
+def test_compose_file_is_valid_against_the_compose_spec(path):
+    proc = subprocess.run([sys.executable, "-m", "check_jsonschema", "--builtin-schema",
+                           "vendor.compose-spec", str(path)], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+@pytest.mark.parametrize("path", COMPOSE_FILES, ids=lambda p: p.name)
+def test_compose_references_exist(path):
+    compose = _load(path)
+    services = compose["services"]
+    volumes = set(compose.get("volumes") or {})
+    for name, svc in services.items():
+        deps = svc.get("depends_on") or []
+        for dep in deps:  # a list or a mapping of service -> condition
+            assert dep in services, f"{name} depends on unknown service '{dep}'"
+            if isinstance(deps, dict) and deps[dep].get("condition") == "service_healthy":
+                assert "healthcheck" in services[dep], f"{name} waits for {dep}'s health"
+        for mount in svc.get("volumes") or []:
+            source = mount.split(":")[0] if isinstance(mount, str) else mount["source"]
+            if not source.startswith((".", "/", "~")):  # a named volume, not a bind mount
+                assert source in volumes, f"{name} mounts undeclared volume '{source}'"
+        build = svc.get("build")
+        if build:
+            context = (path.parent / build["context"]).resolve()
+            assert (context / build.get("dockerfile", "Dockerfile")).is_file(), name
+        health = svc.get("healthcheck")
+        if health:
+            assert health["test"][:3] == ["CMD", "coop", "health"], name
+
+
+def test_agent_services_are_the_topology_s_robots():
+    compose = _load(MAIN_COMPOSE)
+    agents = _agent_services(compose)
+    topologies = {svc["environment"]["COOP_TOPOLOGY"] for svc in agents.values()}
+    assert len(topologies) == 1, "every agent must use the same topology"
+    topology = load_topology(ROOT / topologies.pop())
+    ids = sorted(int(svc["environment"]["COOP_AGENT_ID"]) for svc in agents.values())
+    assert ids == sorted(topology.ids)
+    server = compose["services"]["server"]
+    assert server["environment"]["COOP_TOPOLOGY"] == agents["agent1"]["environment"][
+        "COOP_TOPOLOGY"]
+    for name, svc in [("server", server), *agents.items()]:
+        cmd = svc["command"]
+        scenario = cmd[1]
+        assert scenario == "case2", name
+        connect = (cmd[cmd.index("--connect") + 1] if "--connect" in cmd
+                   else svc["environment"]["COOP_CONNECT"])
+        assert connect == ROUTER_IN_COMPOSE, name
+        assert "runs" in " ".join(server.get("volumes", []))
+
+
+def test_sweep_profile_references_the_robustness_experiment():
+    services = _load(MAIN_COMPOSE)["services"]
+    sweeps = [s for s in services.values() if s.get("command", [None])[0] == "sweep"]
+    assert len(sweeps) == 1 and sweeps[0]["profiles"] == ["sweep"]
+    assert sweeps[0]["command"][1] == "experiments/robustness_case2.yaml"
+
+
+# ---- the compose command lines, run as local processes ------------------------------------------
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _argv_env(svc: dict, env: dict[str, str], router: str) -> tuple[list[str], dict[str, str]]:
+    """A compose service's command line and environment for a local process: the CLI entry
+    point for the image's ENTRYPOINT `coop`, the local router for the router host."""
+    swap = {ROUTER_IN_COMPOSE: router, ROUTER_LISTEN_IN_COMPOSE: router}
+    argv = [swap.get(a, a) for a in _interpolate(svc["command"], env)]
+    child_env = dict(os.environ)
+    for key, value in _interpolate(svc.get("environment") or {}, env).items():
+        child_env[key] = swap.get(str(value), str(value))
+    return [sys.executable, "-m", "cli", *argv], child_env
+
+
+def _healthcheck(svc: dict, env: dict[str, str], router: str) -> subprocess.CompletedProcess:
+    argv, child_env = _argv_env({"command": svc["healthcheck"]["test"][2:],
+                                 "environment": svc.get("environment")}, env, router)
+    if "--connect" in argv:
+        argv[argv.index("--connect") + 1] = router
+    return subprocess.run(argv, env=child_env, capture_output=True, text=True, timeout=60)
+
+
+def _wait_healthy(svc: dict, env: dict[str, str], router: str, proc: subprocess.Popen,
+                  logs: callable, attempts: int = 30) -> None:
+    """Run the service's healthcheck as compose would, until it passes (or the process dies)."""
+    for _ in range(attempts):
+        check = _healthcheck(svc, env, router)  # each attempt waits up to its --timeout
+        if check.returncode == 0:
+            return
+        assert proc.poll() is None, "process died before it was healthy\n" + logs()
+    pytest.fail(f"never healthy: {check.stderr}\n" + logs())
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except (ProcessLookupError, OSError):
+        return False
+
+
+@pytest.mark.slow
+def test_compose_command_lines_run_through_a_router_on_loopback(tmp_path):
+    """router, server and ring4's four agents with exactly the compose commands and
+    environments (COOP_SECONDS=1): every process is a Zenoh client of the router, the
+    healthchecks pass while the run waits to start, and the run ends with `coop simulate
+    case2 --seconds 1`'s state_hash and its run directory in runs/."""
+    compose = _load(MAIN_COMPOSE)
+    services = compose["services"]
+    router = f"tcp/127.0.0.1:{_free_port()}"
+    env = {"COOP_SECONDS": "1", "COOP_RUN": f"composetest{os.getpid()}"}
+    (tmp_path / "topologies").symlink_to(ROOT / "topologies")  # the image's WORKDIR /app
+    procs: dict[str, subprocess.Popen] = {}
+
+    def start(name: str) -> subprocess.Popen:
+        argv, child_env = _argv_env(services[name], env, router)
+        child_env["PYTHONPATH"] = str(ROOT)
+        log = (tmp_path / f"{name}.log").open("w")
+        procs[name] = subprocess.Popen(
+            argv, env=child_env, cwd=tmp_path, start_new_session=True,
+            stdin=subprocess.DEVNULL, stderr=log,
+            stdout=subprocess.PIPE if name == "server" else log, text=True)
+        return procs[name]
+
+    def logs() -> str:
+        return "\n".join(f"--- {n} ---\n{(tmp_path / f'{n}.log').read_text()[-3000:]}"
+                         for n in procs)
+
+    agents = sorted(_agent_services(compose))
+    try:
+        _wait_healthy(services["router"], env, router, start("router"), logs)
+        for name in agents[:-1]:  # these wait for the server: their tokens must be visible
+            _wait_healthy(services[name], env, router, start(name), logs)
+        _wait_healthy(services["server"], env, router, start("server"), logs)
+        missing = subprocess.run(
+            [sys.executable, "-m", "cli", "health", "--connect", router, "--run", env["COOP_RUN"],
+             "--id", "99", "--timeout", "1"], capture_output=True, text=True, timeout=60)
+        assert missing.returncode == 1 and "no liveliness token" in missing.stderr
+        start(agents[-1])
+        out, _ = procs["server"].communicate(timeout=600)
+        assert procs["server"].returncode == 0, logs()
+        distributed = json.loads(out.strip().splitlines()[-1])
+        for name in agents:
+            assert procs[name].wait(timeout=30) == 0, logs()
+    finally:
+        for proc in procs.values():
+            for sig in (signal.SIGTERM, signal.SIGKILL):
+                if proc.poll() is None:
+                    os.killpg(proc.pid, sig)
+                    try:
+                        proc.wait(5)
+                    except subprocess.TimeoutExpired:
+                        pass
+    assert not any(_alive(p.pid) for p in procs.values()), "a process outlived the test"
+    simulate = subprocess.run([sys.executable, "-m", "cli", "simulate", "case2", "--seconds", "1",
+                               "--json", "--no-record"], cwd=tmp_path, capture_output=True,
+                              text=True, timeout=600, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert simulate.returncode == 0, simulate.stderr
+    inprocess = json.loads(simulate.stdout)
+    assert distributed["steps"] == inprocess["steps"] == 1000
+    assert distributed["state_hash"] == inprocess["state_hash"]
+    run_dirs = list((tmp_path / "runs").glob("*-case2-server"))
+    assert len(run_dirs) == 1 and (run_dirs[0] / "summary.json").is_file(), logs()
+
+
+# ---- the CLI pieces the containers rely on -------------------------------------------------------
+def test_a_process_that_only_connects_is_a_zenoh_client():
+    """A router does not forward between peers attached to it, so `--connect ROUTER` alone
+    must make a client; with --listen too it stays a peer; the loopback layout is unchanged."""
+    import cli
+    from coop.wire.zenoh_transport import server_settings
+
+    assert cli._zenoh_settings(server_settings(), ["tcp/r:7447"], None, None).mode == "client"
+    both = cli._zenoh_settings(server_settings(), ["tcp/r:7447"], ["tcp/0.0.0.0:7448"], None)
+    assert both.mode == "peer"
+    assert cli._zenoh_settings(server_settings(), ["tcp/r:7447"], None, None,
+                               "peer").mode == "peer"
+    assert cli._zenoh_settings(server_settings(7000), None, None, None) == server_settings(7000)
+
+
+def test_agent_options_come_from_the_environment():
+    from typer.testing import CliRunner
+
+    import cli
+
+    result = CliRunner().invoke(cli.app, ["agent", "case2"], env={
+        "COOP_AGENT_ID": "9", "COOP_TOPOLOGY": str(ROOT / "topologies" / "line4.yaml")})
+    assert result.exit_code == 2
+    assert "agent id 9 is not in topology 'line4'" in result.output
+
+
+def test_health_fails_cleanly_without_a_router():
+    proc = subprocess.run([sys.executable, "-m", "cli", "health", "--connect",
+                           f"tcp/127.0.0.1:{_free_port()}", "--timeout", "0.5"],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert proc.returncode == 1
+    assert proc.stderr.startswith("unhealthy: no Zenoh router at tcp/127.0.0.1:")
+    assert len(proc.stderr.strip().splitlines()) == 1

@@ -1,0 +1,194 @@
+"""Link impairments (coop.wire.impairments): delay, loss and bursty loss decided at the receiver from
+a seed, the zero-order hold, and their effect on a run (exactness when off, determinism)."""
+
+import numpy as np
+import pytest
+
+from coop.core.config import validated
+from coop.run.inprocess import run_inprocess
+from coop.core.errors import ConfigError, TopologyError
+from coop.wire.impairments import (
+    HeldLink,
+    ImpairmentConfig,
+    LinkConfig,
+    LinkImpairment,
+    held_link,
+    link_generators,
+)
+from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, build_scenario
+from coop.scenario.topology import parse_topology
+
+
+def _link(cfg: dict, seed: int = 0, latency: int = 1, first: int = -1) -> HeldLink:
+    loss_rng, delay_rng = link_generators(seed, "estimate", 1, 2)
+    return HeldLink(LinkImpairment(LinkConfig.model_validate(cfg), loss_rng, delay_rng,
+                                   latency, first))
+
+
+def _used(link: HeldLink, steps: int, order=None) -> list[int]:
+    """Offer messages -1..steps-2 (in `order`, all before use) and use steps 0..steps-1."""
+    sent = list(range(-1, steps - 1)) if order is None else order
+    for s in sent:
+        link.offer(s, s)
+    return [link.use(k)[0] for k in range(steps)]
+
+
+def test_an_ideal_link_uses_the_previous_step():
+    link = _link({})
+    assert _used(link, 50) == list(range(-1, 49))
+    assert link.stats.delivered == 50 and link.stats.dropped == 0 and link.stats.age_max == 1
+
+
+@pytest.mark.parametrize("d", [1, 5, 17])
+def test_a_constant_delay_holds_the_estimate_of_step_k_minus_1_minus_d(d):
+    used = _used(_link({"delay_steps": d}), 60)
+    assert used == [max(-1, k - 1 - d) for k in range(60)]
+
+
+def test_a_lost_message_is_never_used_and_the_newest_usable_one_is_held():
+    cfg = {"loss": 0.4, "delay_steps": {"dist": "uniform", "low": 0, "high": 6}}
+    link = _link(cfg, seed=3)
+    used = _used(link, 400)
+    # Replay the decisions to know which messages were lost and when the others were usable.
+    imp = _link(cfg, seed=3).impairment
+    fate = {s: imp.fate(s) for s in range(0, 399)}
+    fate[-1] = 0
+    for k, s in enumerate(used):
+        assert fate[s] is not None and fate[s] <= k  # usable, never a lost one
+        newer = [t for t in range(s + 1, k) if fate[t] is not None and fate[t] <= k]
+        assert not newer, f"step {k}: held {s} while {newer} were usable"
+    assert used == sorted(used)  # the hold never goes back in time
+    assert 0.33 < link.stats.dropped / 399 < 0.47
+    assert link.stats.delivered + link.stats.dropped == 400
+
+
+def test_the_decision_does_not_depend_on_arrival_order():
+    cfg = {"loss": 0.2, "delay_steps": {"dist": "geometric", "p": 0.3, "max": 12}}
+    in_order = _used(_link(cfg, seed=7), 300)
+    shuffled = list(range(-1, 299))
+    np.random.default_rng(1).shuffle(shuffled)
+    assert _used(_link(cfg, seed=7), 300, shuffled) == in_order
+    assert _used(_link(cfg, seed=8), 300) != in_order  # and the seed matters
+
+
+def test_a_receiver_waits_until_every_message_that_could_be_usable_has_arrived():
+    link = _link({"delay_steps": 3})
+    link.offer(-1, "p")
+    assert link.ready(0) and not link.ready(1)
+    link.offer(1, "m1")  # 0 is still missing: its fate must be known before step 1
+    assert not link.ready(1)
+    link.offer(0, "m0")
+    assert link.ready(2)
+
+
+def test_loss_levels_share_their_random_numbers():
+    def lost(p):
+        imp = _link({"loss": p}, seed=11).impairment
+        return {s for s in range(2000) if imp.fate(s) is None}
+
+    assert lost(0.1) < lost(0.2) < lost(0.5)
+
+
+def test_gilbert_elliott_loss_comes_in_bursts():
+    imp = _link({"burst": {"p_good_to_bad": 0.02, "p_bad_to_good": 0.25}}, seed=5).impairment
+    lost = np.array([imp.fate(s) is None for s in range(20000)])
+    rate = lost.mean()
+    assert abs(rate - 0.02 / 0.27) < 0.02  # stationary probability of the bad state
+    edges = np.flatnonzero(np.diff(np.r_[0, lost.astype(int), 0]))
+    mean_burst = np.mean(edges[1::2] - edges[::2])
+    assert 3.0 < mean_burst < 5.0  # 1 / p_bad_to_good = 4
+    bernoulli = _link({"loss": rate}, seed=5).impairment
+    b = np.array([bernoulli.fate(s) is None for s in range(20000)])
+    eb = np.flatnonzero(np.diff(np.r_[0, b.astype(int), 0]))
+    assert np.mean(eb[1::2] - eb[::2]) < 1.2  # independent losses: isolated
+
+
+def test_sensing_and_command_links_start_with_step_0_and_no_latency():
+    link = held_link(ImpairmentConfig(sensing=LinkConfig(delay_steps=2)), "sensing", 0, 1, 0)
+    out = []
+    for k in range(6):
+        link.offer(k, k)
+        out.append(link.use(k)[0])
+    assert out == [0, 0, 0, 1, 2, 3]
+
+
+@pytest.mark.parametrize(("data", "field"), [
+    ({"default": {"loss": 1.5}}, "default.loss"),
+    ({"default": {"delay_steps": -1}}, "default"),
+    ({"default": {"delay_steps": {"dist": "uniform", "low": 5, "high": 2}}}, "default"),
+    ({"default": {"loss": 0.1, "burst": {"p_good_to_bad": 0.1, "p_bad_to_good": 0.5}}},
+     "default"),
+    ({"sensing": {"jitter": 1}}, "sensing.jitter"),
+    ({"links": [{"from": 1, "loss": 0.1}]}, "links.0.to"),
+])
+def test_config_errors_are_one_line_and_name_the_field(data, field):
+    with pytest.raises(ConfigError) as err:
+        validated(ImpairmentConfig, data, "exp.yaml: impairments")
+    text = str(err.value)
+    assert "\n" not in text and f"'{field}" in text, text
+
+
+def test_a_link_override_replaces_only_its_fields():
+    cfg = ImpairmentConfig.model_validate({"default": {"delay_steps": 4, "loss": 0.1},
+                                           "links": [{"from": 2, "to": 1, "loss": 0.5}]})
+    assert cfg.link(2, 1) == LinkConfig(delay_steps=4, loss=0.5)
+    assert cfg.link(1, 2) == LinkConfig(delay_steps=4, loss=0.1)
+
+
+def _ring(impairments):
+    return {"version": 1, "name": "r3", "agents": [{"id": 1, "robot": "ur5_base", "leader": True},
+                                                   {"id": 2, "robot": "ur5_base"},
+                                                   {"id": 3, "robot": "ur5_base"}],
+            "edges": [[1, 2], [2, 3]], "impairments": impairments}
+
+
+def test_topology_files_may_carry_impairments():
+    topo = parse_topology(_ring({"default": {"loss": 0.2}}), "t.yaml")
+    assert topo.impairments.default.loss == 0.2
+    with pytest.raises(TopologyError, match=r"t.yaml.*1->3 is not an edge"):
+        parse_topology(_ring({"links": [{"from": 1, "to": 3, "loss": 0.2}]}), "t.yaml")
+    with pytest.raises(TopologyError, match=r"t.yaml: impairments: field 'default.loss'"):
+        parse_topology(_ring({"default": {"loss": "high"}}), "t.yaml")
+
+
+# ---- effect on runs --------------------------------------------------------------------------
+def _opts(**kw) -> ScenarioOptions:
+    return ScenarioOptions(scenario="case2", topology=str(TOPOLOGY_DIR / "ring4.yaml"),
+                           seconds=0.3, **kw)
+
+
+def test_zero_delay_and_zero_loss_reproduce_the_unimpaired_run_exactly():
+    plain = run_inprocess(build_scenario(_opts())).summary
+    zero = ImpairmentConfig.model_validate({"default": {"delay_steps": 0, "loss": 0.0},
+                                            "sensing": {"loss": 0.0}, "command": {"loss": 0}})
+    explicit = run_inprocess(build_scenario(_opts(impairments=zero))).summary
+    assert explicit["state_hash"] == plain["state_hash"]
+    assert plain["estimate_age_mean"] == 1.0 and plain["messages_dropped"] == 0
+    assert plain["sensing_age_max"] == 0 and plain["torque_reused"] == 0
+
+
+def test_impaired_runs_are_reproducible_and_report_their_links():
+    imp = ImpairmentConfig.model_validate({
+        "default": {"delay_steps": {"dist": "uniform", "low": 0, "high": 8}, "loss": 0.2},
+        "links": [{"from": 2, "to": 1, "burst": {"p_good_to_bad": 0.05, "p_bad_to_good": 0.2},
+                   "loss": 0.0}],
+        "sensing": {"delay_steps": 1, "loss": 0.05}, "command": {"loss": 0.05}})
+    a = run_inprocess(build_scenario(_opts(impairments=imp))).summary
+    b = run_inprocess(build_scenario(_opts(impairments=imp))).summary
+    plain = run_inprocess(build_scenario(_opts())).summary
+    assert a["state_hash"] == b["state_hash"] != plain["state_hash"]
+    steps = a["steps"]
+    assert set(a["links"]) == {"2->1", "4->1", "1->2", "3->2", "2->3", "4->3", "1->4", "3->4"}
+    for link in a["links"].values():
+        assert link["delivered"] + link["dropped"] == steps
+        assert link["age_max"] >= 1
+    assert a["messages_dropped"] == sum(v["dropped"] for v in a["links"].values()) > 0
+    assert 1.0 < a["estimate_age_mean"] < a["estimate_age_max"] <= 8 + 1 + 60
+    assert a["command_dropped"] == a["torque_reused"] > 0
+    assert a["sensing_age_mean"] >= 1.0
+
+
+def test_a_link_override_must_name_an_edge():
+    imp = ImpairmentConfig.model_validate({"links": [{"from": 1, "to": 3, "loss": 0.1}]})
+    with pytest.raises(ConfigError, match="1->3 is not an edge"):
+        build_scenario(_opts(impairments=imp))

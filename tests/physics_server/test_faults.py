@@ -1,0 +1,143 @@
+"""Agent faults under the server's policies (physics_server.process): abort names the agent and
+the step; hold reuses the lost robot's last torque, a restarted `coop agent --rejoin` takes the
+robot back and the team converges again; an exception inside an agent's step is reported by
+name; wall-clock mode paces the steps and reports late commands and per-link latency.
+
+Real processes on loopback (slow); each test checks that no child outlives it.
+"""
+
+import os
+import signal
+import subprocess
+import time
+
+import pytest
+
+from coop.core.config import Gains, NoiseConfig
+from coop.run.launcher import RunFailed, agent_argv, free_port_block, run_distributed
+from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions
+
+pytestmark = pytest.mark.slow
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"
+    except (ProcessLookupError, OSError):
+        return False
+
+
+def _options(seconds: float, **kw) -> ScenarioOptions:
+    return ScenarioOptions(scenario="case2", topology=str(TOPOLOGY_DIR / "ring4.yaml"),
+                           seconds=seconds, **kw)
+
+
+def test_an_exception_in_an_agent_step_aborts_the_run_naming_agent_step_and_error():
+    pids = {}
+    with pytest.raises(RunFailed) as info:
+        run_distributed(_options(1.0), on_started=pids.update,
+                        agent_args={2: ["--fail-at-step", "300"]})
+    message = str(info.value)
+    assert "agent 2 failed at step 300" in message and "injected fault" in message, message
+    assert info.value.summary["steps"] == 300  # everything up to the fault is in the summary
+    assert not any(_alive(p) for p in pids.values())
+
+
+def test_hold_without_rejoin_aborts_after_the_hold_steps():
+    pids = {}
+
+    def kill_agent_3(k: int, _n: int) -> None:
+        if k >= 400 and _alive(pids[3]):
+            os.kill(pids[3], signal.SIGKILL)
+
+    with pytest.raises(RunFailed) as info:
+        run_distributed(_options(3.0), on_started=pids.update, progress=kill_agent_3,
+                        server_args=["--on-agent-loss", "hold", "--hold-steps", "300"])
+    message = str(info.value)
+    assert "agent 3 died at step" in message and "not back after 300 held steps" in message
+    summary = info.value.summary
+    (hold,) = summary["agent_holds"]
+    assert hold["agent"] == 3 and hold["to_step"] is None
+    assert summary["steps"] == hold["from_step"] + 301  # held 300 steps, aborted at the next
+    assert summary["torque_reused"] >= 300
+    assert not any(_alive(p) for p in pids.values())
+
+
+def test_a_killed_agent_restarted_with_rejoin_takes_its_robot_back_and_the_team_converges():
+    """Kill agent 3 at t = 2 s of case 2 (K_pi = 1, noise off), restart it with --rejoin: the
+    server holds robot 3's torque meanwhile, the new process re-initialises its estimates from
+    its neighbours, and by t = 10 s the team is converged again. Measured (16 s): the hold
+    lasts ~310 steps; final observer error 5.4e-3 (7.5e-4 without the fault), task 2.0e-3
+    (2.8e-4), force 0.06 N (0.11 N): the rejoined robot restarts its adaptation from its prior
+    and its estimates from its neighbours', so it converges again, more slowly. At 10 s:
+    observer 1.4e-2."""
+    opts = _options(10.0, gains=Gains(k_pi=1.0), noise=NoiseConfig(enabled=False))
+    port = free_port_block(5, start=7900)
+    run = f"rejoin{os.getpid()}"
+    pids, state = {}, {"restarted": None}
+
+    def kill_and_restart(k: int, _n: int) -> None:
+        if k >= 2000 and state["restarted"] is None:
+            os.kill(pids[3], signal.SIGKILL)
+            state["restarted"] = subprocess.Popen(
+                agent_argv(opts, 3, run, port, rejoin=True), stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    try:
+        summary = run_distributed(opts, port=port, run=run, on_started=pids.update,
+                                  progress=kill_and_restart,
+                                  server_args=["--on-agent-loss", "hold", "--hold-steps", "8000"])
+    finally:
+        if state["restarted"] is not None:
+            state["restarted"].wait(timeout=20)
+    assert state["restarted"].returncode == 0  # it finished with the team
+    (hold,) = summary["agent_holds"]
+    assert hold["agent"] == 3 and 2000 <= hold["from_step"] < hold["to_step"] < 10000
+    assert summary["steps"] == 10000 and summary["state_hash"] is not None
+    assert summary["torque_reused"] == hold["to_step"] - hold["from_step"]
+    assert summary["observer_error_final"] < 3e-2
+    assert summary["task_error_final"] < 5e-3
+    assert summary["internal_force_error_final"] < 1.0
+    assert not any(_alive(p) for p in pids.values())
+
+
+def test_realtime_mode_paces_the_steps_and_reports_latency_per_link():
+    """--realtime 0.25: 0.5 s simulated in ~2 s of wall time; every server <-> agent link has
+    its measured latency; late commands (if any) kept the previous torque and were counted."""
+    t0 = time.monotonic()
+    summary = run_distributed(_options(0.5), server_args=["--realtime", "0.25"])
+    wall = time.monotonic() - t0
+    assert summary["steps"] == 500 and summary["realtime"] == 0.25
+    assert summary["wall_s"] >= 0.5 / 0.25 * 0.98 and wall >= 2.0
+    assert set(summary["command_latency"]) == {f"server<->{i}" for i in (1, 2, 3, 4)}
+    for link in summary["command_latency"].values():
+        assert 0 < link["p50_ms"] <= link["p99_ms"]
+    assert summary["commands_late"] == sum(summary["commands_late_by_agent"].values())
+    assert summary["torque_reused"] == summary["commands_late"]
+
+
+def test_realtime_mode_faster_than_the_team_counts_late_commands_and_finishes():
+    """At 1 kHz real time the 4 Python agents on 2 cores cannot keep up (~3 ms per lockstep
+    step): the run is paced (no faster than real time), late commands keep the previous torque
+    and are counted, and the run ends normally."""
+    summary = run_distributed(_options(0.3), server_args=["--realtime", "1"])
+    assert summary["steps"] == 300 and summary["state_hash"] is not None
+    assert summary["commands_late"] > 0 and summary["torque_reused"] == summary["commands_late"]
+    assert summary["wall_s"] >= 0.3 * 0.98
+
+
+def test_a_hung_agent_is_lost_in_wall_clock_mode_too():
+    """Late is not lost: in wall-clock mode a command that misses its slot keeps the previous
+    torque, but an agent silent for the whole deadline (SIGSTOP) ends the run, named."""
+    pids = {}
+
+    def hang_agent_3(k: int, _n: int) -> None:
+        if k >= 300 and pids.get(3):
+            os.kill(pids.pop(3), signal.SIGSTOP)
+
+    with pytest.raises(RunFailed) as info:
+        run_distributed(_options(5.0), on_started=pids.update, progress=hang_agent_3,
+                        deadline=1.0, server_args=["--realtime", "0.2"])
+    assert "agent 3 sent no command for 1 s" in str(info.value), str(info.value)
