@@ -6,23 +6,23 @@
     tau          = Y(q, q_dot, q_sigma_dot, q_sigma_ddot) pi_hat + k_q s + Delta_tau   (24)
     pi_hat_dot   = K_pi^-1 Y^T s,  K_pi = k_pi I                           (25)
 
-On the second line. The paper's (26) (garbled) and NOTES write
+On the second line. The paper's (26) (garbled) and docs/NOTES.md write
 q_sigma_ddot = J^+ (v_ref_dot - J_dot q_sigma_dot) + q_n_ddot. That vector satisfies the
 differentiated task constraint J q_sigma_ddot = v_ref_dot - J_dot q_sigma_dot only if
 J q_n_ddot = 0, which is false: differentiating J q_n_dot = 0 gives J q_n_ddot = -J_dot q_n_dot.
 Even with that fixed, its null-space component misses (I - J^+ J) J^+_dot v_ref. The exact
-derivative differs from the NOTES form by
+derivative differs from the docs/NOTES.md form by
 
     (I - J^+ J) J_dot^T (J J^T)^{-1} v_ref + J^+ J_dot q_n_dot,
 
 and the stability proof needs the exact one (s_dot = q_sigma_ddot - q_ddot). The exact form used
 here also satisfies J q_sigma_ddot = v_ref_dot - J_dot q_sigma_dot, since J J^+_dot = -J_dot J^+.
-tests/test_adaptive.py checks both statements against finite differences.
+tests/agents/test_adaptive.py checks both statements against finite differences.
 
 J is whatever Jacobian maps q_dot to the velocity in which v_ref is expressed (the analytic one in
-the controller, NOTES "Symbols"); these functions do not care which. All are allocation-light
-vector expressions, called once per control step; products use ndarray.dot (~1 us on these sizes
-against ~2 us for the @ operator).
+the controller, docs/NOTES.md "Symbols"); these functions do not care which. All are
+allocation-light vector expressions, called once per control step; products use ndarray.dot
+(~1 us on these sizes against ~2 us for the @ operator).
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ operation on these small arrays): constants are formed once in `Agent.__init__`,
 estimates enter only through their sums, and the estimator states are replaced, never written in
 place, so that the published estimate and the telemetry share them without copies.
 
-Representations (NOTES.md): x_i = [p; ZYX angles]; v_ref, u_f, J are analytic. Measured
+Representations (docs/NOTES.md): x_i = [p; ZYX angles]; v_ref, u_f, J are analytic. Measured
 wrenches arrive as world-frame [f; m] at the tool point, are shifted to the controlled frame's
 origin (the tool in case 1, the object point p_o in case 2) and used there in geometric form:
 J^T h_A = J_geo^T h_geo, so the torque is the same in either.
@@ -43,7 +43,6 @@ from agents.adaptive import (
 )
 from agents.kinematics import EndEffectorKinematics, EndEffectorState, shift_wrench
 from agents.linalg import right_pinv, right_pinv_dot
-from coop.core.types import BasePose
 from agents.model import add_offset_frame, build_model, tool_frame_id
 from agents.nullspace import joint_limits, null_space_velocity_from_limits
 from agents.observer import observer_rate_from_sum
@@ -58,6 +57,7 @@ from agents.tasks import pseudo_inverse
 from coop.core.config import Gains
 from coop.core.errors import ConfigError, NumericalFault
 from coop.core.robots import get_robot_type
+from coop.core.types import BasePose
 
 POSE = 6  # p: size of x_i
 
@@ -93,8 +93,10 @@ class AgentConfig:
 
     def __post_init__(self):
         if self.control not in ("kinematic", "interaction"):
-            raise ConfigError(f"agent {self.agent_id}: unknown control mode '{self.control}' "
-                              "(valid: kinematic, interaction)")
+            raise ConfigError(
+                f"agent {self.agent_id}: unknown control mode '{self.control}' "
+                "(valid: kinematic, interaction)"
+            )
 
 
 @dataclass(frozen=True)
@@ -130,17 +132,19 @@ class Agent:
         if cfg.T_tool_frame is not None:
             fid = add_offset_frame(self.model, "controlled_frame", cfg.T_tool_frame)
         self.kin = EndEffectorKinematics(self.model, fid, cfg.phi_reference)
-        T_frame_tool = (pin.SE3.Identity() if cfg.T_tool_frame is None
-                        else cfg.T_tool_frame.inverse())
+        T_frame_tool = (
+            pin.SE3.Identity() if cfg.T_tool_frame is None else cfg.T_tool_frame.inverse()
+        )
         self._p_frame_tool = T_frame_tool.translation.copy()
         self.regressor = SlotineLiRegressor(self.model)
-        self.limits = joint_limits(self.model.lowerPositionLimit, self.model.upperPositionLimit,
-                                   rt.arm_mask)
+        self.limits = joint_limits(
+            self.model.lowerPositionLimit, self.model.upperPositionLimit, rt.arm_mask
+        )
         g = cfg.gains
         self.J_sigma = np.asarray(cfg.J_sigma, float)
         self.J_sigma_pinv = pseudo_inverse(self.J_sigma)
         i0 = cfg.index * POSE
-        self._task_rows = self.J_sigma_pinv[i0:i0 + POSE].copy()  # Gamma_i J_sigma^+
+        self._task_rows = self.J_sigma_pinv[i0 : i0 + POSE].copy()  # Gamma_i J_sigma^+
         self._k_sigma_J_sigma = g.k_sigma * self.J_sigma
         self.pi_true = parameter_vector(self.model, rt.damping)
         self._pi_true_norm = float(np.linalg.norm(self.pi_true))
@@ -151,8 +155,11 @@ class Agent:
         # Priors. Robot i knows its own start pose; of the others it knows only the plan of the
         # work-cell, wrong by `prior_error` (so x_tilde*(0) != 0, as in the paper); the task
         # reference is assumed to hold still at the prior (zeta_hat = k_sigma sigma(x_hat)).
-        x0 = EndEffectorKinematics(self.model, fid, cfg.phi_reference).update(
-            cfg.q_start, np.zeros(self.model.nv)).x
+        x0 = (
+            EndEffectorKinematics(self.model, fid, cfg.phi_reference)
+            .update(cfg.q_start, np.zeros(self.model.nv))
+            .x
+        )
         x_prior = np.array(cfg.x_prior, dtype=float).reshape(cfg.n_agents, POSE)
         x_prior = x_prior + rng.normal(0.0, cfg.prior_error, x_prior.shape)
         x_prior[cfg.index] = x0
@@ -171,11 +178,18 @@ class Agent:
 
     def estimate(self) -> EstimateOut:
         """The estimates this robot would publish now (before its first step: the priors)."""
-        return EstimateOut(self.x_hat.copy(), self.ref.zeta_hat.copy(),
-                           self.ref.zeta_hat_dot.copy())
+        return EstimateOut(
+            self.x_hat.copy(), self.ref.zeta_hat.copy(), self.ref.zeta_hat_dot.copy()
+        )
 
-    def step(self, k: int, q: np.ndarray, q_dot: np.ndarray, wrench_tool: np.ndarray,
-             neighbours: Sequence[EstimateOut]) -> tuple[np.ndarray, EstimateOut, Telemetry]:
+    def step(
+        self,
+        k: int,
+        q: np.ndarray,
+        q_dot: np.ndarray,
+        wrench_tool: np.ndarray,
+        neighbours: Sequence[EstimateOut],
+    ) -> tuple[np.ndarray, EstimateOut, Telemetry]:
         """One control period.
 
         Args:
@@ -200,13 +214,30 @@ class Agent:
         leader_ref = None
         if cfg.reference is not None:
             leader_ref = zeta_reference(*cfg.reference(k * dt), g.k_sigma)
-        u_zeta = reference_input_from_sums(ref, zeta_hat_sum, zeta_hat_dot_sum, n_neighbours,
-                                           leader_ref, g.k1, g.k2, g.boundary_layer)
+        u_zeta = reference_input_from_sums(
+            ref,
+            zeta_hat_sum,
+            zeta_hat_dot_sum,
+            n_neighbours,
+            leader_ref,
+            g.k1,
+            g.k2,
+            g.boundary_layer,
+        )
 
         # Layer 1: the state observer and the task-space reference velocity.
         x_hat_dot, gamma_hat = observer_rate_from_sum(
-            self.x_hat, x_hat_sum, n_neighbours, cfg.index, ee.x, ref.zeta_hat, self.J_sigma,
-            self.J_sigma_pinv, g.k_o, g.k_sigma)
+            self.x_hat,
+            x_hat_sum,
+            n_neighbours,
+            cfg.index,
+            ee.x,
+            ref.zeta_hat,
+            self.J_sigma,
+            self.J_sigma_pinv,
+            g.k_o,
+            g.k_sigma,
+        )
         gamma_hat_dot = ref.zeta_hat_dot - self._k_sigma_J_sigma.dot(x_hat_dot)
         v_task = self._task_rows.dot(gamma_hat)
         v_task_dot = self._task_rows.dot(gamma_hat_dot)
@@ -219,13 +250,15 @@ class Agent:
         interacting = cfg.control == "interaction"
         u_f = self.force_integral.u_f
         if interacting:
-            momentum = interaction.object_momentum(cfg.object_mass, self.object_inertia, ee.R,
-                                                   ee.twist)
+            momentum = interaction.object_momentum(
+                cfg.object_mass, self.object_inertia, ee.R, ee.twist
+            )
             if self.momentum_observer is None:
                 self.momentum_observer = interaction.momentum_observer_init(momentum)
             else:
                 self.momentum_observer = interaction.momentum_observer_step(
-                    self.momentum_observer, momentum, h_geo, self.w_gravity, g.k_momentum, dt)
+                    self.momentum_observer, momentum, h_geo, self.w_gravity, g.k_momentum, dt
+                )
             theta = self.momentum_observer.theta
             h_int_hat = interaction.internal_wrench_estimate(h_geo, theta, cfg.n_agents)
             h_int_err = cfg.h_int_d - h_int_hat
@@ -240,20 +273,22 @@ class Agent:
         # Layer 2: reference joint motion, the regressor and the torque.
         J_pinv = right_pinv(ee.J)
         J_pinv_dot = right_pinv_dot(ee.J, J_pinv, ee.J_dot)
-        qn_dot, qn_ddot = null_space_velocity_from_limits(ee.J, J_pinv, ee.J_dot, J_pinv_dot, q,
-                                                          q_dot, self.limits, g.k_n)
+        qn_dot, qn_ddot = null_space_velocity_from_limits(
+            ee.J, J_pinv, ee.J_dot, J_pinv_dot, q, q_dot, self.limits, g.k_n
+        )
         q_sigma_dot = reference_joint_velocity(J_pinv, v_ref, qn_dot)
-        q_sigma_ddot = reference_joint_acceleration(J_pinv, J_pinv_dot, v_ref, v_ref_dot,
-                                                    qn_ddot)
+        q_sigma_ddot = reference_joint_acceleration(J_pinv, J_pinv_dot, v_ref, v_ref_dot, qn_ddot)
         s = q_sigma_dot - q_dot
         Y = self.regressor(q, q_dot, q_sigma_dot, q_sigma_ddot)
         if interacting:
             kappa_i = interaction.kappa(v_task - ee.x_dot, h_int_err, u_f, g.k_f, s, g.eps)
-            wrench = interaction.interaction_wrench(h_geo, theta, cfg.n_agents, cfg.h_int_d,
-                                                    g.k_f, u_f)
+            wrench = interaction.interaction_wrench(
+                h_geo, theta, cfg.n_agents, cfg.h_int_d, g.k_f, u_f
+            )
             delta_tau = ee.J_geo.T.dot(wrench) + kappa_i * s
-            self.force_integral = interaction.force_integral_step(self.force_integral,
-                                                                  h_int_err, g.k_f, dt)
+            self.force_integral = interaction.force_integral_step(
+                self.force_integral, h_int_err, g.k_f, dt
+            )
         else:
             kappa_i = 0.0
             delta_tau = ee.J_geo.T.dot(h_geo)
@@ -261,46 +296,83 @@ class Agent:
 
         pi_deviation = self.pi_hat - self.pi_true
         telemetry = Telemetry(
-            x_hat=self.x_hat, zeta_hat=ref.zeta_hat, h_int_hat=h_int_hat,
-            u_f=self.force_integral.u_f, kappa=float(kappa_i),
+            x_hat=self.x_hat,
+            zeta_hat=ref.zeta_hat,
+            h_int_hat=h_int_hat,
+            u_f=self.force_integral.u_f,
+            kappa=float(kappa_i),
             pi_error=math.sqrt(float(pi_deviation.dot(pi_deviation))) / self._pi_true_norm,
-            s_norm=math.sqrt(float(s.dot(s))))
+            s_norm=math.sqrt(float(s.dot(s))),
+        )
 
         # Integrate the estimators for t_k+1 (new arrays: the telemetry holds the old ones).
         self.pi_hat = adapt_parameters(self.pi_hat, Y, s, g.k_pi, dt)
         self.x_hat = self.x_hat + dt * x_hat_dot
         self.ref = reference_step(ref, u_zeta, dt)
         estimate = EstimateOut(self.x_hat, self.ref.zeta_hat, self.ref.zeta_hat_dot)
-        screen = np.concatenate((tau, self.x_hat, self.ref.zeta_hat, self.ref.zeta_hat_dot,
-                                 h_int_hat, self.force_integral.u_f, self.pi_hat))
+        screen = np.concatenate(
+            (
+                tau,
+                self.x_hat,
+                self.ref.zeta_hat,
+                self.ref.zeta_hat_dot,
+                h_int_hat,
+                self.force_integral.u_f,
+                self.pi_hat,
+            )
+        )
         # NaN or inf anywhere (or a value above ~1e154, whose square overflows: the norms in
         # the telemetry overflow there too, and a message cannot carry them)
-        if not math.isfinite(screen.dot(screen) + kappa_i + telemetry.s_norm
-                             + telemetry.pi_error):
-            self._raise_if_not_finite(k, q, q_dot, wrench_tool, neighbours, {
-                "h_int_hat": h_int_hat, "u_f": self.force_integral.u_f, "kappa": kappa_i,
-                "tau": tau, "s_norm": telemetry.s_norm, "x_hat": self.x_hat,
-                "zeta_hat": self.ref.zeta_hat, "zeta_hat_dot": self.ref.zeta_hat_dot,
-                "pi_hat": self.pi_hat, "pi_error": telemetry.pi_error})
+        if not math.isfinite(screen.dot(screen) + kappa_i + telemetry.s_norm + telemetry.pi_error):
+            self._raise_if_not_finite(
+                k,
+                q,
+                q_dot,
+                wrench_tool,
+                neighbours,
+                {
+                    "h_int_hat": h_int_hat,
+                    "u_f": self.force_integral.u_f,
+                    "kappa": kappa_i,
+                    "tau": tau,
+                    "s_norm": telemetry.s_norm,
+                    "x_hat": self.x_hat,
+                    "zeta_hat": self.ref.zeta_hat,
+                    "zeta_hat_dot": self.ref.zeta_hat_dot,
+                    "pi_hat": self.pi_hat,
+                    "pi_error": telemetry.pi_error,
+                },
+            )
         return tau, estimate, telemetry
 
-    def _raise_if_not_finite(self, k: int, q: np.ndarray, q_dot: np.ndarray,
-                             wrench_tool: np.ndarray, neighbours: Sequence[EstimateOut],
-                             outputs: dict[str, np.ndarray | float]) -> None:
+    def _raise_if_not_finite(
+        self,
+        k: int,
+        q: np.ndarray,
+        q_dot: np.ndarray,
+        wrench_tool: np.ndarray,
+        neighbours: Sequence[EstimateOut],
+        outputs: dict[str, np.ndarray | float],
+    ) -> None:
         """NumericalFault naming the first non-finite quantity of step k, inputs first; nothing
         if all are finite (the screen's dot product overflowed on huge but finite values)."""
         named: list[tuple[str, np.ndarray | float]] = [
-            ("q (sensed)", q), ("q_dot (sensed)", q_dot), ("wrench (sensed)", wrench_tool)]
+            ("q (sensed)", q),
+            ("q_dot (sensed)", q_dot),
+            ("wrench (sensed)", wrench_tool),
+        ]
         for j, e in zip(self.cfg.neighbours, neighbours, strict=False):
-            named += [(f"x_hat from robot {j}", e.x_hat), (f"zeta_hat from robot {j}", e.zeta_hat),
-                      (f"zeta_hat_dot from robot {j}", e.zeta_hat_dot)]
+            named += [
+                (f"x_hat from robot {j}", e.x_hat),
+                (f"zeta_hat from robot {j}", e.zeta_hat),
+                (f"zeta_hat_dot from robot {j}", e.zeta_hat_dot),
+            ]
         named += list(outputs.items())
         for name, value in named:
             if not np.all(np.isfinite(value)):
                 raise NumericalFault(f"robot {self.cfg.agent_id}: non-finite {name} at step {k}")
 
-    def rejoin(self, q: np.ndarray, q_dot: np.ndarray,
-               neighbours: Sequence[EstimateOut]) -> None:
+    def rejoin(self, q: np.ndarray, q_dot: np.ndarray, neighbours: Sequence[EstimateOut]) -> None:
         """Re-initialise the estimators of a controller that joins a running team (a restarted
         process has lost its own) from its neighbours' newest estimates: x_hat and the task
         reference estimate are the neighbours' mean, with its own x_i as sensed; pi_hat keeps
@@ -309,15 +381,18 @@ class Agent:
             raise ValueError(f"agent {self.cfg.agent_id}: cannot rejoin without neighbours")
         x_hat = np.mean([e.x_hat for e in neighbours], axis=0)
         i0 = self.cfg.index * POSE
-        x_hat[i0:i0 + POSE] = self.kin.update(q, q_dot).x
+        x_hat[i0 : i0 + POSE] = self.kin.update(q, q_dot).x
         self.x_hat = x_hat
-        self.ref = ReferenceState(np.mean([e.zeta_hat for e in neighbours], axis=0),
-                                  np.mean([e.zeta_hat_dot for e in neighbours], axis=0))
+        self.ref = ReferenceState(
+            np.mean([e.zeta_hat for e in neighbours], axis=0),
+            np.mean([e.zeta_hat_dot for e in neighbours], axis=0),
+        )
         self.momentum_observer = None
         self.force_integral = interaction.ForceIntegralState(u_f=np.zeros(POSE))
 
-    def _neighbour_sums(self, neighbours: Sequence[EstimateOut]
-                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _neighbour_sums(
+        self, neighbours: Sequence[EstimateOut]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """sum_j x_hat^j, sum_j zeta_hat_j and sum_j zeta_hat_dot_j over the neighbours (zeros
         without neighbours): all that layers 0 and 1 need of them (a_ij = 1). Read-only."""
         if not neighbours:
@@ -336,8 +411,13 @@ class Agent:
 
     def state_bytes(self) -> bytes:
         """Every number of this controller's state, for the run's state hash."""
-        parts = [self.x_hat, self.ref.zeta_hat, self.ref.zeta_hat_dot, self.pi_hat,
-                 self.force_integral.u_f]
+        parts = [
+            self.x_hat,
+            self.ref.zeta_hat,
+            self.ref.zeta_hat_dot,
+            self.pi_hat,
+            self.force_integral.u_f,
+        ]
         if self.momentum_observer is not None:
             mo = self.momentum_observer
             parts += [mo.integral, mo.theta, mo.momentum0]

@@ -10,7 +10,8 @@ p_o_dot = sum_j h_j + w_gravity with w_gravity = [m_o g; 0] (the angular momentu
 centre of mass changes only by the applied moments), so the term alpha of (36) reduces to
 gravity; in Euler-angle coordinates it would not. A controller whose Jacobian J_i is analytic
 (Euler-angle rates) maps a wrench from this module to its dual with blkdiag(I_3, T(phi)^T)
-before forming J_i^T h (NOTES "Symbols"); that conversion lives with the kinematics, not here.
+before forming J_i^T h (docs/NOTES.md "Symbols"); that conversion lives with the kinematics,
+not here.
 
 With G = [I_6 ... I_6] (virtual-stick frames, Assumption 3.4), G^+ = (1/N) [I; ...; I] and
     h_int_i = h_i - (1/N) sum_j h_j                                          (34)

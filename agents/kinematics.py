@@ -6,7 +6,7 @@ origin). With omega = T(phi) phi_dot, the analytic Jacobian is J = E J_g, E = bl
 and its time derivative J_dot = E_dot J_g + E J_g_dot, E_dot = blkdiag(0, -T^-1 T_dot T^-1).
 
 Wrenches dual to x_dot (analytic) and to the twist (geometric) are related by
-h_A = blkdiag(I_3, T^T) h_geo, so that J^T h_A = J_g^T h_geo (NOTES.md).
+h_A = blkdiag(I_3, T^T) h_geo, so that J^T h_A = J_g^T h_geo (docs/NOTES.md).
 """
 
 from __future__ import annotations
@@ -95,8 +95,9 @@ class EndEffectorKinematics:
         J = E.dot(J_geo)
         J_dot = E.dot(J_geo_dot) + E_dot.dot(J_geo)
         x = np.concatenate((T_world_frame[:3, 3], phi))
-        return EndEffectorState(x=x, x_dot=x_dot, J=J, J_dot=J_dot, J_geo=J_geo, twist=twist,
-                                R=R, E=E, E_dot=E_dot)
+        return EndEffectorState(
+            x=x, x_dot=x_dot, J=J, J_dot=J_dot, J_geo=J_geo, twist=twist, R=R, E=E, E_dot=E_dot
+        )
 
 
 def analytic_wrench(h_geo: np.ndarray, T: np.ndarray) -> np.ndarray:
@@ -119,7 +120,13 @@ def shift_wrench(h: np.ndarray, from_point: np.ndarray, to_point: np.ndarray) ->
     m_to = m_from + r x f, r = from_point - to_point (in floats: np.cross costs ~45 us here)."""
     f_x, f_y, f_z, m_x, m_y, m_z = np.asarray(h, dtype=float).tolist()
     r_x, r_y, r_z = (np.asarray(from_point, dtype=float) - to_point).tolist()
-    return np.array([f_x, f_y, f_z,
-                     m_x + r_y * f_z - r_z * f_y,
-                     m_y + r_z * f_x - r_x * f_z,
-                     m_z + r_x * f_y - r_y * f_x])
+    return np.array(
+        [
+            f_x,
+            f_y,
+            f_z,
+            m_x + r_y * f_z - r_z * f_y,
+            m_y + r_z * f_x - r_x * f_z,
+            m_z + r_x * f_y - r_y * f_x,
+        ]
+    )

@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from coop.core.types import BasePose
 from coop.core.robots import TOOL_LINK, RobotType, get_robot_type
+from coop.core.types import BasePose
 
 
 def base_se3(base: BasePose) -> pin.SE3:
@@ -43,14 +43,26 @@ def add_offset_frame(model: pin.Model, name: str, T_tool_frame: pin.SE3) -> int:
     """Add a frame rigidly attached to the tool (e.g. the 'virtual stick' to the object point
     p_o, Assumption 3.4) and return its id."""
     tool = model.frames[tool_frame_id(model)]
-    frame = pin.Frame(name, tool.parentJoint, tool_frame_id(model),
-                      tool.placement * T_tool_frame, pin.FrameType.OP_FRAME)
+    frame = pin.Frame(
+        name,
+        tool.parentJoint,
+        tool_frame_id(model),
+        tool.placement * T_tool_frame,
+        pin.FrameType.OP_FRAME,
+    )
     return model.addFrame(frame)
 
 
-def solve_ik(model: pin.Model, frame_id: int, target: pin.SE3, q0: np.ndarray,
-             active: np.ndarray, iterations: int = 500, tol: float = 1e-10,
-             damping: float = 1e-6) -> np.ndarray:
+def solve_ik(
+    model: pin.Model,
+    frame_id: int,
+    target: pin.SE3,
+    q0: np.ndarray,
+    active: np.ndarray,
+    iterations: int = 500,
+    tol: float = 1e-10,
+    damping: float = 1e-6,
+) -> np.ndarray:
     """Damped least-squares inverse kinematics of `frame_id` to `target`, moving only the joints
     where `active` is True, within the model's position limits. Raises ValueError if the pose is
     not reached to `tol` (norm of the SE3 log error)."""

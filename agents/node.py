@@ -32,7 +32,15 @@ from agents.controller import POSE, Agent, EstimateOut
 from coop.core.errors import CoopError, SchemaError
 from coop.wire import keys
 from coop.wire.impairments import FIRST_STEP, NO_IMPAIRMENTS, HeldLink, ImpairmentConfig, held_link
-from coop.wire.messages import SERVER_ID, Command, Estimate, Final, Sensing, check_sizes, drop_counts
+from coop.wire.messages import (
+    SERVER_ID,
+    Command,
+    Estimate,
+    Final,
+    Sensing,
+    check_sizes,
+    drop_counts,
+)
 from coop.wire.transport import Transport
 
 
@@ -45,9 +53,15 @@ class AgentNode:
     estimate out. `poll()` does whatever the inbox allows and returns the steps it completed.
     `impairments` and `seed` decide what each incoming link lets it use (coop.wire.impairments)."""
 
-    def __init__(self, agent: Agent, transport: Transport, run: str,
-                 impairments: ImpairmentConfig = NO_IMPAIRMENTS, seed: int = 0,
-                 joining: bool = False):
+    def __init__(
+        self,
+        agent: Agent,
+        transport: Transport,
+        run: str,
+        impairments: ImpairmentConfig = NO_IMPAIRMENTS,
+        seed: int = 0,
+        joining: bool = False,
+    ):
         self.agent = agent
         self.id = agent.cfg.agent_id
         self.neighbours = agent.cfg.neighbours
@@ -55,16 +69,21 @@ class AgentNode:
         self.run = run
         self.dropped: Counter[str] = Counter()  # messages dropped, per reason (DROP_REASONS)
         e = agent.estimate()
-        self._estimate_sizes = {"x_hat": e.x_hat.size, "zeta_hat": e.zeta_hat.size,
-                                "zeta_hat_dot": e.zeta_hat_dot.size}
+        self._estimate_sizes = {
+            "x_hat": e.x_hat.size,
+            "zeta_hat": e.zeta_hat.size,
+            "zeta_hat_dot": e.zeta_hat_dot.size,
+        }
         self._sensing_sizes = {"q": agent.model.nq, "q_dot": agent.model.nv, "wrench": POSE}
         self._sensing = transport.subscribe(keys.sensing_key(run, self.id))
-        self._estimates = {j: transport.subscribe(keys.estimate_key(run, j))
-                           for j in self.neighbours}
+        self._estimates = {
+            j: transport.subscribe(keys.estimate_key(run, j)) for j in self.neighbours
+        }
         self._estimate_key = keys.estimate_key(run, self.id)
         self._command_key = keys.command_key(run, self.id)
         self.links: dict[int, HeldLink] = {
-            j: held_link(impairments, "estimate", seed, self.id, j) for j in self.neighbours}
+            j: held_link(impairments, "estimate", seed, self.id, j) for j in self.neighbours
+        }
         self._sensing_queue: deque[Sensing] = deque()
         self.step_us: list[float] = []
         self.k = -1  # the last step taken
@@ -93,8 +112,9 @@ class AgentNode:
         return all(link.ready(0) for link in self.links.values())
 
     def _publish_estimate(self, k: int, e: EstimateOut) -> None:
-        msg = Estimate(sender=self.id, step=k, x_hat=e.x_hat, zeta_hat=e.zeta_hat,
-                       zeta_hat_dot=e.zeta_hat_dot)
+        msg = Estimate(
+            sender=self.id, step=k, x_hat=e.x_hat, zeta_hat=e.zeta_hat, zeta_hat_dot=e.zeta_hat_dot
+        )
         self.transport.publish(self._estimate_key, msg.encode())
 
     def _receive(self) -> None:
@@ -137,15 +157,15 @@ class AgentNode:
         (agents.process): their copies are not counted."""
         msg = Estimate.decode(payload)
         if msg.sender != j:
-            raise SchemaError(f"estimate on agent {j}'s key claims sender {msg.sender}",
-                              "sender")
+            raise SchemaError(f"estimate on agent {j}'s key claims sender {msg.sender}", "sender")
         check_sizes(msg, self._estimate_sizes)
         s, priors = msg.step, FIRST_STEP["estimate"]
         if s < priors:
             raise SchemaError(f"estimate of agent {j} for step {s}", "stale")
         if not self._joining and s > self.k + 1:
-            raise SchemaError(f"estimate of agent {j} for step {s}, this robot's last step is "
-                              f"{self.k}", "future")
+            raise SchemaError(
+                f"estimate of agent {j} for step {s}, this robot's last step is {self.k}", "future"
+            )
         if not self.links[j].offer(s, msg) and s != priors:
             raise SchemaError(f"estimate of agent {j} for step {s}: already received", "stale")
 
@@ -157,8 +177,10 @@ class AgentNode:
             k = sensing.step
             rejoining = self._joining
             if not rejoining and self.id in sensing.held:
-                raise AgentHeldOut(f"agent {self.id}: the server holds this robot at step {k} "
-                                   "(it was lost); restart it with --rejoin")
+                raise AgentHeldOut(
+                    f"agent {self.id}: the server holds this robot at step {k} "
+                    "(it was lost); restart it with --rejoin"
+                )
             if rejoining:
                 if self.id in sensing.held:  # the server does not count this robot yet
                     self._sensing_queue.popleft()
@@ -186,14 +208,25 @@ class AgentNode:
                 self._joining = False
             self.k = k
             t0 = time.perf_counter()
-            tau, estimate, tel = self.agent.step(k, sensing.q, sensing.q_dot, sensing.wrench,
-                                                 neighbours)
+            tau, estimate, tel = self.agent.step(
+                k, sensing.q, sensing.q_dot, sensing.wrench, neighbours
+            )
             self.step_us.append((time.perf_counter() - t0) * 1e6)
             self._publish_estimate(k, estimate)
-            cmd = Command(sender=self.id, step=k, tau=tau, x_hat=tel.x_hat, zeta_hat=tel.zeta_hat,
-                          h_int_hat=tel.h_int_hat, u_f=tel.u_f, kappa=tel.kappa,
-                          pi_error=tel.pi_error, s_norm=tel.s_norm, estimate_step=used,
-                          estimate_dropped=dropped)
+            cmd = Command(
+                sender=self.id,
+                step=k,
+                tau=tau,
+                x_hat=tel.x_hat,
+                zeta_hat=tel.zeta_hat,
+                h_int_hat=tel.h_int_hat,
+                u_f=tel.u_f,
+                kappa=tel.kappa,
+                pi_error=tel.pi_error,
+                s_norm=tel.s_norm,
+                estimate_step=used,
+                estimate_dropped=dropped,
+            )
             self.transport.publish(self._command_key, cmd.encode())
             done += 1
         return done
@@ -202,7 +235,12 @@ class AgentNode:
         """The end-of-run report: state bytes, counters, step times, each link's statistics."""
         us = np.asarray(self.step_us) if self.step_us else np.zeros(1)
         stats = [self.links[j].stats.as_array() for j in self.neighbours]
-        return Final(sender=self.id, step=self.steps_done - 1, state=self.agent.state_bytes(),
-                     step_us_median=float(np.median(us)), step_us_p99=float(np.percentile(us, 99)),
-                     link_stats=np.concatenate(stats) if stats else np.zeros(0),
-                     dropped=drop_counts(self.dropped))
+        return Final(
+            sender=self.id,
+            step=self.steps_done - 1,
+            state=self.agent.state_bytes(),
+            step_us_median=float(np.median(us)),
+            step_us_p99=float(np.percentile(us, 99)),
+            link_stats=np.concatenate(stats) if stats else np.zeros(0),
+            dropped=drop_counts(self.dropped),
+        )

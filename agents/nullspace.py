@@ -1,4 +1,5 @@
-"""Secondary task: keep the arm joints away from their limits, eq. (50) with NOTES' corrections.
+"""Secondary task: keep the arm joints away from their limits, eq. (50) as corrected in
+docs/NOTES.md.
 
     H(q)     = sum_{l in mask} (q_l - q_mid_l)^2 / (q_max_l - q_min_l)^2
     q_mid    = (q_min + q_max) / 2

@@ -5,8 +5,9 @@ Robot i keeps x_hat^i in R^{Np}, its estimate of every robot's x_j, and integrat
     x_hat^i_dot = k_o (sum_j a_ij (x_hat^j - x_hat^i) + Pi_i (x - x_hat^i)) + J_sigma^+ gamma_hat_i
     gamma_hat_i = zeta_hat_i - k_sigma J_sigma x_hat^i
 
-with k_sigma (not k_o) in gamma_hat, as Table I and the proof use (NOTES). Pi_i (x - x_hat^i) only
-involves robot i's own x_i (Remark 4.2), so it is applied to block i by slicing.
+with k_sigma (not k_o) in gamma_hat, as Table I and the proof use (docs/NOTES.md).
+Pi_i (x - x_hat^i) only involves robot i's own x_i (Remark 4.2), so it is applied to block i by
+slicing.
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 Lifecycle: open the session, subscribe (own sensing, each neighbour's estimate, the control
 key, the server's liveliness), declare this agent's liveliness token, then keep publishing the
 priors (Estimate(-1)) until every neighbour's priors have arrived, and `Ready` until the first
-sensing arrives. Then step whenever the inbox allows (coop.run.inprocess.AgentNode). The run ends on the
+sensing arrives. Then step whenever the inbox allows (agents.node.AgentNode). The run ends on the
 server's `finish` (reply with `Final`), its `abort`, the loss of its liveliness token, or no
 message from it for `server_timeout` seconds (a hung server keeps its token for Zenoh's 10 s
 lease).
@@ -43,10 +43,17 @@ class AgentOutcome:
     reason: str  # "finished", or why the agent stopped
 
 
-def run_agent(config: AgentConfig, settings: ZenohSettings, run: str,
-              impairments: ImpairmentConfig = NO_IMPAIRMENTS, seed: int = 0,
-              server_timeout: float = 5.0, startup_timeout: float = 60.0,
-              rejoin: bool = False, fail_at_step: int | None = None) -> AgentOutcome:
+def run_agent(
+    config: AgentConfig,
+    settings: ZenohSettings,
+    run: str,
+    impairments: ImpairmentConfig = NO_IMPAIRMENTS,
+    seed: int = 0,
+    server_timeout: float = 5.0,
+    startup_timeout: float = 60.0,
+    rejoin: bool = False,
+    fail_at_step: int | None = None,
+) -> AgentOutcome:
     """Run robot `config.agent_id`'s controller until the server ends the run. `impairments`
     and `seed` decide what its incoming links let it use (the run's; coop.wire.impairments).
     `fail_at_step` (fault drills and tests) makes the controller raise at that step."""
@@ -98,11 +105,12 @@ def run_agent(config: AgentConfig, settings: ZenohSettings, run: str,
                 stepped = node.poll()
             except Exception as exc:  # report any failure of the step, then stop
                 reason = f"{type(exc).__name__}: {exc}".splitlines()[0]
-                transport.publish(keys.fault_key(run, agent_id), Control(
-                    sender=agent_id, step=node.k, command="fault", reason=reason).encode())
+                transport.publish(
+                    keys.fault_key(run, agent_id),
+                    Control(sender=agent_id, step=node.k, command="fault", reason=reason).encode(),
+                )
                 time.sleep(0.2)  # let the report leave before the session closes
-                raise AgentFailed(f"agent {agent_id} failed at step {node.k}: {reason}") \
-                    from exc
+                raise AgentFailed(f"agent {agent_id} failed at step {node.k}: {reason}") from exc
             if stepped:
                 started = True
                 last_heard = time.monotonic()
@@ -110,11 +118,14 @@ def run_agent(config: AgentConfig, settings: ZenohSettings, run: str,
             if server["lost"]:
                 return AgentOutcome(node.steps_done, "the physics server went away")
             if started and now - last_heard > server_timeout:
-                raise LockstepTimeout(f"agent {agent_id}: no sensing from the server for "
-                                      f"{server_timeout:g} s after step {node.k}")
+                raise LockstepTimeout(
+                    f"agent {agent_id}: no sensing from the server for "
+                    f"{server_timeout:g} s after step {node.k}"
+                )
             if not started and now - t_start > startup_timeout:
-                raise LockstepTimeout(f"agent {agent_id}: the run did not start within "
-                                      f"{startup_timeout:g} s")
+                raise LockstepTimeout(
+                    f"agent {agent_id}: the run did not start within {startup_timeout:g} s"
+                )
     finally:
         transport.close()
 
@@ -124,6 +135,7 @@ def _failing_at(step, k_fail: int):
         if k == k_fail:
             raise RuntimeError(f"injected fault (--fail-at-step {k_fail})")
         return step(k, *args)
+
     return failing_step
 
 

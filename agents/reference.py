@@ -6,10 +6,10 @@ integrates a double integrator (zeta_hat_i, zeta_hat_dot_i) driven by
     u_i = k1 sign[sum_j a_ij (zeta_hat_dot_j - zeta_hat_dot_i) + b_i (zeta_d_dot - zeta_hat_dot_i)]
         + k2 sig^0.5[sum_j a_ij (zeta_hat_j - zeta_hat_i) + b_i (zeta_d - zeta_hat_i)]
 
-with the NOTES correction: the sign() term is the velocity-consensus term and uses the
+with the docs/NOTES.md correction: the sign() term is the velocity-consensus term and uses the
 derivatives, so neighbours exchange both zeta_hat_j and zeta_hat_dot_j.
 
-Behaviour worth knowing (measured in tests/test_reference.py): the sign() term acts like dry
+Behaviour worth knowing (measured in tests/agents/test_reference.py): the sign() term acts like dry
 friction on the position-level error. Whenever |zeta_d_ddot - k2 sig^0.5(e)| <= k1 componentwise,
 the Filippov solution can slide on e_dot = 0 with a constant e != 0, so zeta_hat stops in a band
 of size about ((k1 + sup|zeta_d_ddot|) / k2)^2 rather than at zeta_d. A large k2 / k1 ratio makes

@@ -1,10 +1,11 @@
-"""Two-velocity Slotine-Li regressor of a robot's joint-space dynamics (NOTES, "Layer 2").
+"""Two-velocity Slotine-Li regressor of a robot's joint-space dynamics (docs/NOTES.md, "Layer 2").
 
     Y(q, v, w, a) pi = M(q) a + C(q, v) w + F w + g(q)
 
 with M including the rotor inertia (armature), C the Christoffel Coriolis matrix (the one for
 which M_dot - 2C is skew-symmetric; Pinocchio's computeCoriolisMatrix is this matrix for chains of
-1-DOF joints, checked in tests/test_regressor.py), F = diag(viscous) and g the gravity torque.
+1-DOF joints, checked in tests/agents/test_regressor.py), F = diag(viscous) and g the gravity
+torque.
 
 Parameter vector pi (see parameter_vector), in this order:
     [10 inertial parameters of each joint body j = 1..njoints-1, Pinocchio's

@@ -10,7 +10,7 @@
 # COOP_RUN (default compose) names the run, COOP_SECONDS (default 20) its simulated time.
 # The server records into the `runs` volume (runs/<UTC time>-case2-server/). The robustness
 # sweep is the `sweep` profile: docker compose -f docker/compose.yaml --profile sweep run --rm
-# sweep. tests/test_docker.py validates this file and runs these command lines on loopback.
+# sweep. tests/coop/test_docker.py validates this file and runs these command lines on loopback.
 name: coop
 
 x-coop: &coop

@@ -19,8 +19,8 @@ import numpy as np
 
 from coop.core.config import NoiseConfig
 from coop.core.errors import ConfigError, NumericalFault, PhysicsError
-from coop.wire.messages import SERVER_ID, Sensing
 from coop.core.rotations import quat_from_matrix
+from coop.wire.messages import SERVER_ID, Sensing
 from physics_server.workcell import BoxSpec, CellConfig, CellRobot, WeldSpec, WorkCell
 
 
@@ -29,19 +29,28 @@ def cell_config(scenario) -> CellConfig:
     The one place that turns a scenario into a CellConfig (the server and `coop render`)."""
     layout = scenario.layout
     box = BoxSpec(size=tuple(layout.box.size))
-    robots = tuple(CellRobot(agent_id=r.agent_id, robot=r.robot, base=r.base)
-                   for r in layout.robots)
+    robots = tuple(
+        CellRobot(agent_id=r.agent_id, robot=r.robot, base=r.base) for r in layout.robots
+    )
     opts = scenario.options
     step = opts.physics_step
     weld = WeldSpec()
     if weld.solref[0] < 2 * step:  # CellConfig refuses it too, without naming the option
-        raise ConfigError(f"options: field 'physics_dt': the physics step {step:g} s "
-                          f"(physics_dt, default dt) exceeds {weld.solref[0] / 2:g} s, half the "
-                          f"grasp welds' time constant {weld.solref[0]:g} s; set physics_dt = "
-                          f"dt / n, e.g. {opts.dt / 2:g}")
-    return CellConfig(robots=robots, box=box, weld=weld, timestep=step,
-                      floor_z=layout.floor_z, box_pose0=(*layout.box.center, 1.0, 0.0, 0.0, 0.0),
-                      tables=tuple(scenario.tables))
+        raise ConfigError(
+            f"options: field 'physics_dt': the physics step {step:g} s "
+            f"(physics_dt, default dt) exceeds {weld.solref[0] / 2:g} s, half the "
+            f"grasp welds' time constant {weld.solref[0]:g} s; set physics_dt = "
+            f"dt / n, e.g. {opts.dt / 2:g}"
+        )
+    return CellConfig(
+        robots=robots,
+        box=box,
+        weld=weld,
+        timestep=step,
+        floor_z=layout.floor_z,
+        box_pose0=(*layout.box.center, 1.0, 0.0, 0.0, 0.0),
+        tables=tuple(scenario.tables),
+    )
 
 
 class PhysicsCore:
@@ -59,8 +68,9 @@ class PhysicsCore:
         self.cell.forward()
         # Where each gripper seats on the box: the layout's grasp pose, i.e. the true geometry.
         box_center = np.asarray(layout.box.center, dtype=float)
-        self._seat = {r.agent_id: (r.p_grasp - box_center, quat_from_matrix(r.R_grasp))
-                      for r in layout.robots}
+        self._seat = {
+            r.agent_id: (r.p_grasp - box_center, quat_from_matrix(r.R_grasp)) for r in layout.robots
+        }
         if scenario.grasped_at_start:
             for i in self.ids:
                 self.cell.grasp(i, self._seat[i])
@@ -128,8 +138,9 @@ class PhysicsCore:
         first (qpos, qvel, qacc, sensors), the box (the body the robots share) before the
         robots, and lists the rest."""
         order = {"qpos": 0, "qvel": 1, "qacc": 2}
-        parts = sorted(self.cell.nonfinite_parts(),
-                       key=lambda p: (order.get(p[1], 3), p[0] != "box"))
+        parts = sorted(
+            self.cell.nonfinite_parts(), key=lambda p: (order.get(p[1], 3), p[0] != "box")
+        )
         if not parts:
             return NumericalFault(f"physics: non-finite state at step {k}")
         (owner, quantity), others = parts[0], parts[1:]
@@ -137,8 +148,10 @@ class PhysicsCore:
         for o, q in others:
             groups.setdefault(q, []).append(o)
         also = "; ".join(f"{q} of {', '.join(owners)}" for q, owners in groups.items())
-        return NumericalFault(f"{owner}: non-finite {quantity} at step {k}"
-                              + (f" (non-finite too: {also})" if also else ""))
+        return NumericalFault(
+            f"{owner}: non-finite {quantity} at step {k}"
+            + (f" (non-finite too: {also})" if also else "")
+        )
 
     def state_bytes(self) -> bytes:
         return self.cell.state_bytes()

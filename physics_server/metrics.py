@@ -47,8 +47,9 @@ class TrueFrames:
         n = len(self._models)
         x = np.empty((n, 6))
         x_dot = np.empty((n, 6))
-        for k, ((model, data, fid), q, v) in enumerate(zip(self._models, q_list, q_dot_list,
-                                                            strict=True)):
+        for k, ((model, data, fid), q, v) in enumerate(
+            zip(self._models, q_list, q_dot_list, strict=True)
+        ):
             pin.forwardKinematics(model, data, q, v)
             oMf = pin.updateFramePlacement(model, data, fid)
             twist = pin.getFrameVelocity(model, data, fid, pin.LOCAL_WORLD_ALIGNED).vector
@@ -110,10 +111,10 @@ class MetricsRecorder:
     def _final(self, series: np.ndarray) -> float:
         n = self.count
         window = max(1, int(round(FINAL_WINDOW / self.scenario.options.dt)))
-        return float(np.max(series[max(0, n - window):n]))
+        return float(np.max(series[max(0, n - window) : n]))
 
     def _settle(self, series: np.ndarray, threshold: float) -> float | None:
-        s = series[:self.count]
+        s = series[: self.count]
         above = np.nonzero(s >= threshold)[0]
         if above.size == 0:
             return 0.0
@@ -149,8 +150,9 @@ class MetricsRecorder:
             t0, t1 = sc.carry_window
             sel = (self.t[:n] >= t0) & (self.t[:n] <= t1)
             if sel.any():
-                out["internal_force_carry_mean"] = self.h_int_true[:n][sel, :, :3].mean(
-                    axis=0).tolist()
+                out["internal_force_carry_mean"] = (
+                    self.h_int_true[:n][sel, :, :3].mean(axis=0).tolist()
+                )
                 out["internal_force_carry_max"] = float(force_norm[sel].max())
         return out
 

@@ -36,8 +36,15 @@ from physics_server.metrics import MetricsRecorder
 class StepSink(Protocol):
     """Where each lockstep step goes once its commands are in (coop.results.record.StepRecorder)."""
 
-    def record(self, k: int, commands: list[Command], qs: list[np.ndarray],
-               qds: list[np.ndarray], metrics: MetricsRecorder, core: PhysicsCore) -> None: ...
+    def record(
+        self,
+        k: int,
+        commands: list[Command],
+        qs: list[np.ndarray],
+        qds: list[np.ndarray],
+        metrics: MetricsRecorder,
+        core: PhysicsCore,
+    ) -> None: ...
 
 
 class ServerNode:
@@ -56,10 +63,12 @@ class ServerNode:
         self._received: dict[int, Command] = {}
         impairments = scenario.impairments
         seed = scenario.options.seed
-        self.sensing_links = {i: held_link(impairments, "sensing", seed, i, SERVER_ID)
-                              for i in self.ids}
-        self.command_links = {i: held_link(impairments, "command", seed, SERVER_ID, i)
-                              for i in self.ids}
+        self.sensing_links = {
+            i: held_link(impairments, "sensing", seed, i, SERVER_ID) for i in self.ids
+        }
+        self.command_links = {
+            i: held_link(impairments, "command", seed, SERVER_ID, i) for i in self.ids
+        }
         self.torque_reused = {i: 0 for i in self.ids}  # steps a robot got an older torque
         # Robots whose torque is held (their agent was lost; physics_server.process): the step
         # waits for neither their command nor their estimates, and applies their last torque.
@@ -87,17 +96,28 @@ class ServerNode:
     def publish_sensing(self) -> None:
         self._t_step = time.perf_counter()
         k = self.k
-        lost = {"held": np.array(sorted(self.held), float),
-                "silent": np.array(sorted(self._silent), float)} if self.held or self._silent \
+        lost = (
+            {
+                "held": np.array(sorted(self.held), float),
+                "silent": np.array(sorted(self._silent), float),
+            }
+            if self.held or self._silent
             else {}
+        )
         for i, msg in self.core.sense(k).items():
             link = self.sensing_links[i]
             link.offer(k, msg)
             s, reading = link.use(k)
             # a delayed or lost reading (the newest one this link lets through), or lost agents
             if s != k or lost:
-                msg = Sensing(sender=msg.sender, step=k, q=reading.q, q_dot=reading.q_dot,
-                              wrench=reading.wrench, **lost)
+                msg = Sensing(
+                    sender=msg.sender,
+                    step=k,
+                    q=reading.q,
+                    q_dot=reading.q_dot,
+                    wrench=reading.wrench,
+                    **lost,
+                )
             self.transport.publish(self._sensing_keys[i], msg.encode())
 
     def missing(self) -> tuple[int, ...]:
@@ -113,8 +133,10 @@ class ServerNode:
         their previous torque (counted in commands_late), then the step advances."""
         for i in self.missing():
             if i not in self._last_command:
-                raise LockstepTimeout(f"agent {i} sent no command by the end of step {self.k}'s "
-                                      "slot, and has no earlier torque to hold")
+                raise LockstepTimeout(
+                    f"agent {i} sent no command by the end of step {self.k}'s "
+                    "slot, and has no earlier torque to hold"
+                )
             self.commands_late[i] += 1
             self.torque_reused[i] += 1
             self._received[i] = self._last_command[i]
@@ -128,13 +150,18 @@ class ServerNode:
         neighbours included); and the late commands of the wall-clock mode."""
         links = {}
         for i, c in self._column.items():
-            w = self.command_wait_us[:self.k, c]
+            w = self.command_wait_us[: self.k, c]
             w = w[np.isfinite(w)] / 1e3
             if w.size:
-                links[f"server<->{i}"] = {"p50_ms": float(np.percentile(w, 50)),
-                                          "p99_ms": float(np.percentile(w, 99))}
-        return {"command_latency": links, "commands_late": sum(self.commands_late.values()),
-                "commands_late_by_agent": {str(i): n for i, n in self.commands_late.items()}}
+                links[f"server<->{i}"] = {
+                    "p50_ms": float(np.percentile(w, 50)),
+                    "p99_ms": float(np.percentile(w, 99)),
+                }
+        return {
+            "command_latency": links,
+            "commands_late": sum(self.commands_late.values()),
+            "commands_late_by_agent": {str(i): n for i, n in self.commands_late.items()},
+        }
 
     def _usable_command(self, i: int, payload: bytes) -> Command:
         """The Command in `payload` if it is robot i's, of its sizes, the first for step k;
@@ -144,11 +171,11 @@ class ServerNode:
             raise SchemaError(f"command on agent {i}'s key claims sender {cmd.sender}", "sender")
         check_sizes(cmd, self._command_sizes[i])
         if cmd.step < self.k or (cmd.step == self.k and i in self._received):
-            raise SchemaError(f"command of agent {i} for step {cmd.step} at step {self.k}",
-                              "stale")
+            raise SchemaError(f"command of agent {i} for step {cmd.step} at step {self.k}", "stale")
         if cmd.step > self.k:
-            raise SchemaError(f"command of agent {i} for step {cmd.step} at step {self.k}",
-                              "future")
+            raise SchemaError(
+                f"command of agent {i} for step {cmd.step} at step {self.k}", "future"
+            )
         return cmd
 
     def usable_final(self, i: int, payload: bytes) -> Final | None:
@@ -156,8 +183,7 @@ class ServerNode:
         try:
             msg = Final.decode(payload)
             if msg.sender != i:
-                raise SchemaError(f"final on agent {i}'s key claims sender {msg.sender}",
-                                  "sender")
+                raise SchemaError(f"final on agent {i}'s key claims sender {msg.sender}", "sender")
             check_sizes(msg, self._final_sizes[i])
         except SchemaError as exc:
             self.dropped[exc.reason] += 1
@@ -200,7 +226,6 @@ class ServerNode:
         self.step_us.append((time.perf_counter() - self._t_step) * 1e6)
         return True
 
-
     def _applied_torques(self, commands: list[Command]) -> dict[int, np.ndarray]:
         """The torque each robot gets at step k: its Command(k)'s, or, if the command link
         delayed or lost it, the newest one it let through (the torque interface holds it)."""
@@ -223,7 +248,13 @@ def _expected_sizes(scenario) -> tuple[dict[int, dict[str, int]], dict[int, dict
     for r in scenario.layout.robots:
         degree = len(scenario.topology.neighbours(r.agent_id))
         commands[r.agent_id] = {
-            "tau": get_robot_type(r.robot).nv, "x_hat": n_pose, "zeta_hat": m,
-            "h_int_hat": POSE, "u_f": POSE, "estimate_step": degree, "estimate_dropped": degree}
+            "tau": get_robot_type(r.robot).nv,
+            "x_hat": n_pose,
+            "zeta_hat": m,
+            "h_int_hat": POSE,
+            "u_f": POSE,
+            "estimate_step": degree,
+            "estimate_dropped": degree,
+        }
         finals[r.agent_id] = {"link_stats": degree * width, "dropped": len(DROP_REASONS)}
     return commands, finals

@@ -19,9 +19,13 @@ OVERRUN_FRACTION = 0.1  # a step started this fraction of a slot late counts as 
 class Pacer:
     """Paces the lockstep steps to wall-clock time at `realtime` x real time (0: no pacing)."""
 
-    def __init__(self, dt: float, realtime: float,
-                 clock: Callable[[], float] = time.perf_counter,
-                 sleep: Callable[[float], None] = time.sleep):
+    def __init__(
+        self,
+        dt: float,
+        realtime: float,
+        clock: Callable[[], float] = time.perf_counter,
+        sleep: Callable[[float], None] = time.sleep,
+    ):
         self.slot = dt / realtime if realtime else 0.0  # [s] wall time of one step
         self.overruns = 0  # steps the server itself started late
         self._clock = clock

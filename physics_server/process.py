@@ -37,12 +37,19 @@ class ServerResult:
     node: ServerNode | None = field(default=None, repr=False)
 
 
-def run_server(scenario: Scenario, settings: ZenohSettings, run: str,
-               deadline: float = 5.0, startup_timeout: float = 60.0,
-               progress: Callable[[int, int], None] | None = None,
-               finals_timeout: float = 5.0, recorder: StepSink | None = None,
-               on_agent_loss: str = "abort", hold_steps: int = 1000,
-               realtime: float = 0.0) -> ServerResult:
+def run_server(
+    scenario: Scenario,
+    settings: ZenohSettings,
+    run: str,
+    deadline: float = 5.0,
+    startup_timeout: float = 60.0,
+    progress: Callable[[int, int], None] | None = None,
+    finals_timeout: float = 5.0,
+    recorder: StepSink | None = None,
+    on_agent_loss: str = "abort",
+    hold_steps: int = 1000,
+    realtime: float = 0.0,
+) -> ServerResult:
     """Run the scenario's physics in lockstep with its agent processes; never raises for an
     agent fault: the result carries the error and everything recorded up to it. `recorder`
     (a coop.results.record.StepRecorder) gets every step."""
@@ -80,17 +87,22 @@ def run_server(scenario: Scenario, settings: ZenohSettings, run: str,
         wall = time.perf_counter() - t0
         agent_finals = None
         if error is None and node.held:
-            error = (f"the run ended with agent {', '.join(map(str, sorted(node.held)))} held "
-                     "(lost and not back)")
+            error = (
+                f"the run ended with agent {', '.join(map(str, sorted(node.held)))} held "
+                "(lost and not back)"
+            )
         if error is None:
             try:
-                agent_finals = _collect_finals(transport, finals, ids, run, node.k,
-                                               finals_timeout, node)
+                agent_finals = _collect_finals(
+                    transport, finals, ids, run, node.k, finals_timeout, node
+                )
             except CoopError as exc:
                 error = str(exc)
         if error is not None:
-            transport.publish(keys.control_key(run), Control(
-                sender=SERVER_ID, step=node.k, command="abort", reason=error).encode())
+            transport.publish(
+                keys.control_key(run),
+                Control(sender=SERVER_ID, step=node.k, command="abort", reason=error).encode(),
+            )
         summary = finish_summary(node, wall, agent_finals)
         summary.update(node.latency_summary())
         summary["on_agent_loss"] = on_agent_loss
@@ -104,8 +116,9 @@ def run_server(scenario: Scenario, settings: ZenohSettings, run: str,
         transport.close()
 
 
-def _await_commands(transport: ZenohTransport, node: ServerNode, team: Team, pacer: Pacer,
-                    deadline: float) -> bool:
+def _await_commands(
+    transport: ZenohTransport, node: ServerNode, team: Team, pacer: Pacer, deadline: float
+) -> bool:
     """Wait until step k has advanced: every command in, or (wall-clock mode) its slot ended,
     the missing commands late. Lost agents go to the team policy. True if it ended late."""
     t_deadline = time.monotonic() + deadline
@@ -121,13 +134,17 @@ def _await_commands(transport: ZenohTransport, node: ServerNode, team: Team, pac
         if remaining <= 0:
             team.missed_deadline(deadline)
             continue
-        transport.wait(min(WAIT_SLICE, remaining) if t_slot_end is None else
-                       max(min(t_slot_end - time.perf_counter(), WAIT_SLICE), 1e-4))
+        transport.wait(
+            min(WAIT_SLICE, remaining)
+            if t_slot_end is None
+            else max(min(t_slot_end - time.perf_counter(), WAIT_SLICE), 1e-4)
+        )
     return False
 
 
-def _start_barrier(transport: ZenohTransport, node: ServerNode, team: Team,
-                   startup_timeout: float) -> None:
+def _start_barrier(
+    transport: ZenohTransport, node: ServerNode, team: Team, startup_timeout: float
+) -> None:
     run, ids = node.run, node.ids
     ready: set[int] = set()
     t_end = time.monotonic() + startup_timeout
@@ -136,20 +153,25 @@ def _start_barrier(transport: ZenohTransport, node: ServerNode, team: Team,
         for _agent, why in team.faults():
             raise AgentLost(f"{why.replace(' at step 0', '')} before the run started")
         alive = team.alive
-        if all(alive.get(i) for i in ids) and ready == set(ids) and all(
-                transport.matched(keys.sensing_key(run, i)) for i in ids):
+        if (
+            all(alive.get(i) for i in ids)
+            and ready == set(ids)
+            and all(transport.matched(keys.sensing_key(run, i)) for i in ids)
+        ):
             return
         if time.monotonic() > t_end:
             absent = [i for i in ids if not alive.get(i)]
             unready = [i for i in ids if i not in ready]
             raise LockstepTimeout(
                 f"the run did not start within {startup_timeout:g} s: agents not alive "
-                f"{absent or 'none'}, not ready {unready or 'none'}")
+                f"{absent or 'none'}, not ready {unready or 'none'}"
+            )
         transport.wait(WAIT_SLICE)
 
 
-def _collect_finals(transport: ZenohTransport, finals, ids, run: str, k: int,
-                    timeout: float, node: ServerNode) -> dict[int, Final]:
+def _collect_finals(
+    transport: ZenohTransport, finals, ids, run: str, k: int, timeout: float, node: ServerNode
+) -> dict[int, Final]:
     got: dict[int, Final] = {}
     finish = Control(sender=SERVER_ID, step=k, command="finish").encode()
     t_end = time.monotonic() + timeout

@@ -16,8 +16,9 @@ def robot_spec(robot: str | RobotType) -> mujoco.MjSpec:
     try:
         spec = mujoco.MjSpec.from_string(rt.urdf())
     except Exception as exc:  # mujoco raises ValueError with a multi-line compiler log
-        raise RobotModelError(f"robot type '{rt.name}': MuJoCo cannot load its URDF: "
-                              f"{str(exc).splitlines()[0]}") from None
+        raise RobotModelError(
+            f"robot type '{rt.name}': MuJoCo cannot load its URDF: {str(exc).splitlines()[0]}"
+        ) from None
     joints = [j for j in spec.joints]
     names = tuple(j.name for j in joints)
     if names != rt.joint_names:

@@ -42,16 +42,26 @@ class _Hold:
     to_step: int | None = None  # the step from which the agent's commands count again
 
     def report(self) -> dict:
-        return {"agent": self.agent, "from_step": self.from_step, "to_step": self.to_step,
-                "reason": self.reason}
+        return {
+            "agent": self.agent,
+            "from_step": self.from_step,
+            "to_step": self.to_step,
+            "reason": self.reason,
+        }
 
 
 class Team:
     """What the server knows of the agent processes: alive (liveliness), faults they
     reported, Ready messages of rejoining ones, and the holds under the "hold" policy."""
 
-    def __init__(self, transport: Transport, node: ServerNode, run: str,
-                 on_agent_loss: str = "abort", hold_steps: int = 0):
+    def __init__(
+        self,
+        transport: Transport,
+        node: ServerNode,
+        run: str,
+        on_agent_loss: str = "abort",
+        hold_steps: int = 0,
+    ):
         self.node = node
         self.on_agent_loss = on_agent_loss
         self.hold_steps = hold_steps
@@ -88,10 +98,9 @@ class Team:
                     out.append((i, f"agent {i} failed at step {msg.step}: {msg.reason}"))
         while self._lost:
             i = self._lost.pop(0)
-            out.append((i, f"agent {i} died at step {self.node.k} (its liveliness token "
-                           "vanished)"))
+            out.append((i, f"agent {i} died at step {self.node.k} (its liveliness token vanished)"))
         first: dict[int, str] = {}  # one reason per agent: a fault report and its token
-        for i, why in out:        # vanishing often come together
+        for i, why in out:  # vanishing often come together
             if i not in self.node.held:
                 first.setdefault(i, why)
         return list(first.items())
@@ -123,8 +132,11 @@ class Team:
             raise AgentLost(f"{reason}; it never sent a torque to hold")
         node.held.add(agent)
         self.holds.append(_Hold(agent, node.k, reason))
-        print(f"server: {reason}: holding its last torque for up to {self.hold_steps} steps",
-              file=sys.stderr, flush=True)
+        print(
+            f"server: {reason}: holding its last torque for up to {self.hold_steps} steps",
+            file=sys.stderr,
+            flush=True,
+        )
 
     def admit_rejoined(self) -> None:
         """A held agent that is alive again and has said Ready counts again from this step."""
@@ -134,22 +146,25 @@ class Team:
                 self.node.last_heard[i] = time.perf_counter()
                 hold = next(h for h in reversed(self.holds) if h.agent == i)
                 hold.to_step = self.node.k
-                print(f"server: agent {i} rejoined at step {self.node.k}", file=sys.stderr,
-                      flush=True)
+                print(
+                    f"server: agent {i} rejoined at step {self.node.k}", file=sys.stderr, flush=True
+                )
 
     def check_holds(self) -> None:
         """AgentLost if a robot has been held for more than `hold_steps` steps."""
         for h in self.holds:
             if h.to_step is None and self.node.k - h.from_step > self.hold_steps:
-                raise AgentLost(f"{h.reason}; not back after {self.hold_steps} held steps "
-                                f"(step {self.node.k})")
-
+                raise AgentLost(
+                    f"{h.reason}; not back after {self.hold_steps} held steps (step {self.node.k})"
+                )
 
     def missed_deadline(self, deadline: float) -> None:
         """The step's wall-clock deadline passed: every agent it still waits for is lost."""
         missing = self.node.missing()
-        why = (f"agent {', '.join(map(str, missing))} did not answer step {self.node.k} within "
-               f"the {deadline:g} s deadline")
+        why = (
+            f"agent {', '.join(map(str, missing))} did not answer step {self.node.k} within "
+            f"the {deadline:g} s deadline"
+        )
         for agent in missing:
             self.lose(agent, why)
 

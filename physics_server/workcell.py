@@ -80,10 +80,10 @@ from typing import NamedTuple
 import mujoco
 import numpy as np
 
-from coop.core.types import BasePose
 from coop.core.config import NoiseConfig
 from coop.core.errors import ConfigError, PhysicsError, RobotModelError
 from coop.core.robots import TOOL_LINK, get_robot_type
+from coop.core.types import BasePose
 from physics_server.robot import robot_spec
 
 # Names inside one robot copy (before the r{id}_ prefix) and in the cell.
@@ -137,12 +137,18 @@ class BoxSpec:
 
     def __post_init__(self) -> None:
         _check(self.mass > 0, f"box mass must be > 0 kg, got {self.mass}")
-        _check(len(self.inertia_diag) == 3 and all(i > 0 for i in self.inertia_diag),
-               f"box inertia_diag must be 3 values > 0 kg m^2, got {self.inertia_diag}")
-        _check(len(self.size) == 3 and all(s > 0 for s in self.size),
-               f"box size must be 3 full extents > 0 m, got {self.size}")
-        _check(len(self.friction) == 3 and all(f >= 0 for f in self.friction),
-               f"box friction must be 3 values >= 0, got {self.friction}")
+        _check(
+            len(self.inertia_diag) == 3 and all(i > 0 for i in self.inertia_diag),
+            f"box inertia_diag must be 3 values > 0 kg m^2, got {self.inertia_diag}",
+        )
+        _check(
+            len(self.size) == 3 and all(s > 0 for s in self.size),
+            f"box size must be 3 full extents > 0 m, got {self.size}",
+        )
+        _check(
+            len(self.friction) == 3 and all(f >= 0 for f in self.friction),
+            f"box friction must be 3 values >= 0, got {self.friction}",
+        )
 
 
 @dataclass(frozen=True)
@@ -161,18 +167,27 @@ class WeldSpec:
     torquescale: float = 4.0  # [m]
 
     def __post_init__(self) -> None:
-        _check(len(self.solref) == 2 and self.solref[0] > 0 and self.solref[1] > 0,
-               f"weld solref must be (timeconst > 0 s, dampratio > 0), got {self.solref}")
-        _check(len(self.solimp) == 5 and 0 < self.solimp[0] < 1 and 0 < self.solimp[1] < 1,
-               f"weld solimp must be 5 values with 0 < dmin, dmax < 1, got {self.solimp}")
+        _check(
+            len(self.solref) == 2 and self.solref[0] > 0 and self.solref[1] > 0,
+            f"weld solref must be (timeconst > 0 s, dampratio > 0), got {self.solref}",
+        )
+        _check(
+            len(self.solimp) == 5 and 0 < self.solimp[0] < 1 and 0 < self.solimp[1] < 1,
+            f"weld solimp must be 5 values with 0 < dmin, dmax < 1, got {self.solimp}",
+        )
         _check(self.torquescale > 0, f"weld torquescale must be > 0, got {self.torquescale}")
 
 
 # `WorkCell.step` integrates with mj_implicit, which serves these two.
-_INTEGRATORS = {"implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
-                "implicit": mujoco.mjtIntegrator.mjINT_IMPLICIT}
-_SOLVERS = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG,
-            "pgs": mujoco.mjtSolver.mjSOL_PGS}
+_INTEGRATORS = {
+    "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
+    "implicit": mujoco.mjtIntegrator.mjINT_IMPLICIT,
+}
+_SOLVERS = {
+    "newton": mujoco.mjtSolver.mjSOL_NEWTON,
+    "cg": mujoco.mjtSolver.mjSOL_CG,
+    "pgs": mujoco.mjtSolver.mjSOL_PGS,
+}
 _CONES = {"elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC, "pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL}
 
 
@@ -188,12 +203,16 @@ class SolverSpec:
     cone: str = "elliptic"
 
     def __post_init__(self) -> None:
-        for what, value, valid in (("integrator", self.integrator, _INTEGRATORS),
-                                   ("solver", self.solver, _SOLVERS),
-                                   ("cone", self.cone, _CONES)):
+        for what, value, valid in (
+            ("integrator", self.integrator, _INTEGRATORS),
+            ("solver", self.solver, _SOLVERS),
+            ("cone", self.cone, _CONES),
+        ):
             _check(value in valid, f"unknown {what} '{value}' (valid: {', '.join(valid)})")
-        _check(self.iterations > 0 and self.ls_iterations > 0,
-               "solver iterations and ls_iterations must be > 0")
+        _check(
+            self.iterations > 0 and self.ls_iterations > 0,
+            "solver iterations and ls_iterations must be > 0",
+        )
         _check(self.tolerance >= 0, f"solver tolerance must be >= 0, got {self.tolerance}")
 
 
@@ -206,8 +225,10 @@ class CellRobot:
     base: BasePose = field(default_factory=BasePose)
 
     def __post_init__(self) -> None:
-        _check(isinstance(self.agent_id, int) and self.agent_id >= 0,
-               f"agent_id must be an int >= 0, got {self.agent_id!r}")
+        _check(
+            isinstance(self.agent_id, int) and self.agent_id >= 0,
+            f"agent_id must be an int >= 0, got {self.agent_id!r}",
+        )
         get_robot_type(self.robot)  # raises RobotModelError listing the valid types
 
 
@@ -227,7 +248,14 @@ class CellConfig:
     timestep: float = 1e-3  # [s]
     floor_z: float = 0.0  # [m]
     box_pose0: tuple[float, float, float, float, float, float, float] = (
-        0.0, 0.0, 0.1, 1.0, 0.0, 0.0, 0.0)  # [m], quaternion wxyz
+        0.0,
+        0.0,
+        0.1,
+        1.0,
+        0.0,
+        0.0,
+        0.0,
+    )  # [m], quaternion wxyz
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)  # [m/s^2]
     # Static tables the box can rest on: (x, y, z of the top surface) [m] each; their top is
     # `table_size` (x, y) [m] and they reach down to the floor.
@@ -237,19 +265,25 @@ class CellConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "robots", tuple(self.robots))
         _check(len(self.robots) > 0, "a work-cell needs at least one robot")
-        _check(all(len(t) == 3 and t[2] > self.floor_z for t in self.tables),
-               f"tables must be (x, y, z_top) with z_top above the floor, got {self.tables}")
+        _check(
+            all(len(t) == 3 and t[2] > self.floor_z for t in self.tables),
+            f"tables must be (x, y, z_top) with z_top above the floor, got {self.tables}",
+        )
         ids = [r.agent_id for r in self.robots]
         _check(len(set(ids)) == len(ids), f"agent ids must be unique, got {ids}")
         _check(self.timestep > 0, f"timestep must be > 0 s, got {self.timestep}")
         # MuJoCo silently raises a constraint time constant below 2 timesteps to 2 timesteps,
         # which would change the grasp stiffness behind the configuration's back.
-        _check(self.weld.solref[0] >= 2 * self.timestep,
-               f"weld solref timeconst {self.weld.solref[0]} s must be >= 2 timesteps "
-               f"({2 * self.timestep} s)")
-        _check(len(self.box_pose0) == 7 and np.linalg.norm(self.box_pose0[3:]) > 0,
-               f"box_pose0 must be (x, y, z, qw, qx, qy, qz) with a non-zero quaternion, "
-               f"got {self.box_pose0}")
+        _check(
+            self.weld.solref[0] >= 2 * self.timestep,
+            f"weld solref timeconst {self.weld.solref[0]} s must be >= 2 timesteps "
+            f"({2 * self.timestep} s)",
+        )
+        _check(
+            len(self.box_pose0) == 7 and np.linalg.norm(self.box_pose0[3:]) > 0,
+            f"box_pose0 must be (x, y, z, qw, qx, qy, qz) with a non-zero quaternion, "
+            f"got {self.box_pose0}",
+        )
         _check(len(self.gravity) == 3, f"gravity must have 3 components, got {self.gravity}")
 
     @property
@@ -279,21 +313,25 @@ def _instrumented_robot(robot: str) -> mujoco.MjSpec:
     for joint in spec.joints:
         lo, hi = joint.actfrcrange
         if joint.actfrclimited == mujoco.mjtLimited.mjLIMITED_FALSE or not hi > 0 or lo != -hi:
-            raise RobotModelError(f"robot type '{rt.name}': joint '{joint.name}' has no symmetric "
-                              f"effort limit in its URDF (actfrcrange {lo}, {hi})")
-        act = spec.add_actuator(name=joint.name, target=joint.name,
-                                trntype=mujoco.mjtTrn.mjTRN_JOINT)
+            raise RobotModelError(
+                f"robot type '{rt.name}': joint '{joint.name}' has no symmetric "
+                f"effort limit in its URDF (actfrcrange {lo}, {hi})"
+            )
+        act = spec.add_actuator(
+            name=joint.name, target=joint.name, trntype=mujoco.mjtTrn.mjTRN_JOINT
+        )
         act.set_to_motor()
         act.gear = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]
         act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
         act.ctrlrange = [lo, hi]  # [N or N m]
     tool = spec.body(TOOL_LINK)
     if tool is None:
-        raise RobotModelError(f"robot type '{rt.name}': no body '{TOOL_LINK}' in its MuJoCo "
-                              "model")
+        raise RobotModelError(f"robot type '{rt.name}': no body '{TOOL_LINK}' in its MuJoCo model")
     tool.add_site(name=TOOL_SITE)
-    for name, kind in ((FORCE_SENSOR, mujoco.mjtSensor.mjSENS_FORCE),
-                       (TORQUE_SENSOR, mujoco.mjtSensor.mjSENS_TORQUE)):
+    for name, kind in (
+        (FORCE_SENSOR, mujoco.mjtSensor.mjSENS_FORCE),
+        (TORQUE_SENSOR, mujoco.mjtSensor.mjSENS_TORQUE),
+    ):
         spec.add_sensor(name=name, type=kind, objtype=mujoco.mjtObj.mjOBJ_SITE, objname=TOOL_SITE)
     return spec
 
@@ -314,30 +352,43 @@ def build_cell_spec(cfg: CellConfig) -> mujoco.MjSpec:
     opt.cone = _CONES[cfg.solver.cone]
 
     world = spec.worldbody
-    world.add_geom(name=FLOOR_GEOM, type=mujoco.mjtGeom.mjGEOM_PLANE,
-                   pos=[0.0, 0.0, cfg.floor_z], size=[0.0, 0.0, 1.0],  # 0 = infinite plane
-                   contype=_ENV_COLLISION_BIT, conaffinity=_ENV_COLLISION_BIT,
-                   friction=list(cfg.box.friction))
+    world.add_geom(
+        name=FLOOR_GEOM,
+        type=mujoco.mjtGeom.mjGEOM_PLANE,
+        pos=[0.0, 0.0, cfg.floor_z],
+        size=[0.0, 0.0, 1.0],  # 0 = infinite plane
+        contype=_ENV_COLLISION_BIT,
+        conaffinity=_ENV_COLLISION_BIT,
+        friction=list(cfg.box.friction),
+    )
 
     for k, (x, y, z_top) in enumerate(cfg.tables):
         half_h = (z_top - cfg.floor_z) / 2
-        world.add_geom(name=f"table{k}", type=mujoco.mjtGeom.mjGEOM_BOX,
-                       pos=[x, y, cfg.floor_z + half_h],
-                       size=[cfg.table_size[0] / 2, cfg.table_size[1] / 2, half_h],
-                       contype=_ENV_COLLISION_BIT, conaffinity=_ENV_COLLISION_BIT,
-                       friction=list(cfg.box.friction))
+        world.add_geom(
+            name=f"table{k}",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            pos=[x, y, cfg.floor_z + half_h],
+            size=[cfg.table_size[0] / 2, cfg.table_size[1] / 2, half_h],
+            contype=_ENV_COLLISION_BIT,
+            conaffinity=_ENV_COLLISION_BIT,
+            friction=list(cfg.box.friction),
+        )
 
-    box = world.add_body(name=BOX_BODY, pos=list(cfg.box_pose0[:3]),
-                         quat=list(cfg.box_pose0[3:]))
+    box = world.add_body(name=BOX_BODY, pos=list(cfg.box_pose0[:3]), quat=list(cfg.box_pose0[3:]))
     box.add_freejoint(name=BOX_JOINT)
     box.explicitinertial = True
     box.mass = cfg.box.mass
     box.ipos = [0.0, 0.0, 0.0]  # the body frame is the COM: free-joint forces act there
     box.iquat = [1.0, 0.0, 0.0, 0.0]
     box.inertia = list(cfg.box.inertia_diag)
-    box.add_geom(name=BOX_GEOM, type=mujoco.mjtGeom.mjGEOM_BOX,
-                 size=[s / 2 for s in cfg.box.size], friction=list(cfg.box.friction),
-                 contype=_ENV_COLLISION_BIT, conaffinity=_ENV_COLLISION_BIT)
+    box.add_geom(
+        name=BOX_GEOM,
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[s / 2 for s in cfg.box.size],
+        friction=list(cfg.box.friction),
+        contype=_ENV_COLLISION_BIT,
+        conaffinity=_ENV_COLLISION_BIT,
+    )
 
     for cr in cfg.robots:
         frame = world.add_frame(pos=[cr.base.x, cr.base.y, cr.base.z], quat=_base_quat(cr.base))
@@ -348,10 +399,17 @@ def build_cell_spec(cfg: CellConfig) -> mujoco.MjSpec:
     weld_data[_WELD_TORQUESCALE] = cfg.weld.torquescale
     for cr in cfg.robots:
         p = robot_prefix(cr.agent_id)
-        spec.add_equality(name=p + GRASP_EQ, type=mujoco.mjtEq.mjEQ_WELD,
-                          objtype=mujoco.mjtObj.mjOBJ_BODY, name1=BOX_BODY, name2=p + TOOL_LINK,
-                          active=False, solref=list(cfg.weld.solref),
-                          solimp=list(cfg.weld.solimp), data=weld_data.copy())
+        spec.add_equality(
+            name=p + GRASP_EQ,
+            type=mujoco.mjtEq.mjEQ_WELD,
+            objtype=mujoco.mjtObj.mjOBJ_BODY,
+            name1=BOX_BODY,
+            name2=p + TOOL_LINK,
+            active=False,
+            solref=list(cfg.weld.solref),
+            solimp=list(cfg.weld.solimp),
+            data=weld_data.copy(),
+        )
     return spec
 
 
@@ -448,14 +506,19 @@ class WorkCell:
             aids = [m.actuator(p + j).id for j in rt.joint_names]
             ctrl = _contiguous(aids, f"actuators of {p}")
             self.index[cr.agent_id] = RobotIndex(
-                agent_id=cr.agent_id, robot=cr.robot, joint_names=rt.joint_names,
+                agent_id=cr.agent_id,
+                robot=cr.robot,
+                joint_names=rt.joint_names,
                 qpos=_contiguous([int(m.jnt_qposadr[j]) for j in jids], f"qpos of {p}"),
                 qvel=_contiguous([int(m.jnt_dofadr[j]) for j in jids], f"qvel of {p}"),
-                ctrl=ctrl, effort=m.actuator_ctrlrange[ctrl, 1].copy(),
+                ctrl=ctrl,
+                effort=m.actuator_ctrlrange[ctrl, 1].copy(),
                 force_adr=int(m.sensor_adr[m.sensor(p + FORCE_SENSOR).id]),
                 torque_adr=int(m.sensor_adr[m.sensor(p + TORQUE_SENSOR).id]),
-                eq_id=m.equality(p + GRASP_EQ).id, tool_body=m.body(p + TOOL_LINK).id,
-                tool_site=m.site(p + TOOL_SITE).id)
+                eq_id=m.equality(p + GRASP_EQ).id,
+                tool_body=m.body(p + TOOL_LINK).id,
+                tool_site=m.site(p + TOOL_SITE).id,
+            )
         self._box_body = m.body(BOX_BODY).id
         box_joint = m.joint(BOX_JOINT).id
         self._box_qpos = int(m.jnt_qposadr[box_joint])
@@ -489,8 +552,10 @@ class WorkCell:
         try:
             return self.index[agent_id]
         except KeyError:
-            raise ConfigError(f"no robot with agent id {agent_id} in the cell "
-                              f"(valid: {', '.join(map(str, self.index))})") from None
+            raise ConfigError(
+                f"no robot with agent id {agent_id} in the cell "
+                f"(valid: {', '.join(map(str, self.index))})"
+            ) from None
 
     def reset(self) -> None:
         """Time 0, box at box_pose0 at rest, every arm at its registry's nominal posture
@@ -500,8 +565,8 @@ class WorkCell:
         mujoco.mj_resetData(m, d)
         m.eq_data[self._weld_eq_ids] = self._weld_data0  # grasp references are state too
         pose0 = np.asarray(self.config.box_pose0, float)
-        d.qpos[self._box_qpos:self._box_qpos + 3] = pose0[:3]
-        d.qpos[self._box_qpos + 3:self._box_qpos + 7] = pose0[3:] / np.linalg.norm(pose0[3:])
+        d.qpos[self._box_qpos : self._box_qpos + 3] = pose0[:3]
+        d.qpos[self._box_qpos + 3 : self._box_qpos + 7] = pose0[3:] / np.linalg.norm(pose0[3:])
         for ix in self.index.values():
             rt = get_robot_type(ix.robot)
             q = np.zeros(rt.nv)
@@ -517,8 +582,9 @@ class WorkCell:
         n = len(ix.joint_names)
         q, q_dot = np.asarray(q, float), np.asarray(q_dot, float)
         if q.shape != (n,) or q_dot.shape != (n,):
-            raise ConfigError(f"robot {agent_id}: q and q_dot need shape ({n},), "
-                              f"got {q.shape} and {q_dot.shape}")
+            raise ConfigError(
+                f"robot {agent_id}: q and q_dot need shape ({n},), got {q.shape} and {q_dot.shape}"
+            )
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(q_dot))):
             raise ConfigError(f"robot {agent_id}: non-finite q or q_dot")
         self.data.qpos[ix.qpos] = q
@@ -529,25 +595,32 @@ class WorkCell:
         """Box COM position [m] and orientation (quaternion wxyz, normalised here), at rest."""
         quat = np.asarray(quat, float)
         norm = np.linalg.norm(quat)
-        if not norm > 0 or np.shape(pos) != (3,) or quat.shape != (4,) \
-                or not np.all(np.isfinite(pos)):
-            raise ConfigError(f"box pose needs pos (3,) and a non-zero quat (4,), got {pos}, "
-                              f"{quat}")
-        self.data.qpos[self._box_qpos:self._box_qpos + 3] = pos
-        self.data.qpos[self._box_qpos + 3:self._box_qpos + 7] = quat / norm
-        self.data.qvel[self._box_dof:self._box_dof + 6] = 0.0
+        if (
+            not norm > 0
+            or np.shape(pos) != (3,)
+            or quat.shape != (4,)
+            or not np.all(np.isfinite(pos))
+        ):
+            raise ConfigError(
+                f"box pose needs pos (3,) and a non-zero quat (4,), got {pos}, {quat}"
+            )
+        self.data.qpos[self._box_qpos : self._box_qpos + 3] = pos
+        self.data.qpos[self._box_qpos + 3 : self._box_qpos + 7] = quat / norm
+        self.data.qvel[self._box_dof : self._box_dof + 6] = 0.0
         self._stale = True
 
     def set_box_twist(self, lin_vel: np.ndarray, ang_vel: np.ndarray) -> None:
         """Box COM linear velocity [m/s] and angular velocity [rad/s], both world frame."""
         if np.shape(lin_vel) != (3,) or np.shape(ang_vel) != (3,):
-            raise ConfigError(f"box twist needs lin_vel (3,) and ang_vel (3,), got "
-                              f"{np.shape(lin_vel)} and {np.shape(ang_vel)}")
+            raise ConfigError(
+                f"box twist needs lin_vel (3,) and ang_vel (3,), got "
+                f"{np.shape(lin_vel)} and {np.shape(ang_vel)}"
+            )
         self._fresh()
         R_box = self.data.xmat[self._box_body].reshape(3, 3)
         # free joint: linear velocity of the body origin (= COM) in world axes, angular in body
-        self.data.qvel[self._box_dof:self._box_dof + 3] = lin_vel
-        self.data.qvel[self._box_dof + 3:self._box_dof + 6] = R_box.T @ np.asarray(ang_vel)
+        self.data.qvel[self._box_dof : self._box_dof + 3] = lin_vel
+        self.data.qvel[self._box_dof + 3 : self._box_dof + 6] = R_box.T @ np.asarray(ang_vel)
         self._stale = True
 
     def forward(self) -> None:
@@ -599,8 +672,9 @@ class WorkCell:
         ix = self._ix(agent_id)
         tau = np.asarray(tau, float)
         if tau.shape != ix.effort.shape:
-            raise ConfigError(f"robot {agent_id}: tau needs shape {ix.effort.shape}, "
-                              f"got {tau.shape}")
+            raise ConfigError(
+                f"robot {agent_id}: tau needs shape {ix.effort.shape}, got {tau.shape}"
+            )
         if not np.all(np.isfinite(tau)):
             raise PhysicsError(f"robot {agent_id}: non-finite torque command {tau}")
         applied = np.clip(tau, -ix.effort, ix.effort)
@@ -638,17 +712,31 @@ class WorkCell:
         the box: owner 'robot <id>' or 'box', quantity 'qpos', 'qvel', 'qacc' or 'wrench
         sensor'. For the message of a fault, not for every step."""
         d = self.data
-        parts = [(f"robot {ix.agent_id}", ix.qpos, ix.qvel,
-                  np.r_[ix.force_adr:ix.force_adr + 3, ix.torque_adr:ix.torque_adr + 3])
-                 for ix in self.index.values()]
-        parts.append(("box", slice(self._box_qpos, self._box_qpos + 7),
-                      slice(self._box_dof, self._box_dof + 6), None))
+        parts = [
+            (
+                f"robot {ix.agent_id}",
+                ix.qpos,
+                ix.qvel,
+                np.r_[ix.force_adr : ix.force_adr + 3, ix.torque_adr : ix.torque_adr + 3],
+            )
+            for ix in self.index.values()
+        ]
+        parts.append(
+            (
+                "box",
+                slice(self._box_qpos, self._box_qpos + 7),
+                slice(self._box_dof, self._box_dof + 6),
+                None,
+            )
+        )
         found = []
         for owner, qpos, qvel, sensors in parts:
-            for quantity, values in (("qpos", d.qpos[qpos]), ("qvel", d.qvel[qvel]),
-                                     ("qacc", d.qacc[qvel]),
-                                     ("wrench sensor", None if sensors is None
-                                      else d.sensordata[sensors])):
+            for quantity, values in (
+                ("qpos", d.qpos[qpos]),
+                ("qvel", d.qvel[qvel]),
+                ("qacc", d.qacc[qvel]),
+                ("wrench sensor", None if sensors is None else d.sensordata[sensors]),
+            ):
                 if values is not None and not np.all(np.isfinite(values)):
                     found.append((owner, quantity))
         return found
@@ -659,10 +747,12 @@ class WorkCell:
         zeroed). About 1 us when empty."""
         if not self._warning_counts.any():
             return []
-        return [f"{w.name.removeprefix('mjWARN_')}: {int(self.data.warning[int(w)].number)} "
-                f"time(s), last info {int(self.data.warning[int(w)].lastinfo)}"
-                for w in mujoco.mjtWarning.__members__.values()
-                if w.name.startswith("mjWARN_") and self.data.warning[int(w)].number > 0]
+        return [
+            f"{w.name.removeprefix('mjWARN_')}: {int(self.data.warning[int(w)].number)} "
+            f"time(s), last info {int(self.data.warning[int(w)].lastinfo)}"
+            for w in mujoco.mjtWarning.__members__.values()
+            if w.name.startswith("mjWARN_") and self.data.warning[int(w)].number > 0
+        ]
 
     # -- readings ----------------------------------------------------------------------------
 
@@ -676,13 +766,15 @@ class WorkCell:
         # exerts on the sensor's body subtree (torque about the site). The tool body is
         # massless and carries only the weld, so that wrench equals the one the weld passes on
         # to the box: the wrench the robot exerts on the object (verified in the tests).
-        force = R @ d.sensordata[ix.force_adr:ix.force_adr + 3]
-        torque = R @ d.sensordata[ix.torque_adr:ix.torque_adr + 3]
-        return RobotReading(d.qpos[ix.qpos].copy(), d.qvel[ix.qvel].copy(),
-                            np.concatenate([force, torque]))
+        force = R @ d.sensordata[ix.force_adr : ix.force_adr + 3]
+        torque = R @ d.sensordata[ix.torque_adr : ix.torque_adr + 3]
+        return RobotReading(
+            d.qpos[ix.qpos].copy(), d.qvel[ix.qvel].copy(), np.concatenate([force, torque])
+        )
 
-    def noisy_sensing(self, agent_id: int, rng: np.random.Generator,
-                      noise: NoiseConfig) -> RobotReading:
+    def noisy_sensing(
+        self, agent_id: int, rng: np.random.Generator, noise: NoiseConfig
+    ) -> RobotReading:
         """`true_sensing` plus zero-mean Gaussian noise of the configured sd. Draws, in this
         order, n values for q, n for q_dot and 6 for the wrench whenever noise is enabled
         (also for a zero sd), so a seed gives the same numbers whatever the sds; draws
@@ -694,13 +786,16 @@ class WorkCell:
         e_q = rng.standard_normal(n)
         e_qd = rng.standard_normal(n)
         e_w = rng.standard_normal(6)
-        return RobotReading(true.q + noise.q_sd * e_q, true.q_dot + noise.qd_sd * e_qd,
-                            true.wrench_tool + noise.wrench_sd * e_w)
+        return RobotReading(
+            true.q + noise.q_sd * e_q,
+            true.q_dot + noise.qd_sd * e_qd,
+            true.wrench_tool + noise.wrench_sd * e_w,
+        )
 
     def box_pose(self) -> np.ndarray:
         """(x, y, z [m], qw, qx, qy, qz) of the box COM: a view of its free joint's qpos (the
         body frame is the COM), valid without a forward pass. Do not write to it."""
-        return self.data.qpos[self._box_qpos:self._box_qpos + 7]
+        return self.data.qpos[self._box_qpos : self._box_qpos + 7]
 
     def box_state(self) -> BoxState:
         """Box pose and world-frame twist at its COM (see BoxState)."""
@@ -715,15 +810,23 @@ class WorkCell:
         ix = self._ix(agent_id)
         self._fresh()
         d = self.data
-        return ToolPose(d.site_xpos[ix.tool_site].copy(),
-                        d.site_xmat[ix.tool_site].reshape(3, 3).copy())
+        return ToolPose(
+            d.site_xpos[ix.tool_site].copy(), d.site_xmat[ix.tool_site].reshape(3, 3).copy()
+        )
 
     def state_bytes(self) -> bytes:
         """time, qpos, qvel, act, eq_active, ctrl and the weld references (eq_data of the grasp
         welds: they are state once `grasp` has written them), float64, for a state hash."""
         d = self.data
-        parts = [np.array([d.time]), d.qpos, d.qvel, d.act, d.eq_active.astype(np.float64),
-                 d.ctrl, self.model.eq_data[self._weld_eq_ids].ravel()]
+        parts = [
+            np.array([d.time]),
+            d.qpos,
+            d.qvel,
+            d.act,
+            d.eq_active.astype(np.float64),
+            d.ctrl,
+            self.model.eq_data[self._weld_eq_ids].ravel(),
+        ]
         return np.concatenate([np.asarray(p, np.float64).ravel() for p in parts]).tobytes()
 
     # -- constraint diagnostics ----------------------------------------------------------------
@@ -731,8 +834,9 @@ class WorkCell:
     def _weld_rows(self, agent_id: int) -> np.ndarray:
         d = self.data
         eq = self._ix(agent_id).eq_id
-        return np.flatnonzero((d.efc_type == int(mujoco.mjtConstraint.mjCNSTR_EQUALITY))
-                              & (d.efc_id == eq))
+        return np.flatnonzero(
+            (d.efc_type == int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)) & (d.efc_id == eq)
+        )
 
     def weld_reaction(self, agent_id: int) -> np.ndarray:
         """[force [N]; torque [N m]] robot `agent_id`'s weld applies to the BOX, about the box
@@ -747,7 +851,7 @@ class WorkCell:
         f[rows] = d.efc_force[rows]
         qfrc = np.zeros(m.nv)
         mujoco.mj_mulJacTVec(m, d, qfrc, f)
-        gen = qfrc[self._box_dof:self._box_dof + 6]
+        gen = qfrc[self._box_dof : self._box_dof + 6]
         R_box = d.xmat[self._box_body].reshape(3, 3)
         return np.concatenate([gen[:3], R_box @ gen[3:]])
 
@@ -761,8 +865,7 @@ class WorkCell:
         data = self.model.eq_data[ix.eq_id]
         b = self._box_body
         box_point = d.xpos[b] + d.xmat[b].reshape(3, 3) @ data[_WELD_REL_POS]
-        tool_point = (d.xpos[ix.tool_body]
-                      + d.xmat[ix.tool_body].reshape(3, 3) @ data[_WELD_ANCHOR])
+        tool_point = d.xpos[ix.tool_body] + d.xmat[ix.tool_body].reshape(3, 3) @ data[_WELD_ANCHOR]
         return box_point, tool_point
 
     def weld_error(self, agent_id: int) -> np.ndarray:
@@ -774,14 +877,14 @@ class WorkCell:
         ix = self._ix(agent_id)
         box_pt, tool_pt = self.weld_points(agent_id)
         ref, tool_inv, err = np.zeros(4), np.zeros(4), np.zeros(4)
-        mujoco.mju_mulQuat(ref, d.xquat[self._box_body],
-                           self.model.eq_data[ix.eq_id][_WELD_REL_QUAT])
+        mujoco.mju_mulQuat(
+            ref, d.xquat[self._box_body], self.model.eq_data[ix.eq_id][_WELD_REL_QUAT]
+        )
         mujoco.mju_negQuat(tool_inv, d.xquat[ix.tool_body])
         mujoco.mju_mulQuat(err, tool_inv, ref)
         rotvec = np.zeros(3)
         mujoco.mju_quat2Vel(rotvec, err, 1.0)
-        return np.concatenate([box_pt - tool_pt,
-                               d.xmat[ix.tool_body].reshape(3, 3) @ rotvec])
+        return np.concatenate([box_pt - tool_pt, d.xmat[ix.tool_body].reshape(3, 3) @ rotvec])
 
     def weld_stiffness(self, agent_id: int) -> tuple[float, float]:
         """Static stiffness of robot `agent_id`'s active weld: (translational [N/m],
@@ -807,8 +910,10 @@ class WorkCell:
         diagonal estimate, g = imp and zeta = solref[1] exactly."""
         self._fresh()
         m, d = self.model, self.data
-        rows = np.flatnonzero(np.isin(d.efc_id, self._weld_eq_ids)
-                              & (d.efc_type == int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)))
+        rows = np.flatnonzero(
+            np.isin(d.efc_id, self._weld_eq_ids)
+            & (d.efc_type == int(mujoco.mjtConstraint.mjCNSTR_EQUALITY))
+        )
         if rows.size == 0:
             raise PhysicsError("weld_modes: no weld is active")
         JT = np.zeros((rows.size, m.nv))  # line k: column k of J^T (one weld row)
@@ -869,8 +974,7 @@ def hold_torques(cell: WorkCell, agent_id: int, q_hold: np.ndarray, omega: float
     return d.qfrc_bias[ix.qvel] + M[ix.qvel, ix.qvel] @ acc
 
 
-def measure_weld_stiffness(cell: WorkCell, probe: StiffnessProbe | None = None
-                           ) -> StiffnessReport:
+def measure_weld_stiffness(cell: WorkCell, probe: StiffnessProbe | None = None) -> StiffnessReport:
     """Measure the static stiffness of the grasp of `cell` (the robots that grasp the box, as
     set up by the caller): settle unloaded, under probe.force, under probe.torque, and compare
     the weld stretches and reactions. Steps the cell; its state is not restored."""
@@ -904,11 +1008,18 @@ def measure_weld_stiffness(cell: WorkCell, probe: StiffnessProbe | None = None
     sT = settle(np.concatenate([np.zeros(3), T]))
     xfrc[:] = 0.0
     # A weld resists its stretch: its reaction on the box changes against the stretch.
-    trans = {a: -float(uF @ (sF[a][1] - s0[a][1]) / (uF @ (sF[a][0][:3] - s0[a][0][:3])))
-             for a in ids}
-    rot = {a: -float(uT @ (sT[a][2] - s0[a][2]) / (uT @ (sT[a][0][3:] - s0[a][0][3:])))
-           for a in ids}
+    trans = {
+        a: -float(uF @ (sF[a][1] - s0[a][1]) / (uF @ (sF[a][0][:3] - s0[a][0][:3]))) for a in ids
+    }
+    rot = {
+        a: -float(uT @ (sT[a][2] - s0[a][2]) / (uT @ (sT[a][0][3:] - s0[a][0][3:]))) for a in ids
+    }
     combined = float(np.linalg.norm(F) / (uF @ (sF["box_rel"] - s0["box_rel"])))
     predicted = {a: cell.weld_stiffness(a) for a in ids}
-    return StiffnessReport(trans, rot, combined, {a: p[0] for a, p in predicted.items()},
-                           {a: p[1] for a, p in predicted.items()})
+    return StiffnessReport(
+        trans,
+        rot,
+        combined,
+        {a: p[0] for a, p in predicted.items()},
+        {a: p[1] for a, p in predicted.items()},
+    )

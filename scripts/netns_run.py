@@ -58,10 +58,14 @@ def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
 def leftovers(prefix: str = PREFIX) -> tuple[list[str], list[str]]:
     """(namespaces, root-namespace links) whose names start with `prefix`."""
     names = [line.split()[0] for line in _ip("netns", "list").stdout.splitlines() if line]
-    links = [line.split(":")[1].strip().split("@")[0]
-             for line in _ip("-o", "link", "show").stdout.splitlines()]
-    return ([n for n in names if n.startswith(prefix)],
-            [link for link in links if link.startswith(prefix)])
+    links = [
+        line.split(":")[1].strip().split("@")[0]
+        for line in _ip("-o", "link", "show").stdout.splitlines()
+    ]
+    return (
+        [n for n in names if n.startswith(prefix)],
+        [link for link in links if link.startswith(prefix)],
+    )
 
 
 def cleanup(prefix: str = PREFIX) -> None:
@@ -91,20 +95,27 @@ def drop_rules(probability: float) -> str:
     """An nftables ruleset that drops each packet leaving eth0 with `probability` (netem is not
     in this kernel); it lives in the namespace and goes with it."""
     per_mille = round(probability * 1000)
-    return ("table inet cooploss {\n  chain out {\n"
-            "    type filter hook output priority 0; policy accept;\n"
-            f'    oifname "eth0" numgen random mod 1000 < {per_mille} counter drop\n  }}\n}}\n')
+    return (
+        "table inet cooploss {\n  chain out {\n"
+        "    type filter hook output priority 0; policy accept;\n"
+        f'    oifname "eth0" numgen random mod 1000 < {per_mille} counter drop\n  }}\n}}\n'
+    )
 
 
 def dropped_packets(name: str) -> int:
     """Packets the drop rule of namespace `name` has dropped so far."""
-    out = subprocess.run(["ip", "netns", "exec", f"{PREFIX}-{name}", "nft", "list", "table",
-                          "inet", "cooploss"], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        ["ip", "netns", "exec", f"{PREFIX}-{name}", "nft", "list", "table", "inet", "cooploss"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     return int(out.split("counter packets", 1)[1].split()[0])
 
 
-def setup(layout: dict[str, str], rto_min_ms: float | None = None,
-          drop: dict[str, float] | None = None) -> None:
+def setup(
+    layout: dict[str, str], rto_min_ms: float | None = None, drop: dict[str, float] | None = None
+) -> None:
     _ip("link", "add", BRIDGE, "type", "bridge")
     _ip("link", "set", BRIDGE, "up")
     for name, addr in layout.items():
@@ -117,11 +128,31 @@ def setup(layout: dict[str, str], rto_min_ms: float | None = None,
         _ip("-n", ns, "addr", "add", f"{addr}/{PREFIX_LEN}", "dev", "eth0")
         _ip("-n", ns, "link", "set", "eth0", "up")
         if (drop or {}).get(name):
-            subprocess.run(["ip", "netns", "exec", ns, "nft", "-f", "-"], check=True, text=True,
-                           input=drop_rules(drop[name]), capture_output=True)
+            subprocess.run(
+                ["ip", "netns", "exec", ns, "nft", "-f", "-"],
+                check=True,
+                text=True,
+                input=drop_rules(drop[name]),
+                capture_output=True,
+            )
         if rto_min_ms is not None:
-            _ip("-n", ns, "route", "change", f"{SUBNET_PREFIX}.0/{PREFIX_LEN}", "dev", "eth0",
-                "proto", "kernel", "scope", "link", "src", addr, "rto_min", f"{rto_min_ms}ms")
+            _ip(
+                "-n",
+                ns,
+                "route",
+                "change",
+                f"{SUBNET_PREFIX}.0/{PREFIX_LEN}",
+                "dev",
+                "eth0",
+                "proto",
+                "kernel",
+                "scope",
+                "link",
+                "src",
+                addr,
+                "rto_min",
+                f"{rto_min_ms}ms",
+            )
 
 
 class Processes:
@@ -133,9 +164,15 @@ class Processes:
 
     def start(self, name: str, ns: str, argv: list[str], stdout=None) -> subprocess.Popen:
         log = (self.logdir / f"{name}.log").open("w")
-        proc = subprocess.Popen(["ip", "netns", "exec", f"{PREFIX}-{ns}", *argv], cwd=ROOT,
-                                stdout=stdout or log, stderr=log if stdout else subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, start_new_session=True, text=True)
+        proc = subprocess.Popen(
+            ["ip", "netns", "exec", f"{PREFIX}-{ns}", *argv],
+            cwd=ROOT,
+            stdout=stdout or log,
+            stderr=log if stdout else subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+            text=True,
+        )
         self.procs[name] = proc
         return proc
 
@@ -164,8 +201,9 @@ class Processes:
 
 
 @contextmanager
-def namespaces(layout: dict[str, str], rto_min_ms: float | None = None,
-               drop: dict[str, float] | None = None):
+def namespaces(
+    layout: dict[str, str], rto_min_ms: float | None = None, drop: dict[str, float] | None = None
+):
     cleanup()
     try:
         setup(layout, rto_min_ms, drop)
@@ -181,19 +219,40 @@ def _cli() -> list[str]:
 def _wait_router(procs: Processes, router: str) -> None:
     t_end = time.monotonic() + HEALTH_WAIT
     while True:
-        proc = subprocess.run(["ip", "netns", "exec", f"{PREFIX}-server", *_cli(), "health",
-                               "--connect", router, "--timeout", "1"], cwd=ROOT,
-                              capture_output=True, text=True)
+        proc = subprocess.run(
+            [
+                "ip",
+                "netns",
+                "exec",
+                f"{PREFIX}-server",
+                *_cli(),
+                "health",
+                "--connect",
+                router,
+                "--timeout",
+                "1",
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+        )
         if proc.returncode == 0:
             return
         if time.monotonic() > t_end or procs.procs["router"].poll() is not None:
-            raise NetnsError(f"the router did not answer at {router}: {proc.stderr.strip()}\n"
-                             + procs.logs())
+            raise NetnsError(
+                f"the router did not answer at {router}: {proc.stderr.strip()}\n" + procs.logs()
+            )
 
 
-def run(scenario: str, seconds: float, topology: str | None, ping: int = 0,
-        rto_min_ms: float | None = None, realtime: float = 0.0,
-        drop: dict[str, float] | None = None) -> dict:
+def run(
+    scenario: str,
+    seconds: float,
+    topology: str | None,
+    ping: int = 0,
+    rto_min_ms: float | None = None,
+    realtime: float = 0.0,
+    drop: dict[str, float] | None = None,
+) -> dict:
     """Run `scenario` across namespaces; return {"summary": ..., "ping_ms": {...} | None}.
     `realtime` > 0 paces the server to wall-clock time (coop server --realtime); `drop`
     {namespace name (router, server, a<i>): probability} drops that share of the packets it
@@ -213,16 +272,29 @@ def run(scenario: str, seconds: float, topology: str | None, ping: int = 0,
     if unknown:
         raise NetnsError(f"--drop: no node {', '.join(unknown)} (nodes: {', '.join(layout)})")
     router = f"tcp/{layout['router']}:{ROUTER_PORT}"
-    common = [scenario, "--seconds", str(seconds), "--topology", str(topo_path.resolve()),
-              "--run", f"netns{os.getpid()}", "--connect", router]
+    common = [
+        scenario,
+        "--seconds",
+        str(seconds),
+        "--topology",
+        str(topo_path.resolve()),
+        "--run",
+        f"netns{os.getpid()}",
+        "--connect",
+        router,
+    ]
     logdir = Path(tempfile.mkdtemp(prefix="coop-netns-"))
     with namespaces(layout, rto_min_ms, drop):
         procs = Processes(logdir)
         try:
             procs.start("router", "router", _cli() + ["router", "--listen", router])
             _wait_router(procs, router)
-            server = procs.start("server", "server", _cli() + [
-                "server", *common, "--json", "--realtime", str(realtime)], stdout=subprocess.PIPE)
+            server = procs.start(
+                "server",
+                "server",
+                _cli() + ["server", *common, "--json", "--realtime", str(realtime)],
+                stdout=subprocess.PIPE,
+            )
             for i in ids:
                 procs.start(f"agent{i}", f"a{i}", _cli() + ["agent", "--id", str(i), *common])
             try:
@@ -234,8 +306,12 @@ def run(scenario: str, seconds: float, topology: str | None, ping: int = 0,
             summary = json.loads(out.strip().splitlines()[-1])
             dropped = {name: dropped_packets(name) for name in drop or {}}
             rtt = _ping(procs, router, ids[0], ids[1], ping) if ping else None
-            return {"summary": summary, "ping_ms": rtt, "layout": layout,
-                    "dropped_packets": dropped}
+            return {
+                "summary": summary,
+                "ping_ms": rtt,
+                "layout": layout,
+                "dropped_packets": dropped,
+            }
         finally:
             procs.close()
             shutil.rmtree(logdir, ignore_errors=True)
@@ -244,8 +320,12 @@ def run(scenario: str, seconds: float, topology: str | None, ping: int = 0,
 def _ping(procs: Processes, router: str, a: int, b: int, count: int) -> dict:
     me = [sys.executable, str(Path(__file__).resolve())]
     pong = procs.start("pong", f"a{b}", me + ["_pong", "--connect", router])
-    pinger = procs.start("ping", f"a{a}", me + ["_ping", "--connect", router, "--count",
-                                                 str(count)], stdout=subprocess.PIPE)
+    pinger = procs.start(
+        "ping",
+        f"a{a}",
+        me + ["_ping", "--connect", router, "--count", str(count)],
+        stdout=subprocess.PIPE,
+    )
     out, _ = pinger.communicate(timeout=120)
     if pinger.returncode != 0:
         raise NetnsError("ping-pong failed\n" + procs.logs())
@@ -293,8 +373,17 @@ def _ping_main(connect: str, count: int, warmup: int = 50) -> None:
         if n >= warmup:
             rtts.append((time.perf_counter() - t0) * 1e3)
     r = np.array(rtts)
-    print(json.dumps({"count": count, "p50": float(np.percentile(r, 50)),
-                      "p99": float(np.percentile(r, 99)), "max": float(r.max())}), flush=True)
+    print(
+        json.dumps(
+            {
+                "count": count,
+                "p50": float(np.percentile(r, 50)),
+                "p99": float(np.percentile(r, 99)),
+                "max": float(r.max()),
+            }
+        ),
+        flush=True,
+    )
     transport.close()
 
 
@@ -315,14 +404,29 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("scenario", nargs="?", default="case2")
     p.add_argument("--seconds", type=float, default=2.0, help="simulated time [s]")
     p.add_argument("--topology", help="topology YAML (default topologies/ring4.yaml)")
-    p.add_argument("--ping", type=int, default=0, metavar="N",
-                   help="then measure N Zenoh round trips agent 1 -> router -> agent 2 -> back")
+    p.add_argument(
+        "--ping",
+        type=int,
+        default=0,
+        metavar="N",
+        help="then measure N Zenoh round trips agent 1 -> router -> agent 2 -> back",
+    )
     p.add_argument("--rto-min-ms", type=float, help="TCP rto_min on every namespace's route")
-    p.add_argument("--realtime", type=float, default=0.0, metavar="RATE",
-                   help="pace the server to wall-clock time at RATE (1: real time; 0: lockstep)")
-    p.add_argument("--drop", action="append", default=[], metavar="NODE=P",
-                   help="drop the share P of the packets NODE sends (router, server, a<i>; "
-                   "nftables random drop; repeatable)")
+    p.add_argument(
+        "--realtime",
+        type=float,
+        default=0.0,
+        metavar="RATE",
+        help="pace the server to wall-clock time at RATE (1: real time; 0: lockstep)",
+    )
+    p.add_argument(
+        "--drop",
+        action="append",
+        default=[],
+        metavar="NODE=P",
+        help="drop the share P of the packets NODE sends (router, server, a<i>; "
+        "nftables random drop; repeatable)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--cleanup", action="store_true", help="only remove leftovers and exit")
     a = p.parse_args(argv)
@@ -348,20 +452,28 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(result))
     else:
         s = result["summary"]
-        print(f"{s['scenario']}: {s['steps']} steps over {len(result['layout'])} namespaces, "
-              f"{s['steps_per_s']:.0f} steps/s, state_hash {s['state_hash']}")
+        print(
+            f"{s['scenario']}: {s['steps']} steps over {len(result['layout'])} namespaces, "
+            f"{s['steps_per_s']:.0f} steps/s, state_hash {s['state_hash']}"
+        )
         for link, lat in s.get("command_latency", {}).items():
-            print(f"{link}: Sensing(k) -> Command(k) p50 {lat['p50_ms']:.2f} ms, "
-                  f"p99 {lat['p99_ms']:.2f} ms")
+            print(
+                f"{link}: Sensing(k) -> Command(k) p50 {lat['p50_ms']:.2f} ms, "
+                f"p99 {lat['p99_ms']:.2f} ms"
+            )
         if s.get("realtime"):
-            print(f"wall-clock mode at rate {s['realtime']:g}: {s['commands_late']} late "
-                  "commands (previous torque kept)")
+            print(
+                f"wall-clock mode at rate {s['realtime']:g}: {s['commands_late']} late "
+                "commands (previous torque kept)"
+            )
         for name, n in result["dropped_packets"].items():
             print(f"{name}: {n} packets dropped by nftables")
         if result["ping_ms"]:
             r = result["ping_ms"]
-            print(f"zenoh round trip agent->router->agent ({r['count']} x 64 B): "
-                  f"p50 {r['p50']:.3f} ms, p99 {r['p99']:.3f} ms, max {r['max']:.3f} ms")
+            print(
+                f"zenoh round trip agent->router->agent ({r['count']} x 64 B): "
+                f"p50 {r['p50']:.3f} ms, p99 {r['p99']:.3f} ms, max {r['max']:.3f} ms"
+            )
     return 0
 
 

@@ -54,8 +54,9 @@ class Gains(_Frozen):
     # on the position error: zeta_hat can stop where k2 |e|^0.5 <= k1 + |zeta_d_ddot|. Small k1
     # leaves the loop nearly undamped (k1 = 2, k2 = 100: 20 s to converge on case 1); k2 above
     # ~300 makes the discrete loop unstable at dt = 1 ms. k1 = 10, k2 = 100 converge in ~2 s to
-    # a band of ~1e-3 (measured on both scenarios; tests/test_reference.py). Scenarios may pick
-    # their own k1 (coop/scenarios.py SCENARIO_K1) unless it is given explicitly.
+    # a band of ~1e-3 (measured on both scenarios; tests/agents/test_reference.py).
+    # Scenarios may pick their own k1 (coop/scenario/scenarios.py SCENARIO_K1) unless it is
+    # given explicitly.
     k1: float = Field(10.0, gt=0, description="sign gain of the reference estimator, eq. (15)")
     k2: float = Field(100.0, gt=0, description="sig^0.5 gain of the reference estimator, (15)")
     boundary_layer: float = Field(

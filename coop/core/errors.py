@@ -24,7 +24,8 @@ class RobotModelError(ConfigError):
 
 class SchemaError(CoopError):
     """A message does not decode, does not match its schema, or is not one its receiver can use.
-    `reason` is a short tag (one of coop.wire.messages.DROP_REASONS) by which receivers count drops."""
+    `reason` is a short tag (one of coop.wire.messages.DROP_REASONS) by which receivers count
+    drops."""
 
     def __init__(self, message: str, reason: str = "field"):
         super().__init__(message)

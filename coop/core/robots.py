@@ -19,7 +19,7 @@ What the generated URDF adds to the arm's file:
 Armature (reflected rotor inertia) is not a URDF concept: it is carried in `RobotType.armature`
 and set by both loaders (MuJoCo `joint.armature`, Pinocchio `model.armature`). The
 example-robot-data arms have none, and without it the paper's k_q = 80 at 1 kHz is unstable on
-the light wrist joints (NOTES.md): k_q dt / M_jj = 80e-3 / 0.017 = 4.7 > 2. With 0.1 kg m^2 per
+the light wrist joints (docs/NOTES.md): k_q dt / M_jj = 80e-3 / 0.017 = 4.7 > 2. With 0.1 kg m^2 per
 arm joint the ratio is below 0.7 on every joint.
 """
 
@@ -179,8 +179,13 @@ def _box_inertia(mass: float, size: tuple[float, float, float]) -> dict[str, str
     }
 
 
-def _add_link(root: ET.Element, name: str, mass: float, size: tuple[float, float, float] | None,
-              geom_xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+def _add_link(
+    root: ET.Element,
+    name: str,
+    mass: float,
+    size: tuple[float, float, float] | None,
+    geom_xyz: tuple[float, float, float] = (0.0, 0.0, 0.0),
+) -> None:
     link = ET.SubElement(root, "link", name=name)
     if mass > 0 and size is not None:
         inertial = ET.SubElement(link, "inertial")
@@ -193,9 +198,18 @@ def _add_link(root: ET.Element, name: str, mass: float, size: tuple[float, float
         ET.SubElement(geometry, "box", size=_fmt(size))
 
 
-def _add_joint(root: ET.Element, name: str, kind: str, parent: str, child: str,
-               xyz=(0.0, 0.0, 0.0), rpy=(0.0, 0.0, 0.0), axis=None, limit=None,
-               damping: float | None = None) -> None:
+def _add_joint(
+    root: ET.Element,
+    name: str,
+    kind: str,
+    parent: str,
+    child: str,
+    xyz=(0.0, 0.0, 0.0),
+    rpy=(0.0, 0.0, 0.0),
+    axis=None,
+    limit=None,
+    damping: float | None = None,
+) -> None:
     joint = ET.SubElement(root, "joint", name=name, type=kind)
     ET.SubElement(joint, "parent", link=parent)
     ET.SubElement(joint, "child", link=child)
@@ -204,8 +218,14 @@ def _add_joint(root: ET.Element, name: str, kind: str, parent: str, child: str,
         ET.SubElement(joint, "axis", xyz=_fmt(axis))
     if limit is not None:
         lower, upper, effort, velocity = limit
-        ET.SubElement(joint, "limit", lower=repr(lower), upper=repr(upper),
-                      effort=repr(effort), velocity=repr(velocity))
+        ET.SubElement(
+            joint,
+            "limit",
+            lower=repr(lower),
+            upper=repr(upper),
+            effort=repr(effort),
+            velocity=repr(velocity),
+        )
     if damping is not None:
         ET.SubElement(joint, "dynamics", damping=repr(damping), friction="0.0")
 
@@ -221,22 +241,57 @@ def _generate_urdf(rt: RobotType) -> str:
     robot = ET.Element("robot", name=rt.name)
     # MuJoCo reads this block when compiling the URDF; Pinocchio ignores it.
     mj = ET.SubElement(robot, "mujoco")
-    ET.SubElement(mj, "compiler", fusestatic="false", discardvisual="true",
-                  balanceinertia="false", strippath="false", angle="radian")
+    ET.SubElement(
+        mj,
+        "compiler",
+        fusestatic="false",
+        discardvisual="true",
+        balanceinertia="false",
+        strippath="false",
+        angle="radian",
+    )
 
     # Holonomic base: X carriage then Y platform, both prismatic. The root link is the base
     # origin on the floor; placement in the cell is applied by each loader.
     _add_link(robot, "base_origin", 0.0, None)
     _add_link(robot, "base_x_link", rt.base_mass[0], (0.5, 0.5, 0.05), (0.0, 0.0, 0.025))
-    _add_link(robot, "base_link_platform", rt.base_mass[1], (0.5, 0.5, rt.platform_height - 0.05),
-              (0.0, 0.0, 0.05 + (rt.platform_height - 0.05) / 2))
+    _add_link(
+        robot,
+        "base_link_platform",
+        rt.base_mass[1],
+        (0.5, 0.5, rt.platform_height - 0.05),
+        (0.0, 0.0, 0.05 + (rt.platform_height - 0.05) / 2),
+    )
     lim = (-rt.base_range, rt.base_range, rt.base_effort, 2.0)
-    _add_joint(robot, "base_x", "prismatic", "base_origin", "base_x_link", axis=(1, 0, 0),
-               limit=lim, damping=rt.base_damping)
-    _add_joint(robot, "base_y", "prismatic", "base_x_link", "base_link_platform", axis=(0, 1, 0),
-               limit=lim, damping=rt.base_damping)
-    _add_joint(robot, "arm_mount", "fixed", "base_link_platform", rt.arm_root_link,
-               xyz=(0.0, 0.0, rt.platform_height), rpy=(0.0, 0.0, rt.arm_mount_yaw))
+    _add_joint(
+        robot,
+        "base_x",
+        "prismatic",
+        "base_origin",
+        "base_x_link",
+        axis=(1, 0, 0),
+        limit=lim,
+        damping=rt.base_damping,
+    )
+    _add_joint(
+        robot,
+        "base_y",
+        "prismatic",
+        "base_x_link",
+        "base_link_platform",
+        axis=(0, 1, 0),
+        limit=lim,
+        damping=rt.base_damping,
+    )
+    _add_joint(
+        robot,
+        "arm_mount",
+        "fixed",
+        "base_link_platform",
+        rt.arm_root_link,
+        xyz=(0.0, 0.0, rt.platform_height),
+        rpy=(0.0, 0.0, rt.arm_mount_yaw),
+    )
 
     dropped = set(rt.drop_links)
     for el in arm:
@@ -249,7 +304,7 @@ def _generate_urdf(rt: RobotType) -> str:
                 fn = mesh.get("filename", "")
                 prefix = "package://example-robot-data/robots/"
                 if fn.startswith(prefix):
-                    mesh.set("filename", str(data_dir / fn[len(prefix):]))
+                    mesh.set("filename", str(data_dir / fn[len(prefix) :]))
             robot.append(el)
         elif el.tag == "joint":
             if {el.find("child").get("link"), el.find("parent").get("link")} & dropped:
@@ -269,7 +324,14 @@ def _generate_urdf(rt: RobotType) -> str:
             robot.append(el)
 
     _add_link(robot, TOOL_LINK, 0.0, None)
-    _add_joint(robot, "tool_joint", "fixed", rt.flange_link, TOOL_LINK,
-               xyz=rt.T_flange_tool_xyz, rpy=rt.T_flange_tool_rpy)
+    _add_joint(
+        robot,
+        "tool_joint",
+        "fixed",
+        rt.flange_link,
+        TOOL_LINK,
+        xyz=rt.T_flange_tool_xyz,
+        rpy=rt.T_flange_tool_rpy,
+    )
     ET.indent(robot)
     return ET.tostring(robot, encoding="unicode")

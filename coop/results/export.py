@@ -49,8 +49,9 @@ def export_csv(run: Run, out: Path | None = None) -> list[Path]:
         table = np.hstack([k, t, a.astype(float)])
         path = out / f"{spec.name.replace('/', '_')}.csv"
         header = ",".join(["k", "t"] + _columns(run, spec.name, spec.shape))
-        fmt = ["%d", "%.17g"] + (["%d"] * a.shape[1] if a.dtype.kind == "i"
-                                 else ["%.17g"] * a.shape[1])
+        fmt = ["%d", "%.17g"] + (
+            ["%d"] * a.shape[1] if a.dtype.kind == "i" else ["%.17g"] * a.shape[1]
+        )
         np.savetxt(path, table, delimiter=",", header=header, comments="", fmt=fmt)
         paths.append(path)
     return paths

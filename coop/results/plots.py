@@ -87,78 +87,144 @@ def figure_specs(run) -> list[FigureSpec]:
     def per_robot(values: np.ndarray) -> tuple[Series, ...]:  # (steps, N) -> one per robot
         return tuple(Series(f"robot {i}", t, values[:, a]) for a, i in enumerate(ids))
 
-    specs = [FigureSpec(
-        name="errors", title="Observer, task and task-rate errors", paper="Figs. 5, 8",
-        panels=(
-            Panel("||x_tilde*|| [m, rad]", (Series("observer", t, run["observer_error"]),),
-                  title="observer error (all agents)", log=True),
-            Panel("||sigma_tilde|| [m, rad]", (Series("task", t, run["task_error"]),),
-                  title="task error", log=True),
-            Panel("||sigma_tilde_dot|| [m/s, rad/s]",
-                  (Series("task rate", t, run["task_rate_error"]),),
-                  title="task-rate error", log=True)))]
+    specs = [
+        FigureSpec(
+            name="errors",
+            title="Observer, task and task-rate errors",
+            paper="Figs. 5, 8",
+            panels=(
+                Panel(
+                    "||x_tilde*|| [m, rad]",
+                    (Series("observer", t, run["observer_error"]),),
+                    title="observer error (all agents)",
+                    log=True,
+                ),
+                Panel(
+                    "||sigma_tilde|| [m, rad]",
+                    (Series("task", t, run["task_error"]),),
+                    title="task error",
+                    log=True,
+                ),
+                Panel(
+                    "||sigma_tilde_dot|| [m/s, rad/s]",
+                    (Series("task rate", t, run["task_rate_error"]),),
+                    title="task-rate error",
+                    log=True,
+                ),
+            ),
+        )
+    ]
 
     torque_panels = []
     for i, robot in zip(ids, run.header.robots, strict=True):
         names = get_robot_type(robot).joint_names
         units = _joint_units(robot)
         tau = run.tau[i]
-        torque_panels.append(Panel(
-            "tau [N m]; base joints [N]",
-            tuple(Series(f"{names[j]} [{units[j]}]", t, tau[:, j]) for j in range(tau.shape[1])),
-            title=f"robot {i} ({robot})"))
-    specs.append(FigureSpec(name="torques", title="Commanded joint torques",
-                            paper="Figs. 6, 13", panels=tuple(torque_panels)))
+        torque_panels.append(
+            Panel(
+                "tau [N m]; base joints [N]",
+                tuple(
+                    Series(f"{names[j]} [{units[j]}]", t, tau[:, j]) for j in range(tau.shape[1])
+                ),
+                title=f"robot {i} ({robot})",
+            )
+        )
+    specs.append(
+        FigureSpec(
+            name="torques",
+            title="Commanded joint torques",
+            paper="Figs. 6, 13",
+            panels=tuple(torque_panels),
+        )
+    )
 
     desired = run.header.h_int_d
     show_desired = bool(np.any(desired[:, :3] != 0))
     force_panels = []
     for a, i in enumerate(ids):
-        series = [Series(f"f_{ax}", t, h_true[:, a, c], colour=c)
-                  for c, ax in enumerate(FORCE_AXES)]
+        series = [
+            Series(f"f_{ax}", t, h_true[:, a, c], colour=c) for c, ax in enumerate(FORCE_AXES)
+        ]
         if show_desired:
-            series += [Series(f"f_{ax} desired", t, np.full(t.shape, desired[a, c]), dashed=True,
-                              colour=c) for c, ax in enumerate(FORCE_AXES)]
-        force_panels.append(Panel("internal force [N]", tuple(series), title=f"robot {i}",
-                                  fit_from=FIT_FROM))
-    specs.append(FigureSpec(name="internal_forces", title="Internal forces h_int,i (true)",
-                            paper="Figs. 7, 11", panels=tuple(force_panels)))
+            series += [
+                Series(f"f_{ax} desired", t, np.full(t.shape, desired[a, c]), dashed=True, colour=c)
+                for c, ax in enumerate(FORCE_AXES)
+            ]
+        force_panels.append(
+            Panel("internal force [N]", tuple(series), title=f"robot {i}", fit_from=FIT_FROM)
+        )
+    specs.append(
+        FigureSpec(
+            name="internal_forces",
+            title="Internal forces h_int,i (true)",
+            paper="Figs. 7, 11",
+            panels=tuple(force_panels),
+        )
+    )
 
     if run.header.control == "interaction":
         est = np.linalg.norm(run["h_int_hat"] - h_true, axis=2)
-        specs.append(FigureSpec(
-            name="internal_force_estimation_error",
-            title="Internal-wrench estimation error ||h_int_hat,i - h_int,i||", paper="Fig. 9",
-            panels=(Panel("||h_int_hat,i - h_int,i|| [N, N m]", per_robot(est), log=True),)))
+        specs.append(
+            FigureSpec(
+                name="internal_force_estimation_error",
+                title="Internal-wrench estimation error ||h_int_hat,i - h_int,i||",
+                paper="Fig. 9",
+                panels=(Panel("||h_int_hat,i - h_int,i|| [N, N m]", per_robot(est), log=True),),
+            )
+        )
     track = np.linalg.norm(h_true - desired[None], axis=2)
-    specs.append(FigureSpec(
-        name="internal_force_tracking_error",
-        title="Internal-wrench tracking error ||h_int,i - h_int,i^d||", paper="Fig. 10",
-        panels=(Panel("||h_int,i - h_int,i^d|| [N, N m]", per_robot(track), log=True),)))
+    specs.append(
+        FigureSpec(
+            name="internal_force_tracking_error",
+            title="Internal-wrench tracking error ||h_int,i - h_int,i^d||",
+            paper="Fig. 10",
+            panels=(Panel("||h_int,i - h_int,i^d|| [N, N m]", per_robot(track), log=True),),
+        )
+    )
     kappa = run["kappa"]
     if run.header.control == "interaction":  # kinematic control has no kappa (it stays 0)
-        specs.append(FigureSpec(
-            name="kappa", title="kappa_i (eq. 45)", paper="Fig. 12",
-            panels=(Panel("kappa_i [-]", per_robot(kappa)),)))
+        specs.append(
+            FigureSpec(
+                name="kappa",
+                title="kappa_i (eq. 45)",
+                paper="Fig. 12",
+                panels=(Panel("kappa_i [-]", per_robot(kappa)),),
+            )
+        )
 
     if has_impairments(run):
         age = (run["link_used"] - run["link_sent"]) * run.dt * 1e3
         dropped = run["link_dropped"]
-        specs.append(FigureSpec(
-            name="communication_ages", title="Age of the neighbour estimate used, per link",
-            paper="not in the paper",
-            panels=(Panel("age [ms]",
-                          tuple(Series(f"{j}->{i}", t, age[:, c].astype(float))
-                                for c, (j, i) in enumerate(run.header.links))),
-                    Panel("messages dropped [-]",
-                          tuple(Series(f"{j}->{i}", t, np.cumsum(dropped[:, c]).astype(float))
-                                for c, (j, i) in enumerate(run.header.links)),
-                          title="cumulative drops"))))
+        specs.append(
+            FigureSpec(
+                name="communication_ages",
+                title="Age of the neighbour estimate used, per link",
+                paper="not in the paper",
+                panels=(
+                    Panel(
+                        "age [ms]",
+                        tuple(
+                            Series(f"{j}->{i}", t, age[:, c].astype(float))
+                            for c, (j, i) in enumerate(run.header.links)
+                        ),
+                    ),
+                    Panel(
+                        "messages dropped [-]",
+                        tuple(
+                            Series(f"{j}->{i}", t, np.cumsum(dropped[:, c]).astype(float))
+                            for c, (j, i) in enumerate(run.header.links)
+                        ),
+                        title="cumulative drops",
+                    ),
+                ),
+            )
+        )
     return specs
 
 
-def draw(spec: FigureSpec, path: Path, dpi: int = DPI) -> list[list[tuple[str, np.ndarray,
-                                                                         np.ndarray]]]:
+def draw(
+    spec: FigureSpec, path: Path, dpi: int = DPI
+) -> list[list[tuple[str, np.ndarray, np.ndarray]]]:
     """Write `spec` as a PNG at `path`; return, per panel, (label, x, y) of every line drawn
     (matplotlib's own Line2D data)."""
     import matplotlib
@@ -168,14 +234,21 @@ def draw(spec: FigureSpec, path: Path, dpi: int = DPI) -> list[list[tuple[str, n
 
     n = len(spec.panels)
     wide = any(len(p.series) > LEGEND_INSIDE_MAX for p in spec.panels)
-    fig, axes = plt.subplots(n, 1, figsize=(10.0 if wide else 8.0, 1.9 + 1.9 * n), sharex=True,
-                             squeeze=False)
+    fig, axes = plt.subplots(
+        n, 1, figsize=(10.0 if wide else 8.0, 1.9 + 1.9 * n), sharex=True, squeeze=False
+    )
     drawn = []
     try:
         for ax, panel in zip(axes[:, 0], spec.panels, strict=True):
             for s in panel.series:
-                ax.plot(s.x, s.y, "--" if s.dashed else "-", label=s.label, linewidth=1.0,
-                        **({} if s.colour is None else {"color": f"C{s.colour}"}))
+                ax.plot(
+                    s.x,
+                    s.y,
+                    "--" if s.dashed else "-",
+                    label=s.label,
+                    linewidth=1.0,
+                    **({} if s.colour is None else {"color": f"C{s.colour}"}),
+                )
             title = panel.title
             if panel.log:
                 ax.set_yscale("log")
@@ -191,8 +264,12 @@ def draw(spec: FigureSpec, path: Path, dpi: int = DPI) -> list[list[tuple[str, n
                 ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
             elif len(panel.series) > 1:
                 ax.legend(fontsize=7, ncol=len(panel.series), loc="best")
-            drawn.append([(line.get_label(), np.asarray(line.get_xdata()),
-                           np.asarray(line.get_ydata())) for line in ax.get_lines()])
+            drawn.append(
+                [
+                    (line.get_label(), np.asarray(line.get_xdata()), np.asarray(line.get_ydata()))
+                    for line in ax.get_lines()
+                ]
+            )
         axes[-1, 0].set_xlabel(spec.xlabel)
         fig.suptitle(f"{spec.title} ({spec.paper})", fontsize=11)
         fig.tight_layout()
@@ -253,8 +330,11 @@ def plot_run(run, out: Path | None = None, dpi: int = DPI) -> PlotResult:
         drawn[spec.name] = draw(spec, path, dpi)
         figures[spec.name] = path
         entries.append((spec, path.relative_to(out)))
-    skipped = () if "communication_ages" in figures else (
-        "communication ages per link (no delays or losses in this record)",)
+    skipped = (
+        ()
+        if "communication_ages" in figures
+        else ("communication ages per link (no delays or losses in this record)",)
+    )
     report = out / REPORT_FILE
     report.write_text(report_markdown(run, entries, skipped))
     return PlotResult(report=report, figures=figures, drawn=drawn, skipped=skipped)
@@ -265,8 +345,10 @@ _KEY_NUMBERS = (
     ("task_error_final", "||sigma_tilde||, max over the last second [m, rad]"),
     ("task_rate_error_final", "||sigma_tilde_dot||, max over the last second [m/s, rad/s]"),
     ("internal_force_error_final", "max_i ||h_int,i - h_int,i^d||, last second [N, N m]"),
-    ("internal_force_estimation_error_final",
-     "max_i ||h_int_hat,i - h_int,i||, last second [N, N m]"),
+    (
+        "internal_force_estimation_error_final",
+        "max_i ||h_int_hat,i - h_int,i||, last second [N, N m]",
+    ),
     ("internal_force_peak", "peak internal force [N]"),
     ("internal_force_carry_max", "peak internal force while carrying [N]"),
     ("kappa_peak", "peak kappa_i [-]"),
@@ -293,33 +375,45 @@ def _cell(text: str) -> str:
     return text.replace("|", "\\|")
 
 
-def report_markdown(run, figures: list[tuple[FigureSpec, Path]],
-                    skipped: tuple[str, ...] = ()) -> str:
+def report_markdown(
+    run, figures: list[tuple[FigureSpec, Path]], skipped: tuple[str, ...] = ()
+) -> str:
     """The index page: what the run was, its key numbers, every figure."""
     h = run.header
     opts = run.options
     lines = [f"# Run {run.path.name}", ""]
     desc = f"{h.scenario}, {h.control} control, {len(h.ids)} agents"
     if opts is not None:
-        desc += (f", topology {Path(opts.topology).name}, noise "
-                 f"{'on' if opts.noise.enabled else 'off'}, seed {opts.seed}, "
-                 f"k_pi {opts.gains.k_pi:g}")
-    lines += [desc + ".", "",
-              f"Recorded: {run.n} steps of {h.dt:g} s (t = 0 to {run.t[-1] if run.n else 0:.3f} s)"
-              + ("" if run.complete else "; the record ends in a torn chunk (killed run)") + ".",
-              ""]
+        desc += (
+            f", topology {Path(opts.topology).name}, noise "
+            f"{'on' if opts.noise.enabled else 'off'}, seed {opts.seed}, "
+            f"k_pi {opts.gains.k_pi:g}"
+        )
+    lines += [
+        desc + ".",
+        "",
+        f"Recorded: {run.n} steps of {h.dt:g} s (t = 0 to {run.t[-1] if run.n else 0:.3f} s)"
+        + ("" if run.complete else "; the record ends in a torn chunk (killed run)")
+        + ".",
+        "",
+    ]
     summary = run.summary
     if summary is None:
-        lines += ["No summary: the run did not finish. Last recorded values: "
-                  f"||x_tilde*|| {_fmt(float(run['observer_error'][-1]) if run.n else None)}, "
-                  f"||sigma_tilde|| {_fmt(float(run['task_error'][-1]) if run.n else None)}.",
-                  ""]
+        lines += [
+            "No summary: the run did not finish. Last recorded values: "
+            f"||x_tilde*|| {_fmt(float(run['observer_error'][-1]) if run.n else None)}, "
+            f"||sigma_tilde|| {_fmt(float(run['task_error'][-1]) if run.n else None)}.",
+            "",
+        ]
     else:
         if summary.get("error"):
             lines += [f"The run ended on a fault: {summary['error']}", ""]
         lines += ["| quantity | value |", "|---|---|"]
-        lines += [f"| {_cell(text)} | {_fmt(summary.get(key))} |" for key, text in _KEY_NUMBERS
-                  if key in summary]
+        lines += [
+            f"| {_cell(text)} | {_fmt(summary.get(key))} |"
+            for key, text in _KEY_NUMBERS
+            if key in summary
+        ]
         lines.append("")
     for spec, rel in figures:
         lines += [f"## {spec.title} ({spec.paper})", "", f"![{spec.name}]({rel.as_posix()})", ""]

@@ -104,30 +104,45 @@ class RecordHeader:
     fields: tuple[FieldSpec, ...]
 
     def to_msg(self) -> dict:
-        return {"format": FORMAT, "version": VERSION, "scenario": self.scenario,
-                "control": self.control, "dt": self.dt, "ids": list(self.ids),
-                "robots": list(self.robots), "nv": list(self.nv),
-                "links": [list(link) for link in self.links],
-                "h_int_d": np.ascontiguousarray(self.h_int_d, "<f8").tobytes(),
-                "impairments": self.impairments,
-                "fields": [[f.name, f.dtype, list(f.shape)] for f in self.fields]}
+        return {
+            "format": FORMAT,
+            "version": VERSION,
+            "scenario": self.scenario,
+            "control": self.control,
+            "dt": self.dt,
+            "ids": list(self.ids),
+            "robots": list(self.robots),
+            "nv": list(self.nv),
+            "links": [list(link) for link in self.links],
+            "h_int_d": np.ascontiguousarray(self.h_int_d, "<f8").tobytes(),
+            "impairments": self.impairments,
+            "fields": [[f.name, f.dtype, list(f.shape)] for f in self.fields],
+        }
 
     @classmethod
     def from_msg(cls, msg: object, where: str) -> RecordHeader:
         if not isinstance(msg, dict) or msg.get("format") != FORMAT:
             raise RecordError(f"{where}: not a coop record (no '{FORMAT}' header)")
         if msg.get("version") != VERSION:
-            raise RecordError(f"{where}: record version {msg.get('version')!r} "
-                              f"(supported: {VERSION})")
+            raise RecordError(
+                f"{where}: record version {msg.get('version')!r} (supported: {VERSION})"
+            )
         try:
             n = len(msg["ids"])
-            return cls(scenario=msg["scenario"], control=msg["control"], dt=float(msg["dt"]),
-                       ids=tuple(msg["ids"]), robots=tuple(msg["robots"]), nv=tuple(msg["nv"]),
-                       links=tuple(tuple(link) for link in msg["links"]),
-                       h_int_d=np.frombuffer(msg["h_int_d"], "<f8").reshape(n, 6),
-                       impairments=msg["impairments"],
-                       fields=tuple(FieldSpec(name, dtype, tuple(shape))
-                                    for name, dtype, shape in msg["fields"]))
+            return cls(
+                scenario=msg["scenario"],
+                control=msg["control"],
+                dt=float(msg["dt"]),
+                ids=tuple(msg["ids"]),
+                robots=tuple(msg["robots"]),
+                nv=tuple(msg["nv"]),
+                links=tuple(tuple(link) for link in msg["links"]),
+                h_int_d=np.frombuffer(msg["h_int_d"], "<f8").reshape(n, 6),
+                impairments=msg["impairments"],
+                fields=tuple(
+                    FieldSpec(name, dtype, tuple(shape)) for name, dtype, shape in msg["fields"]
+                ),
+            )
         except (KeyError, TypeError, ValueError) as exc:
             raise RecordError(f"{where}: malformed record header ({exc})") from None
 
@@ -152,10 +167,14 @@ def header_for(scenario, commands) -> RecordHeader:
     fields = []
     for i, nvi in zip(ids, nv, strict=True):
         fields += [FieldSpec(f"{name}/{i}", "<f8", (nvi,)) for name in PER_ROBOT]
-    fields += [FieldSpec(name, "<f8", (n, int(getattr(commands[0], name).size)))
-               for name in _AGENT_VECTORS]
-    fields += [FieldSpec("h_int_true", "<f8", (n, 6)), FieldSpec("box_pos", "<f8", (3,)),
-               FieldSpec("box_quat", "<f8", (4,))]
+    fields += [
+        FieldSpec(name, "<f8", (n, int(getattr(commands[0], name).size))) for name in _AGENT_VECTORS
+    ]
+    fields += [
+        FieldSpec("h_int_true", "<f8", (n, 6)),
+        FieldSpec("box_pos", "<f8", (3,)),
+        FieldSpec("box_quat", "<f8", (4,)),
+    ]
     fields += [FieldSpec("t", "<f8", ())]
     fields += [FieldSpec(name, "<f8", (n,)) for name in _AGENT_SCALARS]
     fields += [FieldSpec(name, "<f8", ()) for name in _ERRORS]
@@ -164,10 +183,18 @@ def header_for(scenario, commands) -> RecordHeader:
     impairments = getattr(scenario, "impairments", None)
     if impairments is not None and hasattr(impairments, "model_dump"):
         impairments = impairments.model_dump(mode="json")
-    return RecordHeader(scenario=opts.scenario, control=opts.control_mode, dt=opts.dt, ids=ids,
-                        robots=robots, nv=nv, links=links,
-                        h_int_d=np.asarray(scenario.h_int_d, float), impairments=impairments,
-                        fields=tuple(fields))
+    return RecordHeader(
+        scenario=opts.scenario,
+        control=opts.control_mode,
+        dt=opts.dt,
+        ids=ids,
+        robots=robots,
+        nv=nv,
+        links=links,
+        h_int_d=np.asarray(scenario.h_int_d, float),
+        impairments=impairments,
+        fields=tuple(fields),
+    )
 
 
 def _frame(payload: bytes) -> bytes:
@@ -182,8 +209,13 @@ class StepRecorder:
     A step costs one concatenation and three row writes: the float fields of a step are
     columns of one (block_steps, F) buffer, the integer fields of another, in header order."""
 
-    def __init__(self, path: str | Path, block_steps: int = BLOCK_STEPS,
-                 flush_interval: float = FLUSH_INTERVAL, fsync_interval: float = FSYNC_INTERVAL):
+    def __init__(
+        self,
+        path: str | Path,
+        block_steps: int = BLOCK_STEPS,
+        flush_interval: float = FLUSH_INTERVAL,
+        fsync_interval: float = FSYNC_INTERVAL,
+    ):
         self.path = Path(path)
         self.block_steps = block_steps
         self.flush_interval = flush_interval
@@ -215,8 +247,9 @@ class StepRecorder:
             widths[kind] += width
         self._f = np.empty((self.block_steps, widths["f"]), "<f8")
         self._i = np.empty((self.block_steps, widths["i"]), "<i8")
-        self._columns = [(name, self._f if kind == "f" else self._i, cols)
-                         for name, kind, cols in self._columns]
+        self._columns = [
+            (name, self._f if kind == "f" else self._i, cols) for name, kind, cols in self._columns
+        ]
         first_scalar = next(cols.start for name, _, cols in self._columns if name == "t")
         self._vec_cols = slice(0, first_scalar)
         self._scalar_cols = slice(first_scalar, widths["f"])
@@ -224,9 +257,11 @@ class StepRecorder:
         # Whether the agents report the estimates they used (one entry per neighbour, in the
         # neighbour order of `links`); the lost counts they report are cumulative.
         degrees = [sum(1 for _, i in self.header.links if i == a) for a in self.header.ids]
-        self._reported = all(np.size(getattr(c, "estimate_step", ())) == d
-                             and np.size(getattr(c, "estimate_dropped", ())) == d
-                             for c, d in zip(commands, degrees, strict=True))
+        self._reported = all(
+            np.size(getattr(c, "estimate_step", ())) == d
+            and np.size(getattr(c, "estimate_dropped", ())) == d
+            for c, d in zip(commands, degrees, strict=True)
+        )
         self._lost_before = np.zeros(self._n_links, np.int64)
         self._sync(force=True)
 
@@ -251,24 +286,32 @@ class StepRecorder:
         row = self._f[r]
         row[self._vec_cols] = np.concatenate(vectors)
         row[self._scalar_cols] = [
-            metrics.t[k], *[c.pi_error for c in commands], *[c.kappa for c in commands],
-            *[c.s_norm for c in commands], metrics.observer_error[k], metrics.task_error[k],
-            metrics.task_rate_error[k], metrics.reference_error[k]]
+            metrics.t[k],
+            *[c.pi_error for c in commands],
+            *[c.kappa for c in commands],
+            *[c.s_norm for c in commands],
+            metrics.observer_error[k],
+            metrics.task_error[k],
+            metrics.task_rate_error[k],
+            metrics.reference_error[k],
+        ]
         ints = self._i[r]
         nl = self._n_links
         ints[0] = k
-        ints[1 + nl:1 + 2 * nl] = k
+        ints[1 + nl : 1 + 2 * nl] = k
         if self._reported:
-            ints[1:1 + nl] = np.concatenate([c.estimate_step for c in commands])
+            ints[1 : 1 + nl] = np.concatenate([c.estimate_step for c in commands])
             lost = np.concatenate([c.estimate_dropped for c in commands]).astype(np.int64)
-            ints[1 + 2 * nl:] = lost - self._lost_before
+            ints[1 + 2 * nl :] = lost - self._lost_before
             self._lost_before = lost
         else:  # lockstep: agent i used Estimate(k-1) of every neighbour at step k, none lost
-            ints[1:1 + nl] = k - 1
-            ints[1 + 2 * nl:] = 0
+            ints[1 : 1 + nl] = k - 1
+            ints[1 + 2 * nl :] = 0
         self._rows = r + 1
-        if self._rows == self.block_steps or \
-                time.monotonic() - self._t_flush >= self.flush_interval:
+        if (
+            self._rows == self.block_steps
+            or time.monotonic() - self._t_flush >= self.flush_interval
+        ):
             self.flush()
 
     def flush(self) -> None:
@@ -344,8 +387,10 @@ def read_record(path: str | Path) -> Record:
         chunk = _unpack(payload, path)
         try:
             n, k0 = int(chunk["n"]), int(chunk["k0"])
-            arrays = {f.name: np.frombuffer(chunk[f.name], f.dtype).reshape(n, *f.shape)
-                      for f in header.fields}
+            arrays = {
+                f.name: np.frombuffer(chunk[f.name], f.dtype).reshape(n, *f.shape)
+                for f in header.fields
+            }
         except (KeyError, TypeError, ValueError):
             torn = True  # a chunk that does not match its header: stop before it
             break
@@ -357,8 +402,9 @@ def read_record(path: str | Path) -> Record:
         steps += n
     arrays = {}
     for f in header.fields:
-        arrays[f.name] = (np.concatenate(parts[f.name]) if parts[f.name]
-                          else np.empty((0, *f.shape), f.dtype))
+        arrays[f.name] = (
+            np.concatenate(parts[f.name]) if parts[f.name] else np.empty((0, *f.shape), f.dtype)
+        )
     return Record(header=header, arrays=arrays, torn_tail=torn)
 
 
@@ -371,7 +417,7 @@ def _frames(data: bytes, offset: int) -> tuple[list[bytes], int]:
         start = offset + _FRAME.size
         if start + length > size:
             break
-        payload = data[start:start + length]
+        payload = data[start : start + length]
         if zlib.crc32(payload) != crc:
             break
         frames.append(payload)

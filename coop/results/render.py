@@ -39,11 +39,18 @@ CAMERA_DISTANCE = 3.4  # [m] from the box
 CAMERA_AZIMUTH = 60.0  # [deg]
 CAMERA_ELEVATION = -30.0  # [deg]
 MONTAGE_FILE = "fig4.png"  # the four snapshots side by side in a 2 x 2 grid
-_PROBE = ("import mujoco; mujoco.Renderer(mujoco.MjModel.from_xml_string('<mujoco/>'), 8, 8)"
-          ".close()")
+_PROBE = "import mujoco; mujoco.Renderer(mujoco.MjModel.from_xml_string('<mujoco/>'), 8, 8).close()"
 # Colours (RGBA) of the picture.
-_ROBOT_COLOURS = ((0.12, 0.47, 0.71), (1.0, 0.50, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16),
-                  (0.58, 0.40, 0.74), (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.50, 0.50, 0.50))
+_ROBOT_COLOURS = (
+    (0.12, 0.47, 0.71),
+    (1.0, 0.50, 0.05),
+    (0.17, 0.63, 0.17),
+    (0.84, 0.15, 0.16),
+    (0.58, 0.40, 0.74),
+    (0.55, 0.34, 0.29),
+    (0.89, 0.47, 0.76),
+    (0.50, 0.50, 0.50),
+)
 _BOX_RGBA = (0.95, 0.75, 0.10, 1.0)
 _TABLE_RGBA = (0.55, 0.40, 0.25, 1.0)
 _FLOOR_RGBA = (0.80, 0.82, 0.85, 1.0)
@@ -56,20 +63,25 @@ def select_gl_backend() -> str:
     if chosen:
         return chosen
     if "mujoco" in sys.modules:
-        raise RenderError("MuJoCo was imported before a GL backend was chosen: set MUJOCO_GL "
-                          f"(valid headless choices: {', '.join(GL_BACKENDS)})")
+        raise RenderError(
+            "MuJoCo was imported before a GL backend was chosen: set MUJOCO_GL "
+            f"(valid headless choices: {', '.join(GL_BACKENDS)})"
+        )
     for backend in GL_BACKENDS:
         env = dict(os.environ, MUJOCO_GL=backend)
         try:
-            probe = subprocess.run([sys.executable, "-c", _PROBE], env=env, timeout=60,
-                                   capture_output=True)
+            probe = subprocess.run(
+                [sys.executable, "-c", _PROBE], env=env, timeout=60, capture_output=True
+            )
         except subprocess.TimeoutExpired:
             continue
         if probe.returncode == 0:
             os.environ["MUJOCO_GL"] = backend
             return backend
-    raise RenderError(f"no headless OpenGL backend works here (tried {', '.join(GL_BACKENDS)}); "
-                      "install Debian's libegl1 and libgl1-mesa-dri (EGL) or libosmesa6")
+    raise RenderError(
+        f"no headless OpenGL backend works here (tried {', '.join(GL_BACKENDS)}); "
+        "install Debian's libegl1 and libgl1-mesa-dri (EGL) or libosmesa6"
+    )
 
 
 def frame_steps(n_steps: int, dt: float, fps: float) -> np.ndarray:
@@ -88,8 +100,12 @@ def snapshot_instants(scenario, t_end: float) -> list[tuple[str, float]]:
     T = scenario.options.duration
     if grasps and releases and scenario.carry_window is not None:
         c0, c1 = scenario.carry_window
-        picks = [("approach", grasps[0] / 2), ("grasp", grasps[0]), ("carry", (c0 + c1) / 2),
-                 ("released", (releases[-1] + T) / 2)]
+        picks = [
+            ("approach", grasps[0] / 2),
+            ("grasp", grasps[0]),
+            ("carry", (c0 + c1) / 2),
+            ("released", (releases[-1] + T) / 2),
+        ]
     else:
         picks = [("", k * t_end / 3) for k in range(4)]
     return [(label, min(max(t, 0.0), t_end)) for label, t in picks]
@@ -123,8 +139,10 @@ class CellView:
         try:
             self.renderer = mujoco.Renderer(m, height, width)
         except Exception as exc:  # MuJoCo/PyOpenGL raise several unrelated types
-            raise RenderError(f"cannot open an offscreen renderer (MUJOCO_GL="
-                              f"{os.environ.get('MUJOCO_GL', '')!r}): {exc}") from None
+            raise RenderError(
+                f"cannot open an offscreen renderer (MUJOCO_GL="
+                f"{os.environ.get('MUJOCO_GL', '')!r}): {exc}"
+            ) from None
         # The camera follows the box in x and y, at the box path's mean height.
         self.camera = mujoco.MjvCamera()
         self._z = float(box_path[:, 2].mean())
@@ -174,8 +192,8 @@ def _agent_ids(m) -> set[int]:
     ids = set()
     for b in range(m.nbody):
         name = m.body(b).name
-        if name.startswith("r") and "_" in name and name[1:name.index("_")].isdigit():
-            ids.add(int(name[1:name.index("_")]))
+        if name.startswith("r") and "_" in name and name[1 : name.index("_")].isdigit():
+            ids.add(int(name[1 : name.index("_")]))
     return ids
 
 
@@ -209,10 +227,12 @@ class _Mp4Writer:
         try:
             import imageio_ffmpeg
         except ImportError:
-            raise RenderError("MP4 needs imageio-ffmpeg (pip install -e '.[video]'); "
-                              "or use --format gif") from None
-        self._gen = imageio_ffmpeg.write_frames(str(path), size, fps=fps, quality=7,
-                                                macro_block_size=1, ffmpeg_log_level="error")
+            raise RenderError(
+                "MP4 needs imageio-ffmpeg (pip install -e '.[video]'); or use --format gif"
+            ) from None
+        self._gen = imageio_ffmpeg.write_frames(
+            str(path), size, fps=fps, quality=7, macro_block_size=1, ffmpeg_log_level="error"
+        )
         self._gen.send(None)
 
     def add(self, pic) -> None:
@@ -234,8 +254,15 @@ class _GifWriter:
 
     def close(self) -> None:
         first, *rest = self._frames
-        first.save(self.path, save_all=True, append_images=rest, loop=0,
-                   duration=1000.0 / self.fps, optimize=False, disposal=1)
+        first.save(
+            self.path,
+            save_all=True,
+            append_images=rest,
+            loop=0,
+            duration=1000.0 / self.fps,
+            optimize=False,
+            disposal=1,
+        )
 
 
 def _montage(paths: list[Path], out: Path) -> None:
@@ -249,8 +276,14 @@ def _montage(paths: list[Path], out: Path) -> None:
     sheet.save(out)
 
 
-def render_run(run, out: Path | None = None, fps: float = 30.0, width: int | None = None,
-               height: int | None = None, fmt: str = "auto") -> RenderResult:
+def render_run(
+    run,
+    out: Path | None = None,
+    fps: float = 30.0,
+    width: int | None = None,
+    height: int | None = None,
+    fmt: str = "auto",
+) -> RenderResult:
     """Write out/video.{mp4,gif} and out/snapshots/*.png of `run` (out: the run directory)."""
     from coop.results.rundir import replay_options
     from coop.scenario.scenarios import build_scenario
@@ -265,8 +298,10 @@ def render_run(run, out: Path | None = None, fps: float = 30.0, width: int | Non
     snap_dir.mkdir(parents=True, exist_ok=True)
     scenario = build_scenario(replay_options(run))
     if tuple(scenario.topology.ids) != run.ids:
-        raise RecordError(f"{run.path}: the record's agents {run.ids} are not its topology's "
-                          f"{scenario.topology.ids}")
+        raise RecordError(
+            f"{run.path}: the record's agents {run.ids} are not its topology's "
+            f"{scenario.topology.ids}"
+        )
     steps = frame_steps(run.n, run.dt, fps)
     if steps.size == 0:
         raise RenderError(f"{run.n} steps of {run.dt:g} s make no frame at {fps:g} fps")
@@ -274,8 +309,7 @@ def render_run(run, out: Path | None = None, fps: float = 30.0, width: int | Non
     video = out / f"video.{fmt}"
     name = f"{run.header.scenario}, {run.header.control} control"
     try:
-        writer = _Mp4Writer(video, (width, height), fps) if fmt == "mp4" else \
-            _GifWriter(video, fps)
+        writer = _Mp4Writer(video, (width, height), fps) if fmt == "mp4" else _GifWriter(video, fps)
         try:
             for s in steps:
                 writer.add(_label(view.draw(run, int(s)), f"{name}   t = {run.t[s]:6.3f} s"))
@@ -296,7 +330,16 @@ def render_run(run, out: Path | None = None, fps: float = 30.0, width: int | Non
     _montage(snaps, montage)
     snaps.append(montage)
     evenly = instants[0][0] == ""
-    note = ("four evenly spaced instants (the scenario has no grasp and release)" if evenly
-            else "approach, grasp, carry, released")
-    return RenderResult(video=video, frames=int(steps.size), fps=fps, snapshots=tuple(snaps),
-                        snapshot_note=note, gl=os.environ.get("MUJOCO_GL", ""))
+    note = (
+        "four evenly spaced instants (the scenario has no grasp and release)"
+        if evenly
+        else "approach, grasp, carry, released"
+    )
+    return RenderResult(
+        video=video,
+        frames=int(steps.size),
+        fps=fps,
+        snapshots=tuple(snaps),
+        snapshot_note=note,
+        gl=os.environ.get("MUJOCO_GL", ""),
+    )

@@ -40,8 +40,9 @@ DEFAULT_ROOT = Path("runs")
 KEY_PACKAGES = ("numpy", "pin", "mujoco", "eclipse-zenoh", "msgpack", "coop-manipulation")
 
 
-def default_run_dir(scenario: str, command: str, root: Path = DEFAULT_ROOT,
-                    now: datetime | None = None) -> Path:
+def default_run_dir(
+    scenario: str, command: str, root: Path = DEFAULT_ROOT, now: datetime | None = None
+) -> Path:
     """runs/<UTC time>-<scenario>-<command>, with -2, -3, ... if that exists already."""
     stamp = (now or datetime.now(UTC)).strftime("%Y%m%dT%H%M%SZ")
     base = root / f"{stamp}-{scenario}-{command}"
@@ -68,8 +69,11 @@ def resolved_options(scenario) -> ScenarioOptions:
     and an option written out counts as set when read back: written unresolved, the options
     would not describe the same run.)"""
     opts = scenario.options
-    update = {"seconds": opts.duration, "control": opts.control_mode,
-              "gains": getattr(scenario, "gains", opts.gains)}  # the scenario's, if it has them
+    update = {
+        "seconds": opts.duration,
+        "control": opts.control_mode,
+        "gains": getattr(scenario, "gains", opts.gains),
+    }  # the scenario's, if it has them
     # Impairments come from the options or else the topology file: write down which applied.
     if "impairments" in type(opts).model_fields and getattr(scenario, "impairments", None):
         update["impairments"] = scenario.impairments
@@ -81,12 +85,18 @@ def source_revision() -> str | None:
     git checkout (an installed wheel)."""
     root = Path(__file__).resolve().parents[2]
     try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
-                              text=True, timeout=10)
+        head = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10
+        )
         if head.returncode != 0:
             return None
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                               cwd=root, capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
     except (OSError, subprocess.TimeoutExpired):
         return None
     return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
@@ -103,10 +113,19 @@ def create_run_dir(path: Path, options: ScenarioOptions, command: str) -> Path:
         path.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(options.topology, path / TOPOLOGY_FILE)
         (path / CONFIG_FILE).write_text(config_yaml(options))
-        (path / VERSIONS_FILE).write_text(json.dumps(
-            {"versions": package_versions(), "source": source_revision(), "command": command,
-             "argv": sys.argv,
-             "created_utc": datetime.now(UTC).isoformat(timespec="seconds")}, indent=2) + "\n")
+        (path / VERSIONS_FILE).write_text(
+            json.dumps(
+                {
+                    "versions": package_versions(),
+                    "source": source_revision(),
+                    "command": command,
+                    "argv": sys.argv,
+                    "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+                },
+                indent=2,
+            )
+            + "\n"
+        )
     except OSError as exc:
         raise RecordError(f"cannot write the run directory {path}: {exc}") from None
     return path
@@ -115,8 +134,10 @@ def create_run_dir(path: Path, options: ScenarioOptions, command: str) -> Path:
 def config_yaml(options: ScenarioOptions) -> str:
     """The options as YAML, with the values their defaults resolve to as a comment. PyYAML
     writes floats with repr(), so the text reads back to the same options exactly."""
-    head = (f"# coop run configuration (ScenarioOptions): {options.duration:g} s, "
-            f"{options.steps} steps, control {options.control_mode}\n")
+    head = (
+        f"# coop run configuration (ScenarioOptions): {options.duration:g} s, "
+        f"{options.steps} steps, control {options.control_mode}\n"
+    )
     return head + yaml.safe_dump(options.model_dump(mode="json"), sort_keys=True)
 
 
@@ -166,8 +187,9 @@ class Run:
         try:
             return self.arrays[name]
         except KeyError:
-            raise RecordError(f"no field '{name}' in the record (fields: "
-                              f"{', '.join(self.arrays)})") from None
+            raise RecordError(
+                f"no field '{name}' in the record (fields: {', '.join(self.arrays)})"
+            ) from None
 
     @property
     def n(self) -> int:
@@ -221,9 +243,15 @@ def load_run(path: str | Path) -> Run:
     record = read_record(record_path)
     options = read_config(run_dir / CONFIG_FILE) if (run_dir / CONFIG_FILE).exists() else None
     versions = _read_json(run_dir / VERSIONS_FILE)
-    return Run(path=run_dir, header=record.header, arrays=record.arrays, options=options,
-               summary=_read_json(run_dir / SUMMARY_FILE), versions=versions,
-               complete=not record.torn_tail)
+    return Run(
+        path=run_dir,
+        header=record.header,
+        arrays=record.arrays,
+        options=options,
+        summary=_read_json(run_dir / SUMMARY_FILE),
+        versions=versions,
+        complete=not record.torn_tail,
+    )
 
 
 def replay_options(run: Run) -> ScenarioOptions:

@@ -37,9 +37,12 @@ def ring_topology(n: int) -> Path:
     shipped = TOPOLOGY_DIR / f"ring{n}.yaml"
     if shipped.is_file():
         return shipped
-    data = {"version": 1, "name": f"ring{n}",
-            "agents": [{"id": i, "robot": "ur5_base", "leader": i == 1} for i in range(1, n + 1)],
-            "edges": [[i, i % n + 1] for i in range(1, n + 1)]}
+    data = {
+        "version": 1,
+        "name": f"ring{n}",
+        "agents": [{"id": i, "robot": "ur5_base", "leader": i == 1} for i in range(1, n + 1)],
+        "edges": [[i, i % n + 1] for i in range(1, n + 1)],
+    }
     path = Path(tempfile.mkdtemp(prefix="coop-bench-")) / f"ring{n}.yaml"
     path.write_text(yaml.safe_dump(data))
     return path
@@ -48,8 +51,12 @@ def ring_topology(n: int) -> Path:
 def bench(agents: int = 4, seconds: float = 2.0, noise: bool = True) -> dict:
     """Steps per second in-process and distributed, their ratio, per-agent control-step time
     and lockstep step time (medians and p99s) [us]."""
-    opts = ScenarioOptions(scenario="case2", topology=str(ring_topology(agents)),
-                           seconds=seconds, noise=NoiseConfig(enabled=noise))
+    opts = ScenarioOptions(
+        scenario="case2",
+        topology=str(ring_topology(agents)),
+        seconds=seconds,
+        noise=NoiseConfig(enabled=noise),
+    )
     from coop.run.inprocess import run_inprocess
     from coop.run.launcher import run_distributed
 
@@ -74,6 +81,7 @@ def bench(agents: int = 4, seconds: float = 2.0, noise: bool = True) -> dict:
 
 
 # ---- statistics: pure functions of the samples ------------------------------------------------
+
 
 def parse_status(text: str) -> dict[str, int]:
     """VmRSS (resident now) and VmHWM (resident peak) [kB] from a /proc/<pid>/status text; a
@@ -143,8 +151,9 @@ class MemorySample:
     hwm: dict[str, int]
 
 
-def memory_figures(samples: list[MemorySample], steps: int,
-                   early: float = EARLY_FRACTION) -> dict[str, dict]:
+def memory_figures(
+    samples: list[MemorySample], steps: int, early: float = EARLY_FRACTION
+) -> dict[str, dict]:
     """Per process (in order of first appearance): peak_rss_mb (the kernel's high-water mark),
     rss_early_mb (the first sample at or past `early` of the steps) and rss_end_mb (its last
     sample), growth_mb and growth_pct between the two, and slope_mb_per_min: the least-squares
@@ -163,9 +172,11 @@ def memory_figures(samples: list[MemorySample], steps: int,
             "rss_end_mb": end,
             "growth_mb": end - start,
             "growth_pct": 100.0 * (end - start) / start if start > 0 else 0.0,
-            "slope_mb_per_min": slope([s.t / 60.0 for s in second],
-                                      [s.rss[name] / MB for s in second])
-            if len(second) >= 2 else None,
+            "slope_mb_per_min": slope(
+                [s.t / 60.0 for s in second], [s.rss[name] / MB for s in second]
+            )
+            if len(second) >= 2
+            else None,
         }
     return out
 
@@ -173,11 +184,16 @@ def memory_figures(samples: list[MemorySample], steps: int,
 def series_bytes_per_step(arrays, steps: int) -> float:
     """Bytes per step of the arrays among `arrays` whose first axis runs over the `steps`: the
     per-step series a process fills as it runs (np.zeros pages become resident when written)."""
-    return sum(a.nbytes for a in arrays
-               if isinstance(a, np.ndarray) and a.ndim and a.shape[0] == steps) / steps
+    return (
+        sum(
+            a.nbytes for a in arrays if isinstance(a, np.ndarray) and a.ndim and a.shape[0] == steps
+        )
+        / steps
+    )
 
 
 # ---- the watched run ------------------------------------------------------------------------
+
 
 @dataclass
 class MemorySampler:
@@ -220,8 +236,13 @@ class MemorySampler:
         self._thread.join()
 
 
-def load(options: ScenarioOptions, *, port: int | None = None,
-         interval: float = SAMPLE_INTERVAL, window: float = STEP_WINDOW) -> dict:
+def load(
+    options: ScenarioOptions,
+    *,
+    port: int | None = None,
+    interval: float = SAMPLE_INTERVAL,
+    window: float = STEP_WINDOW,
+) -> dict:
     """Run `options` distributed and watch it: steps done against expected (a lost step: the
     run ended short or on an error), steps/s, the lockstep step time median per `window` of
     wall time and its drift (last window / first), the messages that were lost or held, and
@@ -243,25 +264,32 @@ def load(options: ScenarioOptions, *, port: int | None = None,
     error, logs = None, ""
     with sampler:
         try:
-            summary = run_distributed(options, port=port, progress=progress,
-                                      on_children=sampler.watch)
+            summary = run_distributed(
+                options, port=port, progress=progress, on_children=sampler.watch
+            )
         except RunFailed as exc:
             summary, error, logs = exc.summary or {}, str(exc), exc.logs
     steps = summary.get("steps", 0)
     t_block, us_block = step_times(progress_log)
     # The server's own per-step medians where its summary has them; else the launcher's clock
     # on its progress reports (every 100 steps): medians of 100-step means.
-    windows = (summary.get("step_us_window_medians")
-               or window_medians(t_block, us_block, window, t0=0.0))
+    windows = summary.get("step_us_window_medians") or window_medians(
+        t_block, us_block, window, t0=0.0
+    )
     steps_per_s = summary.get("steps_per_s") or 0.0
-    server_bytes = series_bytes_per_step(vars(MetricsRecorder(scenario)).values(),
-                                         steps_expected) + FLOAT_LIST_BYTES
+    server_bytes = (
+        series_bytes_per_step(vars(MetricsRecorder(scenario)).values(), steps_expected)
+        + FLOAT_LIST_BYTES
+    )
     memory = memory_figures(sampler.samples, steps_expected)
     for name, fig in memory.items():
         per_step = server_bytes if name == "server" else FLOAT_LIST_BYTES
         fig["expected_mb_per_min"] = per_step * steps_per_s * 60.0 / 2**20
-        fig["excess_mb_per_min"] = (None if fig["slope_mb_per_min"] is None
-                                    else fig["slope_mb_per_min"] - fig["expected_mb_per_min"])
+        fig["excess_mb_per_min"] = (
+            None
+            if fig["slope_mb_per_min"] is None
+            else fig["slope_mb_per_min"] - fig["expected_mb_per_min"]
+        )
     return {
         "topology": scenario.topology.name,
         "agents": scenario.n,

@@ -25,15 +25,24 @@ class RunResult:
     metrics: MetricsRecorder = field(repr=False)
 
 
-def run_inprocess(scenario, progress: Callable[[int, int], None] | None = None,
-                  run: str = "local", recorder=None) -> RunResult:
+def run_inprocess(
+    scenario, progress: Callable[[int, int], None] | None = None, run: str = "local", recorder=None
+) -> RunResult:
     """Run `scenario` in this process: one ServerNode and N AgentNodes over the in-memory
     transport, in lockstep. `recorder` (a coop.results.record.StepRecorder) gets every step."""
     transport = InMemoryTransport()
     server = ServerNode(scenario, transport, run)
     server.recorder = recorder
-    nodes = [AgentNode(Agent(agent_config(scenario, i)), transport, run,
-                       scenario.impairments, scenario.options.seed) for i in server.ids]
+    nodes = [
+        AgentNode(
+            Agent(agent_config(scenario, i)),
+            transport,
+            run,
+            scenario.impairments,
+            scenario.options.seed,
+        )
+        for i in server.ids
+    ]
     for node in nodes:
         node.announce()
     steps = server.steps
@@ -44,13 +53,14 @@ def run_inprocess(scenario, progress: Callable[[int, int], None] | None = None,
             for node in nodes:
                 node.poll()
             if not server.try_advance():
-                raise LockstepTimeout(f"in-process lockstep stalled at step {k}: agent "
-                                      f"{', '.join(map(str, server.missing()))} sent no command")
+                raise LockstepTimeout(
+                    f"in-process lockstep stalled at step {k}: agent "
+                    f"{', '.join(map(str, server.missing()))} sent no command"
+                )
             if progress is not None and (k % 100 == 0 or k == steps - 1):
                 progress(k + 1, steps)
     except CoopError as exc:  # a fault: the summary of the steps up to it goes with the error
-        exc.summary = {**finish_summary(server, time.perf_counter() - t0, None),
-                       "error": str(exc)}
+        exc.summary = {**finish_summary(server, time.perf_counter() - t0, None), "error": str(exc)}
         raise
     wall = time.perf_counter() - t0
     finals = {n.id: n.final() for n in nodes}

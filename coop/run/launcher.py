@@ -77,14 +77,19 @@ def _tail(path: Path, lines: int = LOG_TAIL) -> str:
     return "\n".join(text[-lines:])
 
 
-def run_distributed(options: ScenarioOptions, *, deadline: float = 5.0,
-                    port: int | None = None, run: str | None = None,
-                    progress: Callable[[int, int], None] | None = None,
-                    on_started: Callable[[dict[int, int]], None] | None = None,
-                    record_dir: Path | None = None,
-                    server_args: Sequence[str] = (),
-                    agent_args: dict[int, Sequence[str]] | None = None,
-                    on_children: Callable[[dict[str, int]], None] | None = None) -> dict:
+def run_distributed(
+    options: ScenarioOptions,
+    *,
+    deadline: float = 5.0,
+    port: int | None = None,
+    run: str | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    on_started: Callable[[dict[int, int]], None] | None = None,
+    record_dir: Path | None = None,
+    server_args: Sequence[str] = (),
+    agent_args: dict[int, Sequence[str]] | None = None,
+    on_children: Callable[[dict[str, int]], None] | None = None,
+) -> dict:
     """Run `options` with one OS process per robot plus the physics server; return the summary
     (the same object as the in-process run's). Raises RunFailed on any fault. With
     `record_dir`, the server writes the per-step record (coop.results.record) into it. `server_args`
@@ -103,20 +108,29 @@ def run_distributed(options: ScenarioOptions, *, deadline: float = 5.0,
     try:
         server_log = logdir / "server.log"
         server = subprocess.Popen(
-            _cli() + ["server", *common, "--deadline", str(deadline), "--jsonl", *server_args]
-            + (["--record-dir", str(Path(record_dir).resolve())] if record_dir is not None
-               else []),
-            stdout=subprocess.PIPE, stderr=server_log.open("w"), stdin=subprocess.DEVNULL,
-            process_group=0, text=True)
+            _cli()
+            + ["server", *common, "--deadline", str(deadline), "--jsonl", *server_args]
+            + (["--record-dir", str(Path(record_dir).resolve())] if record_dir is not None else []),
+            stdout=subprocess.PIPE,
+            stderr=server_log.open("w"),
+            stdin=subprocess.DEVNULL,
+            process_group=0,
+            text=True,
+        )
         pgid = server.pid
         children.append(Child("server", server, server_log))
         for agent_id in topology.ids:
             log = logdir / f"agent{agent_id}.log"
             argv = agent_argv(options, agent_id, run, port) + list(
-                (agent_args or {}).get(agent_id, ()))
-            proc = subprocess.Popen(argv,
-                                    stdout=log.open("w"), stderr=subprocess.STDOUT,
-                                    stdin=subprocess.DEVNULL, process_group=pgid)
+                (agent_args or {}).get(agent_id, ())
+            )
+            proc = subprocess.Popen(
+                argv,
+                stdout=log.open("w"),
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                process_group=pgid,
+            )
             children.append(Child(f"agent {agent_id}", proc, log))
         if on_started is not None:
             on_started({int(c.name.split()[1]): c.proc.pid for c in children[1:]})
@@ -135,8 +149,11 @@ def run_distributed(options: ScenarioOptions, *, deadline: float = 5.0,
         server.wait()
         _wait_all(children[1:], AGENT_EXIT_GRACE)
         if summary is None:
-            raise RunFailed(f"the physics server exited ({server.returncode}) without a result",
-                            None, _logs(children))
+            raise RunFailed(
+                f"the physics server exited ({server.returncode}) without a result",
+                None,
+                _logs(children),
+            )
         if error is not None:
             raise RunFailed(error, summary, _logs(children))
         return summary
@@ -149,16 +166,26 @@ def run_distributed(options: ScenarioOptions, *, deadline: float = 5.0,
 def _common_args(options: ScenarioOptions, run: str, port: int) -> list[str]:
     # Only the fields set: a default written out counts as set when read back, and a scenario
     # may resolve unset fields (e.g. its own k1), so the processes would run another run.
-    return ["--options-json", options.model_dump_json(exclude_unset=True), "--run", run,
-            "--port", str(port)]
+    return [
+        "--options-json",
+        options.model_dump_json(exclude_unset=True),
+        "--run",
+        run,
+        "--port",
+        str(port),
+    ]
 
 
-def agent_argv(options: ScenarioOptions, agent_id: int, run: str, port: int,
-               rejoin: bool = False) -> list[str]:
+def agent_argv(
+    options: ScenarioOptions, agent_id: int, run: str, port: int, rejoin: bool = False
+) -> list[str]:
     """The command line of agent `agent_id` of a run (with `rejoin`: a restarted agent that
     takes its robot back from a server holding it)."""
-    return _cli() + ["agent", "--id", str(agent_id), *_common_args(options, run, port)] + (
-        ["--rejoin"] if rejoin else [])
+    return (
+        _cli()
+        + ["agent", "--id", str(agent_id), *_common_args(options, run, port)]
+        + (["--rejoin"] if rejoin else [])
+    )
 
 
 def _wait_all(children: list[Child], timeout: float) -> None:

@@ -34,8 +34,9 @@ class ReplayResult:
         return "state hash" if self.recorded_hash is not None else "recorded steps"
 
 
-def first_difference(recorded: dict[str, np.ndarray],
-                     replayed: dict[str, np.ndarray]) -> tuple[int, int, str | None]:
+def first_difference(
+    recorded: dict[str, np.ndarray], replayed: dict[str, np.ndarray]
+) -> tuple[int, int, str | None]:
     """(steps compared, first differing step or -1, its field) over the common steps; values
     compare bit for bit (NaN equals NaN)."""
     n = min(recorded["k"].shape[0], replayed["k"].shape[0])
@@ -72,7 +73,11 @@ def replay_run(run: Run, progress: Callable[[int, int], None] | None = None) -> 
     now = package_versions()
     before = (run.versions or {}).get("versions", {})
     changes = {k: (before.get(k), now.get(k)) for k in now if before and before.get(k) != now[k]}
-    return ReplayResult(match=match, recorded_hash=recorded_hash, replayed_hash=replayed_hash,
-                        compared_steps=n,
-                        first_difference=None if step < 0 else (int(run["k"][step]), field),
-                        version_changes=changes)
+    return ReplayResult(
+        match=match,
+        recorded_hash=recorded_hash,
+        replayed_hash=replayed_hash,
+        compared_steps=n,
+        first_difference=None if step < 0 else (int(run["k"][step]), field),
+        version_changes=changes,
+    )

@@ -29,12 +29,29 @@ from coop.scenario.scenarios import ScenarioOptions
 MODES = ("inprocess", "distributed")
 # Scalars of the summary that go into the results table, in this order.
 COLUMNS = (
-    "observer_error_final", "task_error_final", "task_rate_error_final",
-    "internal_force_error_final", "internal_force_estimation_error_final",
-    "internal_force_peak", "kappa_peak", "observer_settle_s", "task_settle_s", "force_settle_s",
-    "messages_delivered", "messages_dropped", "messages_stale", "estimate_age_mean",
-    "estimate_age_max", "sensing_dropped", "sensing_age_mean", "command_dropped",
-    "torque_reused", "messages_dropped_nonneighbour", "torque_saturations", "steps", "wall_s",
+    "observer_error_final",
+    "task_error_final",
+    "task_rate_error_final",
+    "internal_force_error_final",
+    "internal_force_estimation_error_final",
+    "internal_force_peak",
+    "kappa_peak",
+    "observer_settle_s",
+    "task_settle_s",
+    "force_settle_s",
+    "messages_delivered",
+    "messages_dropped",
+    "messages_stale",
+    "estimate_age_mean",
+    "estimate_age_max",
+    "sensing_dropped",
+    "sensing_age_mean",
+    "command_dropped",
+    "torque_reused",
+    "messages_dropped_nonneighbour",
+    "torque_saturations",
+    "steps",
+    "wall_s",
     "state_hash",
 )
 # (summary key, title, log colour scale); settle times: a run that never settles is marked.
@@ -49,16 +66,21 @@ PORT_BASE = 7650
 PORT_STRIDE = 40  # ports per concurrently running distributed point
 
 
-def run_options(options: ScenarioOptions, mode: str = "inprocess", *,
-                port_start: int = PORT_BASE, progress: Callable[[int, int], None] | None = None,
-                recorder=None, record_dir: Path | None = None) -> dict:
+def run_options(
+    options: ScenarioOptions,
+    mode: str = "inprocess",
+    *,
+    port_start: int = PORT_BASE,
+    progress: Callable[[int, int], None] | None = None,
+    recorder=None,
+    record_dir: Path | None = None,
+) -> dict:
     """One run of `options`; its summary."""
     if mode == "inprocess":
         from coop.run.inprocess import run_inprocess
         from coop.scenario.scenarios import build_scenario
 
-        return run_inprocess(build_scenario(options), progress=progress,
-                             recorder=recorder).summary
+        return run_inprocess(build_scenario(options), progress=progress, recorder=recorder).summary
     if mode == "distributed":
         from coop.run.launcher import free_port_block, run_distributed
         from coop.scenario.topology import load_topology
@@ -89,9 +111,13 @@ class SweepResult:
     summaries: list[dict]
 
 
-def run_sweep(experiment: Experiment, mode: str = "inprocess", jobs: int = 2,
-              progress: Callable[[int, int], None] | None = None,
-              journal: Path | None = None) -> SweepResult:
+def run_sweep(
+    experiment: Experiment,
+    mode: str = "inprocess",
+    jobs: int = 2,
+    progress: Callable[[int, int], None] | None = None,
+    journal: Path | None = None,
+) -> SweepResult:
     """Every point of the experiment's grid x seeds, `jobs` at a time.
 
     With a `journal` (JSON lines), each finished point is appended to it at once, so an
@@ -118,17 +144,28 @@ def run_sweep(experiment: Experiment, mode: str = "inprocess", jobs: int = 2,
         log.write("\n")  # end a torn last line so the next entry stands alone
     try:
         with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx) as pool:
-            futures = {pool.submit(_worker, specs[p.index], mode,
-                                   PORT_BASE + PORT_STRIDE * (p.index % 256)): p.index
-                       for p in todo}
+            futures = {
+                pool.submit(
+                    _worker, specs[p.index], mode, PORT_BASE + PORT_STRIDE * (p.index % 256)
+                ): p.index
+                for p in todo
+            }
             try:
                 for fut in as_completed(futures):
                     index = futures[fut]
                     summaries[index] = fut.result()
                     if log is not None:
-                        log.write(json.dumps({"point": index, "mode": mode,
-                                              "options": specs[index],
-                                              "summary": summaries[index]}) + "\n")
+                        log.write(
+                            json.dumps(
+                                {
+                                    "point": index,
+                                    "mode": mode,
+                                    "options": specs[index],
+                                    "summary": summaries[index],
+                                }
+                            )
+                            + "\n"
+                        )
                         log.flush()
                     done += 1
                     if progress is not None:
@@ -159,8 +196,11 @@ def _read_journal(journal: Path | None, specs: list[str], mode: str) -> dict[int
             index = int(entry["point"])
         except (ValueError, KeyError, TypeError):
             continue
-        if 0 <= index < len(specs) and entry.get("options") == specs[index] \
-                and entry.get("mode") == mode:
+        if (
+            0 <= index < len(specs)
+            and entry.get("options") == specs[index]
+            and entry.get("mode") == mode
+        ):
             found[index] = entry["summary"]
     return found
 
@@ -242,11 +282,15 @@ def write_heatmaps(result: SweepResult, out_dir: Path, dpi: int = 90) -> list[Pa
         fig, ax = plt.subplots(figsize=(1.1 * len(xs) + 2.6, 0.7 * len(ys) + 1.8))
         ax.set_facecolor("0.75")
         positive = mean[np.isfinite(mean) & (mean > 0)]
-        norm = LogNorm(vmin=positive.min(), vmax=max(positive.max(), positive.min() * 1.01)) \
-            if log and positive.size else None
+        norm = (
+            LogNorm(vmin=positive.min(), vmax=max(positive.max(), positive.min() * 1.01))
+            if log and positive.size
+            else None
+        )
         shown = np.where(mean > 0, mean, np.nan) if norm is not None else mean
-        im = ax.imshow(np.ma.masked_invalid(shown), aspect="auto", origin="lower",
-                       cmap="viridis", norm=norm)
+        im = ax.imshow(
+            np.ma.masked_invalid(shown), aspect="auto", origin="lower", cmap="viridis", norm=norm
+        )
         fig.colorbar(im, ax=ax)
         for iy in range(len(ys)):
             for ix in range(len(xs)):
@@ -264,8 +308,11 @@ def write_heatmaps(result: SweepResult, out_dir: Path, dpi: int = 90) -> list[Pa
             ax.set_yticks([])
         n_seeds = len(result.experiment.seeds)
         rest = f", mean over {', '.join(axes[2:])}" if len(axes) > 2 else ""
-        ax.set_title(f"{result.experiment.name}: {title}\n(mean of {n_seeds} seed"
-                     f"{'s' if n_seeds > 1 else ''}{rest})", fontsize=9)
+        ax.set_title(
+            f"{result.experiment.name}: {title}\n(mean of {n_seeds} seed"
+            f"{'s' if n_seeds > 1 else ''}{rest})",
+            fontsize=9,
+        )
         fig.tight_layout()
         path = out_dir / f"heatmap_{key}.png"
         fig.savefig(path, dpi=dpi)
@@ -283,10 +330,19 @@ def write_sweep(result: SweepResult, out_dir: Path, overrides: tuple[str, ...] =
         for s in result.summaries:
             f.write(json.dumps(s) + "\n")
     exp = result.experiment
-    (out_dir / "sweep.json").write_text(json.dumps({
-        "experiment": exp.source, "name": exp.name, "overrides": list(overrides),
-        "axes": {a: list(v) for a, v in exp.sweep}, "seeds": list(exp.seeds),
-        "points": len(result.rows)}, indent=1))
+    (out_dir / "sweep.json").write_text(
+        json.dumps(
+            {
+                "experiment": exp.source,
+                "name": exp.name,
+                "overrides": list(overrides),
+                "axes": {a: list(v) for a, v in exp.sweep},
+                "seeds": list(exp.seeds),
+                "points": len(result.rows),
+            },
+            indent=1,
+        )
+    )
     paths["summaries"] = out_dir / "summaries.jsonl"
     for p in write_heatmaps(result, out_dir):
         paths[p.stem] = p

@@ -73,8 +73,9 @@ class Experiment:
     def axes(self) -> tuple[str, ...]:
         return tuple(axis for axis, _ in self.sweep)
 
-    def options(self, values: dict[str, Any] | None = None,
-                seed: int | None = None) -> ScenarioOptions:
+    def options(
+        self, values: dict[str, Any] | None = None, seed: int | None = None
+    ) -> ScenarioOptions:
         """The options of the experiment with `values` (axis -> value) set; first seed by
         default."""
         data = copy.deepcopy(self.base)
@@ -121,8 +122,10 @@ def parse_experiment(data: Any, source: str, overrides: Iterable[str] = ()) -> E
         _set(data, path, value, source)
     version = data.get("version")
     if isinstance(version, bool) or version not in SUPPORTED_VERSIONS:
-        raise ConfigError(f"{source}: field 'version': {version!r} is not supported "
-                          f"(supported: {', '.join(map(str, SUPPORTED_VERSIONS))})")
+        raise ConfigError(
+            f"{source}: field 'version': {version!r} is not supported "
+            f"(supported: {', '.join(map(str, SUPPORTED_VERSIONS))})"
+        )
     name = data.get("name", Path(source).stem)
     if not isinstance(name, str) or not name:
         raise ConfigError(f"{source}: field 'name' must be a non-empty string")
@@ -132,11 +135,14 @@ def parse_experiment(data: Any, source: str, overrides: Iterable[str] = ()) -> E
     base = {k: v for k, v in data.items() if k not in META_KEYS}
     unknown = sorted(set(base) - set(ScenarioOptions.model_fields))
     if unknown:
-        raise ConfigError(f"{source}: unknown key(s) {', '.join(map(repr, unknown))}; valid: "
-                          f"{', '.join((*META_KEYS, *ScenarioOptions.model_fields))}")
+        raise ConfigError(
+            f"{source}: unknown key(s) {', '.join(map(repr, unknown))}; valid: "
+            f"{', '.join((*META_KEYS, *ScenarioOptions.model_fields))}"
+        )
     base = _normalised(base, Path(source).parent)
-    exp = Experiment(name=name, source=source, base=base, seeds=seeds, sweep=sweep,
-                     description=str(description))
+    exp = Experiment(
+        name=name, source=source, base=base, seeds=seeds, sweep=sweep, description=str(description)
+    )
     exp.options()
     _check_scenarios(exp.points(), source)  # every point now, not half-way through a sweep
     return exp
@@ -191,8 +197,10 @@ def _set(data: dict, path: list[str], value: Any, source: str) -> None:
         if child is None:
             child = node[part] = {}
         if not isinstance(child, dict):
-            raise ConfigError(f"{source}: field '{'.'.join(path[:k + 1])}' is not a mapping; "
-                              f"cannot set '{'.'.join(path)}'")
+            raise ConfigError(
+                f"{source}: field '{'.'.join(path[: k + 1])}' is not a mapping; "
+                f"cannot set '{'.'.join(path)}'"
+            )
         node = child
     node[path[-1]] = value
 
@@ -201,8 +209,11 @@ def _seeds(data: dict, source: str) -> tuple[int, ...]:
     if "seed" in data and "seeds" in data:
         raise ConfigError(f"{source}: give either 'seed' or 'seeds'")
     raw = data.get("seeds", [data.get("seed", 0)])
-    if not isinstance(raw, list) or not raw or not all(
-            isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in raw):
+    if (
+        not isinstance(raw, list)
+        or not raw
+        or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in raw)
+    ):
         raise ConfigError(f"{source}: field 'seeds' must be a non-empty list of ints >= 0")
     if len(set(raw)) != len(raw):
         raise ConfigError(f"{source}: field 'seeds' repeats a seed")
@@ -221,8 +232,10 @@ def _sweep(raw: Any, source: str) -> tuple[tuple[str, tuple[Any, ...]], ...]:
         if axis in ("seed", "seeds"):
             raise ConfigError(f"{source}: field 'sweep.{axis}': sweep seeds with 'seeds:'")
         if _path(axis)[0] not in ScenarioOptions.model_fields:
-            raise ConfigError(f"{source}: field 'sweep.{axis}': unknown option "
-                              f"'{_path(axis)[0]}'; aliases: {', '.join(ALIASES)}")
+            raise ConfigError(
+                f"{source}: field 'sweep.{axis}': unknown option "
+                f"'{_path(axis)[0]}'; aliases: {', '.join(ALIASES)}"
+            )
         out.append((str(axis), tuple(values)))
     return tuple(out)
 

@@ -17,11 +17,11 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from coop.core.types import BasePose
 from agents.model import build_model, solve_ik, tool_frame_id
 from coop.core.errors import ConfigError
 from coop.core.robots import get_robot_type
 from coop.core.rotations import euler_zyx_from_matrix
+from coop.core.types import BasePose
 from coop.scenario.topology import BasePlacement
 
 
@@ -83,8 +83,9 @@ def _nominal_tool(robot: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return q, T.translation.copy(), T.rotation.copy()
 
 
-def plan_layout(robots: Sequence[tuple[int, str, BasePlacement | None]], box: BoxGeometry,
-                standoff: float = 0.0) -> Layout:
+def plan_layout(
+    robots: Sequence[tuple[int, str, BasePlacement | None]], box: BoxGeometry, standoff: float = 0.0
+) -> Layout:
     """Place `robots` = [(agent_id, robot type, base placement from the topology or None)]
     around `box`; a given placement is kept and all the robot's joints reach the grasp. With
     standoff > 0 the robots start with their tools `standoff` [m] back along the approach axis
@@ -112,8 +113,9 @@ def plan_layout(robots: Sequence[tuple[int, str, BasePlacement | None]], box: Bo
             p_base = p_grasp - Rz @ p_nom
             base = BasePose(x=float(p_base[0]), y=float(p_base[1]), z=float(floor_z), yaw=yaw)
         else:
-            base = BasePose(x=base_override.x, y=base_override.y, z=float(floor_z),
-                            yaw=base_override.yaw)
+            base = BasePose(
+                x=base_override.x, y=base_override.y, z=float(floor_z), yaw=base_override.yaw
+            )
         model = build_model(rt, base)
         fid = tool_frame_id(model)
         R_grasp = Rz @ R_nom
@@ -123,11 +125,22 @@ def plan_layout(robots: Sequence[tuple[int, str, BasePlacement | None]], box: Bo
             p_start = p_grasp - standoff * R_grasp[:, 2]
             q_start = solve_ik(model, fid, pin.SE3(R_grasp, p_start), q_grasp, active)
         except ValueError as exc:
-            raise ConfigError(f"robot {agent_id} ({robot}) cannot reach its grasp on the box: "
-                              f"{exc}") from None
-        out.append(RobotLayout(agent_id=agent_id, robot=robot, base=base, q_grasp=q_grasp,
-                               q_start=q_start, p_grasp=p_grasp, R_grasp=R_grasp,
-                               p_start=p_start, face_normal=normal))
+            raise ConfigError(
+                f"robot {agent_id} ({robot}) cannot reach its grasp on the box: {exc}"
+            ) from None
+        out.append(
+            RobotLayout(
+                agent_id=agent_id,
+                robot=robot,
+                base=base,
+                q_grasp=q_grasp,
+                q_start=q_start,
+                p_grasp=p_grasp,
+                R_grasp=R_grasp,
+                p_start=p_start,
+                face_normal=normal,
+            )
+        )
     return Layout(robots=tuple(out), box=box, floor_z=float(floor_z))
 
 

@@ -41,10 +41,10 @@ from agents import tasks
 from agents.controller import AgentConfig
 from coop.core.config import Gains, NoiseConfig, _Frozen
 from coop.core.errors import ConfigError
-from coop.wire.impairments import NO_IMPAIRMENTS, ImpairmentConfig
-from coop.scenario.layout import BoxGeometry, Layout, plan_layout, tool_euler_reference
 from coop.core.rotations import euler_zyx_from_matrix, unwrap_near
+from coop.scenario.layout import BoxGeometry, Layout, plan_layout, tool_euler_reference
 from coop.scenario.topology import Topology, load_topology
+from coop.wire.impairments import NO_IMPAIRMENTS, ImpairmentConfig
 
 TOPOLOGY_DIR = Path(__file__).resolve().parents[2] / "topologies"
 SCENARIOS = ("case1", "case2")
@@ -112,23 +112,32 @@ class ScenarioOptions(_Frozen):
     seed: int = Field(0, ge=0)
     geometry_error: float = Field(0.0, description="case1: planned box size error along x [m]")
     dt: float = Field(1e-3, gt=0, le=0.01, description="control period [s]")
-    physics_dt: float | None = Field(None, gt=0, description="physics step [s]; must divide "
-                                     "dt (dt / physics_dt substeps per control period); "
-                                     "default: dt")
+    physics_dt: float | None = Field(
+        None,
+        gt=0,
+        description="physics step [s]; must divide "
+        "dt (dt / physics_dt substeps per control period); "
+        "default: dt",
+    )
     param_error: float = Field(0.15, ge=0, lt=1, description="relative error of pi_hat(0)")
-    prior_error: float = Field(0.05, ge=0, description="sd of the agents' prior error on the "
-                               "others' initial x_j [m, rad]")
+    prior_error: float = Field(
+        0.05, ge=0, description="sd of the agents' prior error on the others' initial x_j [m, rad]"
+    )
     standoff: float = Field(0.1, ge=0, description="case1: approach distance [m]")
     h_int_d_magnitude: float = Field(2.5, description="case2: |h_int_d| of robots 2..N [N]")
     h_int_d: dict[int, Wrench] | None = Field(
-        None, description="interaction control: robot id -> desired internal wrench [f; m] "
+        None,
+        description="interaction control: robot id -> desired internal wrench [f; m] "
         "[N, N m], world axes, at its controlled point (case2: the object point); robots left "
         "out get zeros; must satisfy G h_int_d = 0 and J_sigma h_int_d = 0; default: case2's "
-        "h_int_d_magnitude squeeze, zeros in case1")
+        "h_int_d_magnitude squeeze, zeros in case1",
+    )
     gains: Gains = Gains()
     impairments: ImpairmentConfig | None = Field(
-        None, description="per-link delay and loss (coop.wire.impairments); None: the topology "
-        "file's `impairments:` block, if any, else none")
+        None,
+        description="per-link delay and loss (coop.wire.impairments); None: the topology "
+        "file's `impairments:` block, if any, else none",
+    )
 
     @field_validator("h_int_d", mode="before")
     @classmethod
@@ -136,8 +145,9 @@ class ScenarioOptions(_Frozen):
         if isinstance(value, dict):
             for agent_id, wrench in value.items():
                 if isinstance(wrench, list | tuple) and any(isinstance(v, bool) for v in wrench):
-                    raise ValueError(f"robot {agent_id}: expected 6 numbers [N, N m], got "
-                                     f"{wrench!r}")
+                    raise ValueError(
+                        f"robot {agent_id}: expected 6 numbers [N, N m], got {wrench!r}"
+                    )
         return value
 
     @model_validator(mode="after")
@@ -148,13 +158,15 @@ class ScenarioOptions(_Frozen):
                 raise ValueError(
                     f"field 'physics_dt': {self.physics_dt:g} s does not divide dt = "
                     f"{self.dt:g} s (dt / physics_dt = {ratio:.6g}); valid: dt / n for a whole "
-                    f"n >= 1, e.g. {self.dt / 2:g} or {self.dt / 4:g}")
+                    f"n >= 1, e.g. {self.dt / 2:g} or {self.dt / 4:g}"
+                )
         if self.seconds is not None:
             periods = self.seconds / self.dt
             if round(periods) < 1 or abs(periods - round(periods)) > PERIOD_TOL * periods:
                 raise ValueError(
                     f"field 'seconds': {self.seconds:g} s is not a whole number >= 1 of control "
-                    f"periods dt = {self.dt:g} s (seconds / dt = {periods:.6g})")
+                    f"periods dt = {self.dt:g} s (seconds / dt = {periods:.6g})"
+                )
         return self
 
     @property
@@ -252,8 +264,7 @@ def build_scenario(options: ScenarioOptions) -> Scenario:
         layout = plan_layout(robots, box, standoff=0.0)
         scenario = _case2(options, topology, layout)
     else:
-        raise ConfigError(f"unknown scenario '{options.scenario}' "
-                          f"(valid: {', '.join(SCENARIOS)})")
+        raise ConfigError(f"unknown scenario '{options.scenario}' (valid: {', '.join(SCENARIOS)})")
     return replace(scenario, impairments=impairments, h_int_d=_desired_internal_wrenches(scenario))
 
 
@@ -265,14 +276,26 @@ def agent_config(scenario: Scenario, agent_id: int) -> AgentConfig:
     r = scenario.layout.robots[k]
     opts = scenario.options
     return AgentConfig(
-        agent_id=agent_id, index=k, n_agents=topo.n, robot=r.robot, base=r.base,
-        neighbours=topo.neighbours(agent_id), J_sigma=scenario.J_sigma, gains=scenario.gains,
-        control=opts.control_mode, dt=opts.dt, q_start=r.q_start, x_prior=scenario.x0,
+        agent_id=agent_id,
+        index=k,
+        n_agents=topo.n,
+        robot=r.robot,
+        base=r.base,
+        neighbours=topo.neighbours(agent_id),
+        J_sigma=scenario.J_sigma,
+        gains=scenario.gains,
+        control=opts.control_mode,
+        dt=opts.dt,
+        q_start=r.q_start,
+        x_prior=scenario.x0,
         prior_error=opts.prior_error,
         phi_reference=scenario.phi_reference[k],
         T_tool_frame=scenario.layout.T_tool_object(k) if scenario.frame == "stick" else None,
         reference=scenario.reference if spec.leader else None,
-        h_int_d=scenario.h_int_d[k], param_error=opts.param_error, seed=opts.seed)
+        h_int_d=scenario.h_int_d[k],
+        param_error=opts.param_error,
+        seed=opts.seed,
+    )
 
 
 def _desired_internal_wrenches(scenario: Scenario) -> np.ndarray:
@@ -283,13 +306,17 @@ def _desired_internal_wrenches(scenario: Scenario) -> np.ndarray:
         return scenario.h_int_d
     where = "options: field 'h_int_d'"
     if options.control_mode != "interaction":
-        raise ConfigError(f"{where}: only interaction control regulates internal wrenches; "
-                          f"this run's control is '{options.control_mode}' (set control: "
-                          "interaction, or leave h_int_d out)")
+        raise ConfigError(
+            f"{where}: only interaction control regulates internal wrenches; "
+            f"this run's control is '{options.control_mode}' (set control: "
+            "interaction, or leave h_int_d out)"
+        )
     unknown = sorted(set(given) - set(topology.ids))
     if unknown:
-        raise ConfigError(f"{where}: unknown robot id(s) {', '.join(map(str, unknown))}; ids of "
-                          f"topology '{topology.name}': {', '.join(map(str, topology.ids))}")
+        raise ConfigError(
+            f"{where}: unknown robot id(s) {', '.join(map(str, unknown))}; ids of "
+            f"topology '{topology.name}': {', '.join(map(str, topology.ids))}"
+        )
     h_int_d = np.zeros((topology.n, 6))
     for agent_id, wrench in given.items():
         h_int_d[topology.index_of(agent_id)] = wrench
@@ -300,7 +327,8 @@ def _desired_internal_wrenches(scenario: Scenario) -> np.ndarray:
             f"{where}: the desired wrenches are not internal: G h_int_d = "
             f"[{', '.join(f'{v:.6g}' for v in residual)}] [N, N m] about the object point, "
             f"max {float(np.max(np.abs(residual))):.6g} > tol {tol:.3g}; internal wrenches lie "
-            "in the null space of the grasp matrix G (they sum to zero about the object point)")
+            "in the null space of the grasp matrix G (they sum to zero about the object point)"
+        )
     try:
         tasks.check_compatibility(scenario.J_sigma, h_int_d.ravel(), tol)
     except ConfigError as exc:
@@ -330,8 +358,9 @@ def grasp_residual(h: np.ndarray, r: np.ndarray) -> np.ndarray:
 def _case1(options: ScenarioOptions, topology: Topology, layout: Layout) -> Scenario:
     n = topology.n
     phi_ref = np.array([tool_euler_reference(r) for r in layout.robots])
-    x_start = np.array([_x_of(r.p_start, r.R_grasp, phi_ref[k])
-                        for k, r in enumerate(layout.robots)])
+    x_start = np.array(
+        [_x_of(r.p_start, r.R_grasp, phi_ref[k]) for k, r in enumerate(layout.robots)]
+    )
     half_x = layout.box.size[0] / 2
     x_grasp_planned = []
     for k, r in enumerate(layout.robots):
@@ -358,16 +387,27 @@ def _case1(options: ScenarioOptions, topology: Topology, layout: Layout) -> Scen
         Segment(18.5, 2.0, sigma_start - sigma_grasp),  # retreat
     )
     events = (GraspEvent(3.25, True), GraspEvent(18.0, False))
-    return Scenario(options=options, topology=topology, layout=layout, frame="tool",
-                    J_sigma=J_sigma, reference=PiecewiseReference(sigma_start, segments),
-                    grasped_at_start=False, events=events, h_int_d=np.zeros((n, 6)),
-                    phi_reference=phi_ref, x0=x_start, gains=_resolved_gains(options),
-                    carry_window=(6.0, 15.0),
-                    tables=_tables_under(layout.box, (0.0, 3.0)))
+    return Scenario(
+        options=options,
+        topology=topology,
+        layout=layout,
+        frame="tool",
+        J_sigma=J_sigma,
+        reference=PiecewiseReference(sigma_start, segments),
+        grasped_at_start=False,
+        events=events,
+        h_int_d=np.zeros((n, 6)),
+        phi_reference=phi_ref,
+        x0=x_start,
+        gains=_resolved_gains(options),
+        carry_window=(6.0, 15.0),
+        tables=_tables_under(layout.box, (0.0, 3.0)),
+    )
 
 
-def _tables_under(box: BoxGeometry,
-                  xs: tuple[float, ...]) -> tuple[tuple[float, float, float], ...]:
+def _tables_under(
+    box: BoxGeometry, xs: tuple[float, ...]
+) -> tuple[tuple[float, float, float], ...]:
     """Tables whose top meets the box bottom, at the pick (and place) positions along x."""
     z_top = box.center[2] - box.size[2] / 2
     return tuple((box.center[0] + x, box.center[1], z_top) for x in xs)
@@ -383,8 +423,17 @@ def _case2(options: ScenarioOptions, topology: Topology, layout: Layout) -> Scen
     h_int_d[:, 0] = -options.h_int_d_magnitude
     h_int_d[0, 0] = options.h_int_d_magnitude * (n - 1)
     tasks.check_compatibility(J_sigma, h_int_d.ravel())
-    return Scenario(options=options, topology=topology, layout=layout, frame="stick",
-                    J_sigma=J_sigma, reference=PiecewiseReference(sigma0, segments),
-                    grasped_at_start=True, events=(), h_int_d=h_int_d,
-                    phi_reference=np.zeros((n, 3)), x0=np.tile(x_object, (n, 1)),
-                    gains=_resolved_gains(options))
+    return Scenario(
+        options=options,
+        topology=topology,
+        layout=layout,
+        frame="stick",
+        J_sigma=J_sigma,
+        reference=PiecewiseReference(sigma0, segments),
+        grasped_at_start=True,
+        events=(),
+        h_int_d=h_int_d,
+        phi_reference=np.zeros((n, 3)),
+        x0=np.tile(x_object, (n, 1)),
+        gains=_resolved_gains(options),
+    )

@@ -176,10 +176,12 @@ def parse_topology(data: Any, source: str) -> Topology:
     agents = _parse_agents(data["agents"], source)
     ids = tuple(agent.id for agent in agents)
     edges = _parse_edges(data["edges"], ids, source)
-    impairments = _parse_impairments(data["impairments"], edges, source) \
-        if "impairments" in data else None
-    topology = Topology(name=name, agents=agents, edges=edges, source=source,
-                        impairments=impairments)
+    impairments = (
+        _parse_impairments(data["impairments"], edges, source) if "impairments" in data else None
+    )
+    topology = Topology(
+        name=name, agents=agents, edges=edges, source=source, impairments=impairments
+    )
     components = topology.components()
     if len(components) > 1:
         raise TopologyError(

@@ -1,13 +1,13 @@
-"""Zenoh access control for one run: through the router, each process may publish only its own
-keys and subscribe only to what the protocol gives it (coop/keys.py, README "Access control").
+"""Zenoh access control for one run: through the router, each process may publish only its own keys
+and subscribe only to what the protocol gives it (coop/wire/keys.py, README "Access control").
 
-The receiver filter of coop.run.inprocess drops an estimate whose sender is not the owner of the key it
-came on, but it cannot tell a forger who publishes on neighbour j's key with sender j and a
-plausible step from j itself. Authentication can: every process connects to the router as a
-Zenoh client with its own user name and password (Zenoh's usrpwd authentication; the router
-refuses a session without valid credentials), and the router's access-control list, keyed by
-user name, lets a message through only if its user may send it (ingress) and its receiver may
-get it (egress). Everything not allowed is denied.
+The receivers' filter (agents.node, physics_server.node) drops an estimate whose sender is not
+the owner of the key it came on, but it cannot tell a forger who publishes on neighbour j's key
+with sender j and a plausible step from j itself. Authentication can: every process connects to
+the router as a Zenoh client with its own user name and password (Zenoh's usrpwd authentication;
+the router refuses a session without valid credentials), and the router's access-control list,
+keyed by user name, lets a message through only if its user may send it (ingress) and its
+receiver may get it (egress). Everything not allowed is denied.
 
 The user names are `server`, `agent<i>` and `monitor` (liveliness queries only: `coop health`).
 Passwords live in a Zenoh dictionary file (`user:password` lines), generated once per run.
@@ -23,16 +23,26 @@ import secrets
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
-from coop.wire import keys
 from coop.core.errors import ConfigError
+from coop.wire import keys
 from coop.wire.messages import SERVER_ID
-from coop.scenario.topology import Topology
 
 SERVER_USER = "server"
 MONITOR_USER = "monitor"  # may only look at liveliness tokens (`coop health`)
 PASSWORD_BYTES = 18  # of randomness per generated password (24 URL-safe characters)
 _USER_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
+
+
+
+class Topology(Protocol):
+    """The communication graph the ACL is built from (coop.scenario.topology.Topology)."""
+
+    @property
+    def ids(self) -> tuple[int, ...]: ...
+
+    def neighbours(self, agent_id: int) -> tuple[int, ...]: ...
 
 
 def agent_user(agent_id: int) -> str:
@@ -52,8 +62,13 @@ class Grant:
 
 
 def _agent_publishes(run: str, i: int) -> tuple[str, ...]:
-    return (keys.estimate_key(run, i), keys.command_key(run, i), keys.final_key(run, i),
-            keys.ready_key(run, i), keys.fault_key(run, i))
+    return (
+        keys.estimate_key(run, i),
+        keys.command_key(run, i),
+        keys.final_key(run, i),
+        keys.ready_key(run, i),
+        keys.fault_key(run, i),
+    )
 
 
 def grants(topology: Topology, run: str) -> tuple[Grant, ...]:
@@ -62,18 +77,24 @@ def grants(topology: Topology, run: str) -> tuple[Grant, ...]:
     server = Grant(
         user=SERVER_USER,
         publish=tuple(keys.sensing_key(run, i) for i in ids) + (keys.control_key(run),),
-        subscribe=tuple(k for i in ids for k in _agent_publishes(run, i)
-                        if k != keys.estimate_key(run, i)),
+        subscribe=tuple(
+            k for i in ids for k in _agent_publishes(run, i) if k != keys.estimate_key(run, i)
+        ),
         tokens=(keys.liveliness_key(run, SERVER_ID),),
-        watch=(keys.liveliness_key(run, "*"),))
-    agents = tuple(Grant(
-        user=agent_user(i),
-        publish=_agent_publishes(run, i),
-        subscribe=(keys.sensing_key(run, i),)
-        + tuple(keys.estimate_key(run, j) for j in topology.neighbours(i))
-        + (keys.control_key(run),),
-        tokens=(keys.liveliness_key(run, i),),
-        watch=(keys.liveliness_key(run, SERVER_ID),)) for i in ids)
+        watch=(keys.liveliness_key(run, "*"),),
+    )
+    agents = tuple(
+        Grant(
+            user=agent_user(i),
+            publish=_agent_publishes(run, i),
+            subscribe=(keys.sensing_key(run, i),)
+            + tuple(keys.estimate_key(run, j) for j in topology.neighbours(i))
+            + (keys.control_key(run),),
+            tokens=(keys.liveliness_key(run, i),),
+            watch=(keys.liveliness_key(run, SERVER_ID),),
+        )
+        for i in ids
+    )
     monitor = Grant(user=MONITOR_USER, watch=(keys.liveliness_key(run, "*"),))
     return (server, *agents, monitor)
 
@@ -84,8 +105,13 @@ def users(topology: Topology) -> tuple[str, ...]:
 
 
 def _rule(rule_id: str, flow: str, messages: Sequence[str], key_exprs: Sequence[str]) -> dict:
-    return {"id": rule_id, "permission": "allow", "flows": [flow], "messages": list(messages),
-            "key_exprs": list(key_exprs)}
+    return {
+        "id": rule_id,
+        "permission": "allow",
+        "flows": [flow],
+        "messages": list(messages),
+        "key_exprs": list(key_exprs),
+    }
 
 
 def _rules(grant: Grant) -> list[dict]:
@@ -94,19 +120,27 @@ def _rules(grant: Grant) -> list[dict]:
     u = grant.user
     rules = []
     if grant.publish:
-        rules += [_rule(f"{u}:publish", "ingress", ["put"], grant.publish),
-                  _rule(f"{u}:publish-matching", "egress", ["declare_subscriber"],
-                        grant.publish)]
+        rules += [
+            _rule(f"{u}:publish", "ingress", ["put"], grant.publish),
+            _rule(f"{u}:publish-matching", "egress", ["declare_subscriber"], grant.publish),
+        ]
     if grant.subscribe:
-        rules += [_rule(f"{u}:subscribe", "ingress", ["declare_subscriber"], grant.subscribe),
-                  _rule(f"{u}:receive", "egress", ["put"], grant.subscribe)]
+        rules += [
+            _rule(f"{u}:subscribe", "ingress", ["declare_subscriber"], grant.subscribe),
+            _rule(f"{u}:receive", "egress", ["put"], grant.subscribe),
+        ]
     if grant.tokens:
         rules += [_rule(f"{u}:token", "ingress", ["liveliness_token"], grant.tokens)]
     if grant.watch:
-        rules += [_rule(f"{u}:watch", "ingress",
-                        ["declare_liveliness_subscriber", "liveliness_query"], grant.watch),
-                  _rule(f"{u}:watch-receive", "egress", ["liveliness_token", "reply"],
-                        grant.watch)]
+        rules += [
+            _rule(
+                f"{u}:watch",
+                "ingress",
+                ["declare_liveliness_subscriber", "liveliness_query"],
+                grant.watch,
+            ),
+            _rule(f"{u}:watch-receive", "egress", ["liveliness_token", "reply"], grant.watch),
+        ]
     return rules
 
 
@@ -120,33 +154,42 @@ def access_control(topology: Topology, run: str) -> dict:
         "default_permission": "deny",
         "rules": rules,
         "subjects": [{"id": g.user, "usernames": [g.user]} for g in all_grants],
-        "policies": [{"id": g.user, "subjects": [g.user],
-                      "rules": [r["id"] for r in _rules(g)]} for g in all_grants],
+        "policies": [
+            {"id": g.user, "subjects": [g.user], "rules": [r["id"] for r in _rules(g)]}
+            for g in all_grants
+        ],
     }
 
 
-def router_config(topology: Topology, run: str, credentials_file: str | Path,
-                  listen: Sequence[str]) -> dict:
+def router_config(
+    topology: Topology, run: str, credentials_file: str | Path, listen: Sequence[str]
+) -> dict:
     """A whole Zenoh router config (for `coop router`, or `zenohd -c`): the listen endpoints,
     no scouting, usrpwd authentication against `credentials_file`, the access control."""
     return {
         "mode": "router",
         "listen": {"endpoints": list(listen)},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"auth": {"usrpwd": {
-            "dictionary_file": str(Path(credentials_file).resolve())}}},
+        "transport": {
+            "auth": {"usrpwd": {"dictionary_file": str(Path(credentials_file).resolve())}}
+        },
         "access_control": access_control(topology, run),
     }
 
 
-def router_entries(topology: Topology, run: str,
-                   credentials_file: str | Path) -> tuple[tuple[str, str], ...]:
+def router_entries(
+    topology: Topology, run: str, credentials_file: str | Path
+) -> tuple[tuple[str, str], ...]:
     """What router_config adds to a router's config, as (config path, JSON value) entries for
     coop.wire.zenoh_transport.ZenohSettings.extra."""
     config = router_config(topology, run, credentials_file, ())
-    return (("transport/auth/usrpwd/dictionary_file",
-             json.dumps(config["transport"]["auth"]["usrpwd"]["dictionary_file"])),
-            ("access_control", json.dumps(config["access_control"])))
+    return (
+        (
+            "transport/auth/usrpwd/dictionary_file",
+            json.dumps(config["transport"]["auth"]["usrpwd"]["dictionary_file"]),
+        ),
+        ("access_control", json.dumps(config["access_control"])),
+    )
 
 
 # ---- credentials ----------------------------------------------------------------------------
@@ -161,8 +204,10 @@ def write_credentials(path: str | Path, credentials: dict[str, str]) -> None:
     only."""
     for name, password in credentials.items():
         if not _USER_RE.match(name) or ":" in password or "\n" in password or not password:
-            raise ConfigError(f"credentials: user '{name}' or its password is not usable in a "
-                              "Zenoh dictionary file (letters, digits, '_.-'; no ':')")
+            raise ConfigError(
+                f"credentials: user '{name}' or its password is not usable in a "
+                "Zenoh dictionary file (letters, digits, '_.-'; no ':')"
+            )
     text = "".join(f"{name}:{password}\n" for name, password in credentials.items())
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
@@ -185,8 +230,10 @@ def read_credentials(path: str | Path, required: Sequence[str] = ()) -> dict[str
         found[name] = password
     missing = [name for name in required if name not in found]
     if missing:
-        raise ConfigError(f"credentials file '{path}' has no password for "
-                          f"{', '.join(missing)} (users of this topology: {', '.join(required)})")
+        raise ConfigError(
+            f"credentials file '{path}' has no password for "
+            f"{', '.join(missing)} (users of this topology: {', '.join(required)})"
+        )
     return found
 
 

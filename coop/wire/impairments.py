@@ -90,9 +90,12 @@ class GilbertElliott(_Frozen):
 class LinkConfig(_Frozen):
     """The impairment of one directed link (or of every link, as a default)."""
 
-    delay_steps: int | DelaySpec = Field(0, description="extra delay [steps]: an int, or "
-                                         "{dist: uniform, low, high} | {dist: geometric, base, "
-                                         "p, max}")
+    delay_steps: int | DelaySpec = Field(
+        0,
+        description="extra delay [steps]: an int, or "
+        "{dist: uniform, low, high} | {dist: geometric, base, "
+        "p, max}",
+    )
     loss: float = Field(0.0, ge=0, le=1, description="Bernoulli loss probability")
     burst: GilbertElliott | None = None
 
@@ -162,8 +165,12 @@ class ImpairmentConfig(_Frozen):
 
     @property
     def is_ideal(self) -> bool:
-        return (self.default.is_ideal and self.sensing.is_ideal and self.command.is_ideal
-                and all(self.link(o.sender, o.receiver).is_ideal for o in self.links))
+        return (
+            self.default.is_ideal
+            and self.sensing.is_ideal
+            and self.command.is_ideal
+            and all(self.link(o.sender, o.receiver).is_ideal for o in self.links)
+        )
 
     def link(self, sender: int, receiver: int) -> LinkConfig:
         """The effective impairment of the estimate link sender -> receiver."""
@@ -177,16 +184,19 @@ class ImpairmentConfig(_Frozen):
         undirected = {frozenset(e) for e in edges}
         for k, o in enumerate(self.links):
             if frozenset((o.sender, o.receiver)) not in undirected:
-                raise ConfigError(f"{where}: field 'impairments.links.{k}': {o.sender}->"
-                                  f"{o.receiver} is not an edge of the topology")
+                raise ConfigError(
+                    f"{where}: field 'impairments.links.{k}': {o.sender}->"
+                    f"{o.receiver} is not an edge of the topology"
+                )
 
 
 NO_IMPAIRMENTS = ImpairmentConfig()
 
 
 # ---- the decision of one link -------------------------------------------------------------------
-def link_generators(seed: int, channel: str, receiver: int,
-                    sender: int) -> tuple[np.random.Generator, np.random.Generator]:
+def link_generators(
+    seed: int, channel: str, receiver: int, sender: int
+) -> tuple[np.random.Generator, np.random.Generator]:
     """The (loss, delay) Generators of one link: a function of the run's seed and the link."""
     if channel not in _CHANNEL_SALT:
         raise ConfigError(f"unknown channel '{channel}' (valid: {', '.join(CHANNELS)})")
@@ -199,8 +209,14 @@ class LinkImpairment:
     """Decides, message by message in sent-step order, when each message of one link becomes
     usable (or that it is lost). `fate(s)` must be called for s = first + 1, first + 2, ..."""
 
-    def __init__(self, config: LinkConfig, loss_rng: np.random.Generator,
-                 delay_rng: np.random.Generator, latency: int, first: int):
+    def __init__(
+        self,
+        config: LinkConfig,
+        loss_rng: np.random.Generator,
+        delay_rng: np.random.Generator,
+        latency: int,
+        first: int,
+    ):
         self.config = config
         self.latency = latency
         self.first = first
@@ -256,18 +272,23 @@ class LinkStats:
         return self.age_sum / self.uses if self.uses else 0.0
 
     def as_array(self) -> np.ndarray:
-        return np.array([self.delivered, self.dropped, self.stale, self.uses, self.age_sum,
-                         self.age_max], dtype=float)
+        return np.array(
+            [self.delivered, self.dropped, self.stale, self.uses, self.age_sum, self.age_max],
+            dtype=float,
+        )
 
     @classmethod
     def from_array(cls, a) -> LinkStats:
         return cls(*(int(v) for v in a))
 
     def report(self) -> dict:
-        return {"delivered": self.delivered, "dropped": self.dropped, "stale": self.stale,
-                "age_mean": self.age_mean, "age_max": self.age_max}
-
-
+        return {
+            "delivered": self.delivered,
+            "dropped": self.dropped,
+            "stale": self.stale,
+            "age_mean": self.age_mean,
+            "age_max": self.age_max,
+        }
 
 
 class HeldLink:
@@ -349,8 +370,13 @@ class HeldLink:
         if not self._arrived:
             raise ValueError("no message has arrived on this link yet")
         first = min(self._arrived)
-        self.impairment = LinkImpairment(self.impairment.config, self.impairment._loss_rng,
-                                         self.impairment._delay_rng, self.latency, first)
+        self.impairment = LinkImpairment(
+            self.impairment.config,
+            self.impairment._loss_rng,
+            self.impairment._delay_rng,
+            self.latency,
+            first,
+        )
         self._contiguous = self._decided = first - 1
         while self._contiguous + 1 in self._arrived:
             self._contiguous += 1
@@ -364,14 +390,14 @@ class HeldLink:
 _NOT_SENT = object()  # HeldLink: a step its sender never sent (held by the server)
 
 
-def held_link(config: ImpairmentConfig, channel: str, seed: int, receiver: int,
-              sender: int) -> HeldLink:
+def held_link(
+    config: ImpairmentConfig, channel: str, seed: int, receiver: int, sender: int
+) -> HeldLink:
     """The receiving end of one link of `channel` ("estimate": sender -> receiver agents;
     "sensing": server (0) -> agent; "command": agent -> server (0))."""
     cfg = config.link(sender, receiver) if channel == "estimate" else getattr(config, channel)
     loss_rng, delay_rng = link_generators(seed, channel, receiver, sender)
-    return HeldLink(LinkImpairment(cfg, loss_rng, delay_rng, LATENCY[channel],
-                                   FIRST_STEP[channel]))
+    return HeldLink(LinkImpairment(cfg, loss_rng, delay_rng, LATENCY[channel], FIRST_STEP[channel]))
 
 
 def link_name(sender: int, receiver: int) -> str:

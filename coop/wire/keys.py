@@ -15,8 +15,9 @@ PREFIX = "coop"
 
 def _check_run(run: str) -> str:
     if not run or any(c in run for c in "/*$?#@ "):
-        raise ConfigError(f"run name '{run}' must be non-empty without '/', '*', '$', '?', '#', "
-                          "'@' or spaces")
+        raise ConfigError(
+            f"run name '{run}' must be non-empty without '/', '*', '$', '?', '#', '@' or spaces"
+        )
     return run
 
 

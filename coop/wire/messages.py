@@ -11,7 +11,8 @@ agents use their topology id (>= 1).
 of this schema version and message type, every field present with its wire type (a bool is not
 an int), every array whole float64 and every number finite. Anything else raises SchemaError,
 whose `reason` (DROP_REASONS) receivers count by; `check_sizes` adds the array sizes a receiver
-expects. What a receiver can use beyond that (sender, step) it checks itself (coop.run.inprocess).
+expects. What a receiver can use beyond that (sender, step) it checks itself (agents.node,
+physics_server.node).
 """
 
 from __future__ import annotations
@@ -72,8 +73,9 @@ def _schema(cls: type) -> tuple[tuple[str, tuple[type, ...] | None], ...]:
     (None: a float64 array). dataclasses.fields() costs ~1.5 us, too much for every message."""
     if hasattr(cls, "__post_init__"):  # decode does not call __init__
         raise TypeError(f"{cls.__name__}: a message class cannot have __post_init__")
-    schema = tuple((f.name, None if f.name in cls.ARRAYS else _SCALAR_TYPES[f.type])
-                   for f in fields(cls))
+    schema = tuple(
+        (f.name, None if f.name in cls.ARRAYS else _SCALAR_TYPES[f.type]) for f in fields(cls)
+    )
     if tuple(name for name, types in schema if types is None) != cls.ARRAYS:
         raise TypeError(f"{cls.__name__}: ARRAYS must list its array fields in field order")
     return schema
@@ -96,38 +98,45 @@ class _Message:
         if type(payload) is not bytes and type(payload) is not bytearray:
             raise SchemaError(f"payload is a {type(payload).__name__}, not bytes", "undecodable")
         if len(payload) > MAX_PAYLOAD:
-            raise SchemaError(f"payload of {len(payload)} bytes (at most {MAX_PAYLOAD})",
-                              "oversized")
+            raise SchemaError(
+                f"payload of {len(payload)} bytes (at most {MAX_PAYLOAD})", "oversized"
+            )
         try:
             body = msgpack.unpackb(payload, raw=False)
         except Exception as exc:  # msgpack raises several unrelated types
-            raise SchemaError(f"undecodable payload ({type(exc).__name__})",
-                              "undecodable") from None
+            raise SchemaError(
+                f"undecodable payload ({type(exc).__name__})", "undecodable"
+            ) from None
         if type(body) is not dict:
             raise SchemaError(f"payload is a {type(body).__name__}, not a map", "undecodable")
         version = body.get("v")
         if version != SCHEMA_VERSION or type(version) is not int:
-            raise SchemaError(f"schema version {version!r} (supported: {SCHEMA_VERSION})",
-                              "version")
+            raise SchemaError(
+                f"schema version {version!r} (supported: {SCHEMA_VERSION})", "version"
+            )
         if body.get("type") != cls.TYPE:
-            raise SchemaError(f"message type {body.get('type')!r}, expected '{cls.TYPE}'",
-                              "type")
+            raise SchemaError(f"message type {body.get('type')!r}, expected '{cls.TYPE}'", "type")
         values = {}
         arrays = []  # the raw bytes of the array fields, in ARRAYS order
         for name, scalar_types in _schema(cls):
             raw = body.get(name, _MISSING)
             if scalar_types is None:
                 if type(raw) is not bytes or len(raw) % 8:
-                    raise SchemaError(f"{cls.TYPE}: field '{name}' is {_wire_name(raw)}, "
-                                      "expected float64 bytes", "field")
+                    raise SchemaError(
+                        f"{cls.TYPE}: field '{name}' is {_wire_name(raw)}, expected float64 bytes",
+                        "field",
+                    )
                 arrays.append(raw)
             elif type(raw) in scalar_types:
                 if type(raw) is float and not math.isfinite(raw):
                     raise SchemaError(f"{cls.TYPE}: field '{name}' is {raw}", "non_finite")
                 values[name] = raw
             else:
-                raise SchemaError(f"{cls.TYPE}: field '{name}' is {_wire_name(raw)}, expected "
-                                  f"{' or '.join(t.__name__ for t in scalar_types)}", "field")
+                raise SchemaError(
+                    f"{cls.TYPE}: field '{name}' is {_wire_name(raw)}, expected "
+                    f"{' or '.join(t.__name__ for t in scalar_types)}",
+                    "field",
+                )
         # One buffer for all arrays: one frombuffer and one finiteness check; each array field
         # is a read-only view of it.
         joined = b"".join(arrays)
@@ -137,8 +146,10 @@ class _Message:
             end = start + len(raw) // 8
             values[name] = flat[start:end]
             start = end
-        if (len(joined[7::8].translate(None, _TOP_BYTES_ALL_SET)) != flat.size
-                and np.count_nonzero(np.isfinite(flat)) != flat.size):
+        if (
+            len(joined[7::8].translate(None, _TOP_BYTES_ALL_SET)) != flat.size
+            and np.count_nonzero(np.isfinite(flat)) != flat.size
+        ):
             bad = next(n for n in cls.ARRAYS if not np.isfinite(values[n]).all())
             raise SchemaError(f"{cls.TYPE}: field '{bad}' is not finite", "non_finite")
         # Every field is set from the payload: skip the frozen dataclass __init__, one
@@ -184,8 +195,15 @@ class Command(_Message):
     """Agent i -> server: the torque of step k and the agent's telemetry of that step."""
 
     TYPE: ClassVar[str] = "command"
-    ARRAYS: ClassVar[tuple[str, ...]] = ("tau", "x_hat", "zeta_hat", "h_int_hat", "u_f",
-                                         "estimate_step", "estimate_dropped")
+    ARRAYS: ClassVar[tuple[str, ...]] = (
+        "tau",
+        "x_hat",
+        "zeta_hat",
+        "h_int_hat",
+        "u_f",
+        "estimate_step",
+        "estimate_dropped",
+    )
     sender: int
     step: int
     tau: np.ndarray  # [N m, N]
@@ -197,11 +215,10 @@ class Command(_Message):
     pi_error: float
     s_norm: float
     # Per neighbour (the agent's neighbour order): the sent step of the estimate used at step k
-    # (k - 1 without impairments) and how many of its estimates were lost up to k (coop.wire.impairments)
+    # (k - 1 without impairments) and how many of its estimates were lost up to k
+    # (coop.wire.impairments)
     estimate_step: np.ndarray = field(default_factory=lambda: _NONE)
     estimate_dropped: np.ndarray = field(default_factory=lambda: _NONE)
-
-
 
 
 @dataclass(frozen=True)
@@ -250,16 +267,20 @@ def check_sizes(msg: _Message, sizes: dict[str, int]) -> None:
     for name, n in sizes.items():
         got = getattr(msg, name).size
         if got != n:
-            raise SchemaError(f"{msg.TYPE} from {msg.sender}, step {msg.step}: field '{name}' "
-                              f"has {got} entries, expected {n}", "size")
+            raise SchemaError(
+                f"{msg.TYPE} from {msg.sender}, step {msg.step}: field '{name}' "
+                f"has {got} entries, expected {n}",
+                "size",
+            )
 
 
 def drop_counts(counter: Counter) -> np.ndarray:
     """A drop counter ({reason: count}) as counts in DROP_REASONS order (the Final's field)."""
     unknown = set(counter) - set(DROP_REASONS)
     if unknown:
-        raise SchemaError(f"unknown drop reason(s) {sorted(unknown)} (valid: "
-                          f"{', '.join(DROP_REASONS)})", "field")
+        raise SchemaError(
+            f"unknown drop reason(s) {sorted(unknown)} (valid: {', '.join(DROP_REASONS)})", "field"
+        )
     return np.array([counter[r] for r in DROP_REASONS], dtype=float)
 
 

@@ -1,5 +1,5 @@
-"""The Zenoh transport: the `Transport` of coop.run.inprocess over Eclipse Zenoh, and the one place that
-builds Zenoh configurations.
+"""The Zenoh transport: the `Transport` of coop.wire.transport over Eclipse Zenoh, and the one
+place that builds Zenoh configurations.
 
 Default (embedded, nothing to install): peer mode on loopback, multicast scouting off, explicit
 endpoints. Peers with gossip off do not forward for each other, so every pair of processes that
@@ -71,8 +71,9 @@ class ZenohSettings:
         if self.mode not in ("peer", "client", "router"):
             raise ConfigError(f"Zenoh mode '{self.mode}' (valid: peer, client, router)")
         if bool(self.user) != bool(self.password):
-            raise ConfigError(f"Zenoh credentials need both a user and a password ({USER_ENV} "
-                              f"and {PASSWORD_ENV})")
+            raise ConfigError(
+                f"Zenoh credentials need both a user and a password ({USER_ENV} and {PASSWORD_ENV})"
+            )
         if self.user:
             config.insert_json5("transport/auth/usrpwd/user", json.dumps(self.user))
             config.insert_json5("transport/auth/usrpwd/password", json.dumps(self.password))
@@ -84,8 +85,12 @@ class ZenohSettings:
         if self.connect:
             config.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
             # Processes start in any order: retry a missing listener quickly (default 1 s).
-            config.insert_json5("connect/retry", json.dumps(
-                {"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}))
+            config.insert_json5(
+                "connect/retry",
+                json.dumps(
+                    {"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}
+                ),
+            )
         return config
 
 
@@ -98,24 +103,26 @@ def server_settings(port: int = DEFAULT_PORT) -> ZenohSettings:
     return ZenohSettings(listen=(endpoint(port),))
 
 
-def agent_settings(agent_id: int, neighbours: Sequence[int],
-                   port: int = DEFAULT_PORT) -> ZenohSettings:
+def agent_settings(
+    agent_id: int, neighbours: Sequence[int], port: int = DEFAULT_PORT
+) -> ZenohSettings:
     """Agent `agent_id` of the embedded configuration: its own listener, a link to the server
     and one to each neighbour with a smaller id."""
-    connect = (endpoint(port),) + tuple(endpoint(port + j) for j in sorted(neighbours)
-                                        if j < agent_id)
+    connect = (endpoint(port),) + tuple(
+        endpoint(port + j) for j in sorted(neighbours) if j < agent_id
+    )
     return ZenohSettings(listen=(endpoint(port + agent_id),), connect=connect)
 
 
-def probe_liveliness(connect: Sequence[str], key: str | None,
-                     timeout: float) -> tuple[bool, str]:
+def probe_liveliness(connect: Sequence[str], key: str | None, timeout: float) -> tuple[bool, str]:
     """Open a short-lived client session to the router(s) at `connect` and report
     (healthy, why): healthy when a router answers and, if `key` is given, at least one
     liveliness token matching `key` is alive in the network it routes for. `timeout` [s]
     bounds the connection and the query each. Never raises for an unreachable router."""
     user, password = credentials_from_env()
-    config = ZenohSettings(mode="client", connect=tuple(connect), user=user,
-                           password=password).to_config()
+    config = ZenohSettings(
+        mode="client", connect=tuple(connect), user=user, password=password
+    ).to_config()
     # A client that cannot reach its router fails the open after `timeout` instead of
     # retrying for ever (the default for sessions that wait for a router to appear).
     config.insert_json5("connect/timeout_ms", json.dumps(int(timeout * 1000)))
@@ -131,8 +138,13 @@ def probe_liveliness(connect: Sequence[str], key: str | None,
             return False, f"no Zenoh router at {', '.join(connect)}"
         if key is None:
             return True, f"router {routers[0]} at {', '.join(connect)}"
-        alive = sorted({str(reply.ok.key_expr) for reply in
-                        session.liveliness().get(key, timeout=timeout) if reply.ok is not None})
+        alive = sorted(
+            {
+                str(reply.ok.key_expr)
+                for reply in session.liveliness().get(key, timeout=timeout)
+                if reply.ok is not None
+            }
+        )
         if not alive:
             return False, f"no liveliness token matches '{key}'"
         return True, ", ".join(alive)
@@ -174,8 +186,10 @@ class ZenohTransport:
         pub = self._publishers.get(key)
         if pub is None:
             pub = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK,
-                reliability=zenoh.Reliability.RELIABLE)
+                key,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
             self._publishers[key] = pub
         return pub
 
@@ -212,12 +226,14 @@ class ZenohTransport:
 
     def watch_liveliness(self, key: str, on_change: Callable[[str, bool], None]) -> None:
         """Call on_change(key, alive) for tokens matching `key`, present ones included."""
+
         def on_sample(sample: zenoh.Sample) -> None:
             on_change(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
             self._wake.set()
 
-        self._subscribers.append(self.session.liveliness().declare_subscriber(
-            key, on_sample, history=True))
+        self._subscribers.append(
+            self.session.liveliness().declare_subscriber(key, on_sample, history=True)
+        )
 
     def close(self) -> None:
         for token in self._tokens:

@@ -114,7 +114,7 @@ def test_q_sigma_ddot_is_derivative_of_q_sigma_dot() -> None:
 
 
 def test_notes_form_of_q_sigma_ddot_is_not_the_derivative() -> None:
-    """The NOTES/paper form J^+ (v_ref_dot - J_dot q_sigma_dot) + qn_ddot misses exactly
+    """The docs/NOTES.md/paper form J^+ (v_ref_dot - J_dot q_sigma_dot) + qn_ddot misses exactly
     (I - J^+ J) J_dot^T (J J^T)^-1 v_ref + J^+ J_dot qn_dot (see agents/adaptive.py)."""
     data = MODEL.createData()
     traj = _Trajectory(np.random.default_rng(11))
@@ -129,7 +129,7 @@ def test_notes_form_of_q_sigma_ddot_is_not_the_derivative() -> None:
         )
         np.testing.assert_allclose(r["q_sigma_ddot"] - notes_form, missing, atol=1e-10)
         worst = max(worst, np.linalg.norm(missing) / np.linalg.norm(r["q_sigma_ddot"]))
-    assert worst > 100 * FD_REL_TOL, f"the NOTES form is off by only {worst:.1e} (relative)"
+    assert worst > 100 * FD_REL_TOL, f"the docs/NOTES.md form is off by only {worst:.1e} (relative)"
 
 
 CLOSED_LOOP_DURATION = 6.0  # [s]
@@ -243,7 +243,7 @@ ADAPTATION_K_PI_FAST = 1.0  # faster adaptation than the paper's 150, to see it 
 def test_adaptation_reduces_residual_tracking_error() -> None:
     """With the same 15 % parameter error, adapting (K_pi = 1 I) leaves a smaller tracking error
     after 5 s than frozen parameters. With the paper's K_pi = 150 I the adaptation is too slow to
-    show within this horizon (NOTES: the slow tail is the adaptation)."""
+    show within this horizon (docs/NOTES.md: the slow tail is the adaptation)."""
     rms_frozen = _rms_first_last(_closed_loop(None, with_lyapunov=False)["errors"])[1]
     fast = _closed_loop(ADAPTATION_K_PI_FAST, with_lyapunov=False)
     rms_adaptive = _rms_first_last(fast["errors"])[1]

@@ -40,10 +40,16 @@ def test_rotation_conversions_round_trip():
         R = matrix_from_euler_zyx(phi)
         np.testing.assert_allclose(euler_zyx_from_matrix(R), phi, atol=1e-12)
         np.testing.assert_allclose(matrix_from_quat(quat_from_matrix(R)), R, atol=1e-12)
-        np.testing.assert_allclose(R, pin.utils.rotate("z", phi[0]) @ pin.utils.rotate("y", phi[1])
-                                   @ pin.utils.rotate("x", phi[2]), atol=1e-12)
-        np.testing.assert_allclose(euler_rate_matrix_inv(phi) @ euler_rate_matrix(phi), np.eye(3),
-                                   atol=1e-12)
+        np.testing.assert_allclose(
+            R,
+            pin.utils.rotate("z", phi[0])
+            @ pin.utils.rotate("y", phi[1])
+            @ pin.utils.rotate("x", phi[2]),
+            atol=1e-12,
+        )
+        np.testing.assert_allclose(
+            euler_rate_matrix_inv(phi) @ euler_rate_matrix(phi), np.eye(3), atol=1e-12
+        )
 
 
 def test_euler_rate_matrix_maps_rates_to_angular_velocity():
@@ -53,13 +59,15 @@ def test_euler_rate_matrix_maps_rates_to_angular_velocity():
     for _ in range(20):
         phi = rng.uniform([-np.pi, -1.2, -np.pi], [np.pi, 1.2, np.pi])
         phi_dot = rng.normal(size=3)
-        R_dot = (matrix_from_euler_zyx(phi + h * phi_dot)
-                 - matrix_from_euler_zyx(phi - h * phi_dot)) / (2 * h)
+        R_dot = (
+            matrix_from_euler_zyx(phi + h * phi_dot) - matrix_from_euler_zyx(phi - h * phi_dot)
+        ) / (2 * h)
         W = R_dot @ matrix_from_euler_zyx(phi).T
         omega = np.array([W[2, 1], W[0, 2], W[1, 0]])
         np.testing.assert_allclose(euler_rate_matrix(phi) @ phi_dot, omega, atol=1e-8)
-        T_dot_fd = (euler_rate_matrix(phi + h * phi_dot)
-                    - euler_rate_matrix(phi - h * phi_dot)) / (2 * h)
+        T_dot_fd = (euler_rate_matrix(phi + h * phi_dot) - euler_rate_matrix(phi - h * phi_dot)) / (
+            2 * h
+        )
         np.testing.assert_allclose(euler_rate_matrix_dot(phi, phi_dot), T_dot_fd, atol=1e-8)
 
 
@@ -72,10 +80,12 @@ def test_closed_form_derivative_of_the_inverse_euler_rate_matrix():
         phi_dot = rng.normal(size=3)
         T_inv = euler_rate_matrix_inv(phi)
         T_inv_dot = euler_rate_matrix_inv_dot(phi, phi_dot)
-        np.testing.assert_allclose(T_inv_dot, -T_inv @ euler_rate_matrix_dot(phi, phi_dot) @ T_inv,
-                                   atol=1e-12)
-        fd = (euler_rate_matrix_inv(phi + h * phi_dot)
-              - euler_rate_matrix_inv(phi - h * phi_dot)) / (2 * h)
+        np.testing.assert_allclose(
+            T_inv_dot, -T_inv @ euler_rate_matrix_dot(phi, phi_dot) @ T_inv, atol=1e-12
+        )
+        fd = (
+            euler_rate_matrix_inv(phi + h * phi_dot) - euler_rate_matrix_inv(phi - h * phi_dot)
+        ) / (2 * h)
         np.testing.assert_allclose(T_inv_dot, fd, atol=1e-7)
 
 
@@ -84,8 +94,9 @@ def test_euler_angles_near_a_reference_are_the_unwrapped_ones():
     for _ in range(20):
         R = matrix_from_euler_zyx(rng.uniform([-np.pi, -1.4, -np.pi], [np.pi, 1.4, np.pi]))
         near = rng.uniform(-10.0, 10.0, 3)
-        np.testing.assert_array_equal(euler_zyx_from_matrix(R, near=near),
-                                      unwrap_near(euler_zyx_from_matrix(R), near))
+        np.testing.assert_array_equal(
+            euler_zyx_from_matrix(R, near=near), unwrap_near(euler_zyx_from_matrix(R), near)
+        )
 
 
 def test_unwrap_keeps_angles_continuous_across_pi():
@@ -129,10 +140,12 @@ def test_power_is_the_same_in_analytic_and_geometric_coordinates():
         h_A = analytic_wrench(h_geo, ee.T)
         assert abs(tau @ v - h_A @ ee.x_dot) < 1e-9 * (1 + abs(tau @ v))
         np.testing.assert_allclose(ee.J.T @ h_A, tau, atol=1e-9)
-        np.testing.assert_allclose(geometric_twist_from_analytic(ee.x_dot, ee.T), ee.twist,
-                                   atol=1e-12)
-        np.testing.assert_allclose(analytic_from_geometric_twist(ee.twist, ee.x[3:]), ee.x_dot,
-                                   atol=1e-12)
+        np.testing.assert_allclose(
+            geometric_twist_from_analytic(ee.x_dot, ee.T), ee.twist, atol=1e-12
+        )
+        np.testing.assert_allclose(
+            analytic_from_geometric_twist(ee.twist, ee.x[3:]), ee.x_dot, atol=1e-12
+        )
 
 
 def test_shifted_wrench_does_the_same_work_on_a_rigid_motion():

@@ -4,13 +4,12 @@ import numpy as np
 import pytest
 
 from agents.controller import Agent
-from coop.wire import keys
 from agents.node import AgentNode
+from coop.scenario.scenarios import ScenarioOptions, agent_config, build_scenario
+from coop.wire import keys
+from coop.wire.messages import Estimate
 from coop.wire.transport import InMemoryTransport
 from physics_server.node import ServerNode
-from coop.scenario.scenarios import agent_config
-from coop.wire.messages import Estimate
-from coop.scenario.scenarios import ScenarioOptions, build_scenario
 
 
 @pytest.fixture(scope="module")
@@ -40,8 +39,9 @@ def test_forged_and_non_neighbour_estimates_are_dropped_and_counted(scenario):
     transport = InMemoryTransport()
     node = AgentNode(Agent(agent_config(scenario, 1)), transport, "t")
     n = scenario.n * 6
-    forged = Estimate(sender=3, step=-1, x_hat=np.full(n, 1e6), zeta_hat=np.zeros(6),
-                      zeta_hat_dot=np.zeros(6))
+    forged = Estimate(
+        sender=3, step=-1, x_hat=np.full(n, 1e6), zeta_hat=np.zeros(6), zeta_hat_dot=np.zeros(6)
+    )
     # agent 3 is not a neighbour of 1; it publishes on neighbour 2's key, claiming to be 3
     transport.publish(keys.estimate_key("t", 2), forged.encode())
     transport.publish(keys.estimate_key("t", 2), b"not msgpack")
@@ -56,8 +56,7 @@ def test_agents_use_their_neighbours_estimates_of_the_previous_step(scenario):
     for order in ((1, 2, 3, 4), (4, 3, 2, 1)):
         transport = InMemoryTransport()
         server = ServerNode(scenario, transport, "t")
-        nodes = {i: AgentNode(Agent(agent_config(scenario, i)), transport, "t")
-                 for i in server.ids}
+        nodes = {i: AgentNode(Agent(agent_config(scenario, i)), transport, "t") for i in server.ids}
         for i in order:
             nodes[i].announce()
         for _ in range(5):

@@ -216,7 +216,7 @@ SCENARIO_BANDS = [("case1", 3.0, 5e-3), ("case2", 5.0, 2e-3)]
 
 @pytest.mark.parametrize("scenario,settle,band", SCENARIO_BANDS)
 def test_default_gains_track_the_scenario_references(scenario, settle, band):
-    """With each scenario's gains (its k1, coop/scenarios.py) and its own sigma_d on ring4
+    """With each scenario's gains (its k1, coop/scenario/scenarios.py) and its own sigma_d on ring4
     (followers starting 0.2 off per component), every robot's zeta_hat is within 2e-3 of
     zeta_d by `settle` and stays within `band` to the end."""
     from coop.scenario.scenarios import ScenarioOptions, build_scenario
@@ -229,17 +229,26 @@ def test_default_gains_track_the_scenario_references(scenario, settle, band):
     m = sc.J_sigma.shape[0]
     zeta_d0, _ = zeta_reference(*sc.reference(0.0), gains.k_sigma)
     rng = np.random.default_rng(0)
-    states = [ReferenceState(zeta_d0 + (0.0 if a.leader else 0.2) * rng.choice([-1, 1], m),
-                             np.zeros(m)) for a in topo.agents]
+    states = [
+        ReferenceState(zeta_d0 + (0.0 if a.leader else 0.2) * rng.choice([-1, 1], m), np.zeros(m))
+        for a in topo.agents
+    ]
     neighbours = [[topo.index_of(j) for j in topo.neighbours(a.id)] for a in topo.agents]
     steps = sc.options.steps
     error = np.zeros(steps)
     for k in range(steps):
         zeta_d, zeta_d_dot = zeta_reference(*sc.reference(k * dt), gains.k_sigma)
-        inputs = [reference_input(s, np.array([states[j].zeta_hat for j in nb]),
-                                  np.array([states[j].zeta_hat_dot for j in nb]),
-                                  (zeta_d, zeta_d_dot) if a.leader else None, gains.k1, gains.k2)
-                  for s, nb, a in zip(states, neighbours, topo.agents, strict=True)]
+        inputs = [
+            reference_input(
+                s,
+                np.array([states[j].zeta_hat for j in nb]),
+                np.array([states[j].zeta_hat_dot for j in nb]),
+                (zeta_d, zeta_d_dot) if a.leader else None,
+                gains.k1,
+                gains.k2,
+            )
+            for s, nb, a in zip(states, neighbours, topo.agents, strict=True)
+        ]
         states = [reference_step(s, u, dt) for s, u in zip(states, inputs, strict=True)]
         error[k] = max(np.linalg.norm(s.zeta_hat - zeta_d) for s in states)
     ks = int(settle / dt)

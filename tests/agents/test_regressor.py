@@ -12,7 +12,8 @@ from hypothesis import strategies as st
 
 from agents.regressor import INERTIAL_PARAMETERS_PER_BODY, SlotineLiRegressor, parameter_vector
 
-ARMATURE = 0.1  # [kg m^2, kg] rotor inertia on every joint (NOTES: needed for k_q = 80 at 1 kHz)
+# [kg m^2, kg] rotor inertia on every joint (docs/NOTES.md: needed for k_q = 80 at 1 kHz)
+ARMATURE = 0.1
 BASE_HALF_RANGE = 2.0  # [m] for sampling base positions
 SEED_STRATEGY = st.integers(min_value=0, max_value=2**32 - 1)
 IDENTITY_TOL = 1e-10  # [N m] identities that hold to rounding

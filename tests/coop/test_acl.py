@@ -4,7 +4,7 @@ Unit tests read the access-control list that `coop router --acl-from` generates 
 way Zenoh applies it: a message passes only if a rule of its user allows it, on the way in
 (ingress) from its sender and on the way out (egress) to its receiver; everything else is denied.
 The slow tests start real processes: a router with that list, with clients that try forged and
-unauthorised traffic (tests/zenoh_intruder.py probe); a full run through it; and an intruder
+unauthorised traffic (tests/coop/zenoh_intruder.py probe); a full run through it; and an intruder
 peer inside an embedded-layout run without any access control.
 """
 
@@ -24,12 +24,12 @@ import zenoh
 from typer.testing import CliRunner
 
 from cli import app
-from coop.wire import acl, keys
-from coop.run.inprocess import run_inprocess
 from coop.core.errors import ConfigError
+from coop.run.inprocess import run_inprocess
 from coop.run.launcher import free_port_block, run_distributed
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, build_scenario
 from coop.scenario.topology import load_topology
+from coop.wire import acl, keys
 from coop.wire.zenoh_transport import ZenohSettings
 
 RUN = "aclt"
@@ -44,17 +44,27 @@ def _allowed(config: dict, user: str, flow: str, message: str, key: str) -> bool
     control = config["access_control"]
     assert control["default_permission"] == "deny"
     subjects = {s["id"] for s in control["subjects"] if user in s.get("usernames", ())}
-    rule_ids = {r for p in control["policies"] if subjects & set(p["subjects"])
-                for r in p["rules"]}
+    rule_ids = {r for p in control["policies"] if subjects & set(p["subjects"]) for r in p["rules"]}
     k = zenoh.KeyExpr(key)
-    return any(r["permission"] == "allow" and flow in r["flows"] and message in r["messages"]
-               and any(zenoh.KeyExpr(e).includes(k) for e in r["key_exprs"])
-               for r in control["rules"] if r["id"] in rule_ids)
+    return any(
+        r["permission"] == "allow"
+        and flow in r["flows"]
+        and message in r["messages"]
+        and any(zenoh.KeyExpr(e).includes(k) for e in r["key_exprs"])
+        for r in control["rules"]
+        if r["id"] in rule_ids
+    )
 
 
 def _all_keys(run: str, ids) -> set[str]:
-    per_id = (keys.sensing_key, keys.command_key, keys.estimate_key, keys.final_key,
-              keys.ready_key, keys.fault_key)
+    per_id = (
+        keys.sensing_key,
+        keys.command_key,
+        keys.estimate_key,
+        keys.final_key,
+        keys.ready_key,
+        keys.fault_key,
+    )
     found = {f(run, i) for f in per_id for i in (0, *ids)}
     found |= {keys.liveliness_key(run, i) for i in (0, *ids)}
     return found | {keys.control_key(run), keys.liveliness_key(run, "*")}
@@ -65,8 +75,13 @@ def _where(config: dict, user: str, flow: str, message: str, universe) -> set[st
 
 
 def _own_keys(i: int) -> set[str]:
-    return {keys.estimate_key(RUN, i), keys.command_key(RUN, i), keys.final_key(RUN, i),
-            keys.ready_key(RUN, i), keys.fault_key(RUN, i)}
+    return {
+        keys.estimate_key(RUN, i),
+        keys.command_key(RUN, i),
+        keys.final_key(RUN, i),
+        keys.ready_key(RUN, i),
+        keys.fault_key(RUN, i),
+    }
 
 
 def test_in_ring4_each_agent_may_publish_only_its_own_keys():
@@ -79,7 +94,8 @@ def test_in_ring4_each_agent_may_publish_only_its_own_keys():
         assert _where(config, user, "ingress", "put", universe) == _own_keys(i)
         assert _where(config, user, "ingress", "delete", universe) == set()
         assert _where(config, user, "ingress", "liveliness_token", universe) == {
-            keys.liveliness_key(RUN, i)}
+            keys.liveliness_key(RUN, i)
+        }
     assert _where(config, acl.MONITOR_USER, "ingress", "put", universe) == set()
     assert not _allowed(config, "intruder", "ingress", "put", keys.estimate_key(RUN, 1))
 
@@ -90,15 +106,18 @@ def test_in_ring4_each_agent_may_subscribe_only_to_its_neighbours_and_its_own_se
     universe = _all_keys(RUN, topo.ids)
     for i in topo.ids:
         user = acl.agent_user(i)
-        reads = ({keys.sensing_key(RUN, i), keys.control_key(RUN)}
-                 | {keys.estimate_key(RUN, j) for j in topo.neighbours(i)})
+        reads = {keys.sensing_key(RUN, i), keys.control_key(RUN)} | {
+            keys.estimate_key(RUN, j) for j in topo.neighbours(i)
+        }
         assert _where(config, user, "ingress", "declare_subscriber", universe) == reads
         assert _where(config, user, "egress", "put", universe) == reads
         assert _where(config, user, "ingress", "declare_liveliness_subscriber", universe) == {
-            keys.liveliness_key(RUN, 0)}
+            keys.liveliness_key(RUN, 0)
+        }
     # ring 1-2-3-4-1: 1 and 3 are not neighbours
-    assert not _allowed(config, "agent1", "ingress", "declare_subscriber",
-                        keys.estimate_key(RUN, 3))
+    assert not _allowed(
+        config, "agent1", "ingress", "declare_subscriber", keys.estimate_key(RUN, 3)
+    )
     assert not _allowed(config, "agent1", "egress", "put", keys.estimate_key(RUN, 3))
 
 
@@ -108,12 +127,16 @@ def test_the_server_may_publish_sensing_and_control_and_read_the_agents_reports(
     universe = _all_keys(RUN, topo.ids)
     server = acl.SERVER_USER
     assert _where(config, server, "ingress", "put", universe) == (
-        {keys.sensing_key(RUN, i) for i in topo.ids} | {keys.control_key(RUN)})
+        {keys.sensing_key(RUN, i) for i in topo.ids} | {keys.control_key(RUN)}
+    )
     assert _where(config, server, "ingress", "declare_subscriber", universe) == {
-        f(RUN, i) for i in topo.ids for f in (keys.command_key, keys.final_key, keys.ready_key,
-                                              keys.fault_key)}
+        f(RUN, i)
+        for i in topo.ids
+        for f in (keys.command_key, keys.final_key, keys.ready_key, keys.fault_key)
+    }
     assert _where(config, server, "ingress", "liveliness_token", universe) == {
-        keys.liveliness_key(RUN, 0)}
+        keys.liveliness_key(RUN, 0)
+    }
 
 
 @pytest.mark.parametrize("path", sorted(TOPOLOGY_DIR.glob("*.yaml")), ids=lambda p: p.stem)
@@ -125,10 +148,14 @@ def test_every_message_of_the_protocol_passes(path):
     server, agent = acl.SERVER_USER, acl.agent_user
     flows = [(server, keys.control_key(RUN), [agent(i) for i in topo.ids])]
     for i in topo.ids:
-        flows += [(server, keys.sensing_key(RUN, i), [agent(i)]),
-                  (agent(i), keys.estimate_key(RUN, i), [agent(j) for j in topo.neighbours(i)])]
-        flows += [(agent(i), f(RUN, i), [server]) for f in (keys.command_key, keys.final_key,
-                                                             keys.ready_key, keys.fault_key)]
+        flows += [
+            (server, keys.sensing_key(RUN, i), [agent(i)]),
+            (agent(i), keys.estimate_key(RUN, i), [agent(j) for j in topo.neighbours(i)]),
+        ]
+        flows += [
+            (agent(i), f(RUN, i), [server])
+            for f in (keys.command_key, keys.final_key, keys.ready_key, keys.fault_key)
+        ]
     for publisher, key, receivers in flows:
         assert _allowed(config, publisher, "ingress", "put", key), (publisher, key)
         assert _allowed(config, publisher, "egress", "declare_subscriber", key), (publisher, key)
@@ -136,15 +163,16 @@ def test_every_message_of_the_protocol_passes(path):
             assert _allowed(config, receiver, "ingress", "declare_subscriber", key), receiver
             assert _allowed(config, receiver, "egress", "put", key), (receiver, key)
     alive_all = keys.liveliness_key(RUN, "*")
-    for watcher, pattern, owners in ([(server, alive_all, list(topo.ids)),
-                                      (acl.MONITOR_USER, alive_all, [0, *topo.ids])]
-                                     + [(agent(i), keys.liveliness_key(RUN, 0), [0])
-                                        for i in topo.ids]):
+    for watcher, pattern, owners in [
+        (server, alive_all, list(topo.ids)),
+        (acl.MONITOR_USER, alive_all, [0, *topo.ids]),
+    ] + [(agent(i), keys.liveliness_key(RUN, 0), [0]) for i in topo.ids]:
         assert _allowed(config, watcher, "ingress", "declare_liveliness_subscriber", pattern)
         for owner in owners:
             token = keys.liveliness_key(RUN, owner)
-            assert _allowed(config, server if owner == 0 else agent(owner), "ingress",
-                            "liveliness_token", token)
+            assert _allowed(
+                config, server if owner == 0 else agent(owner), "ingress", "liveliness_token", token
+            )
             assert _allowed(config, watcher, "egress", "liveliness_token", token)
 
 
@@ -189,8 +217,19 @@ def test_credentials_reach_the_zenoh_config_only_for_a_router(monkeypatch):
 def test_cli_router_prints_the_acl_and_rejects_acl_options_without_a_topology(tmp_path):
     runner = CliRunner()
     creds = tmp_path / "creds.txt"
-    result = runner.invoke(app, ["router", "--acl-from", str(RING4), "--run", RUN,
-                                 "--credentials", str(creds), "--print-acl"])
+    result = runner.invoke(
+        app,
+        [
+            "router",
+            "--acl-from",
+            str(RING4),
+            "--run",
+            RUN,
+            "--credentials",
+            str(creds),
+            "--print-acl",
+        ],
+    )
     assert result.exit_code == 0, result.output
     config = json.loads(result.stdout)
     assert config["mode"] == "router"
@@ -220,10 +259,27 @@ def acl_router(tmp_path_factory):
     endpoint = f"tcp/127.0.0.1:{port}"
     creds, written, log = tmp / "creds.txt", tmp / "router.json", tmp / "router.log"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "cli", "router", "--acl-from", str(RING4), "--run", RUN,
-         "--credentials", str(creds), "--write-acl", str(written), "--listen", endpoint],
-        stdout=subprocess.DEVNULL, stderr=log.open("w"), stdin=subprocess.DEVNULL,
-        process_group=0)
+        [
+            sys.executable,
+            "-m",
+            "cli",
+            "router",
+            "--acl-from",
+            str(RING4),
+            "--run",
+            RUN,
+            "--credentials",
+            str(creds),
+            "--write-acl",
+            str(written),
+            "--listen",
+            endpoint,
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=log.open("w"),
+        stdin=subprocess.DEVNULL,
+        process_group=0,
+    )
     try:
         t_end = time.monotonic() + STARTUP
         while "router listening" not in log.read_text():
@@ -239,9 +295,22 @@ def acl_router(tmp_path_factory):
 def test_acl_router_stops_forged_and_unauthorised_traffic(acl_router):
     endpoint, creds, config = acl_router
     assert config["listen"]["endpoints"] == [endpoint]
-    proc = subprocess.run([sys.executable, str(HELPER), "probe", "--run", RUN, "--connect",
-                           endpoint, "--credentials", str(creds)],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(HELPER),
+            "probe",
+            "--run",
+            RUN,
+            "--connect",
+            endpoint,
+            "--credentials",
+            str(creds),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     got = json.loads(proc.stdout)
     # agent 2 publishing on agent 1's estimate key, and on agent 1's sensing key as the server
@@ -262,32 +331,49 @@ def _options(seconds: float) -> ScenarioOptions:
 
 
 @pytest.mark.slow
-def test_a_run_through_the_acl_router_is_bit_identical_to_the_inprocess_run(acl_router,
-                                                                           tmp_path):
+def test_a_run_through_the_acl_router_is_bit_identical_to_the_inprocess_run(acl_router, tmp_path):
     endpoint, creds_file, _ = acl_router
     creds = acl.read_credentials(creds_file)
     opts = _options(0.2)
-    common = ["--options-json", opts.model_dump_json(exclude_unset=True), "--run", RUN,
-              "--connect", endpoint]
+    common = [
+        "--options-json",
+        opts.model_dump_json(exclude_unset=True),
+        "--run",
+        RUN,
+        "--connect",
+        endpoint,
+    ]
 
     def env(user: str) -> dict:
         return {**os.environ, "COOP_ZENOH_USER": user, "COOP_ZENOH_PASSWORD": creds[user]}
 
-    server = subprocess.Popen([sys.executable, "-m", "cli", "server", *common, "--jsonl"],
-                              stdout=subprocess.PIPE, stderr=(tmp_path / "server.log").open("w"),
-                              stdin=subprocess.DEVNULL, env=env(acl.SERVER_USER), text=True,
-                              process_group=0)
+    server = subprocess.Popen(
+        [sys.executable, "-m", "cli", "server", *common, "--jsonl"],
+        stdout=subprocess.PIPE,
+        stderr=(tmp_path / "server.log").open("w"),
+        stdin=subprocess.DEVNULL,
+        env=env(acl.SERVER_USER),
+        text=True,
+        process_group=0,
+    )
     agents = []
     try:
         for i in load_topology(RING4).ids:
-            agents.append(subprocess.Popen(
-                [sys.executable, "-m", "cli", "agent", "--id", str(i), *common],
-                stdout=(tmp_path / f"agent{i}.log").open("w"), stderr=subprocess.STDOUT,
-                stdin=subprocess.DEVNULL, env=env(acl.agent_user(i)), process_group=server.pid))
+            agents.append(
+                subprocess.Popen(
+                    [sys.executable, "-m", "cli", "agent", "--id", str(i), *common],
+                    stdout=(tmp_path / f"agent{i}.log").open("w"),
+                    stderr=subprocess.STDOUT,
+                    stdin=subprocess.DEVNULL,
+                    env=env(acl.agent_user(i)),
+                    process_group=server.pid,
+                )
+            )
         out, _ = server.communicate(timeout=240)
         result = [json.loads(line) for line in out.splitlines() if '"summary"' in line]
-        logs = "\n".join(f"--- {p.name}\n{p.read_text()[-2000:]}"
-                         for p in sorted(tmp_path.glob("*.log")))
+        logs = "\n".join(
+            f"--- {p.name}\n{p.read_text()[-2000:]}" for p in sorted(tmp_path.glob("*.log"))
+        )
         assert result and result[-1]["error"] is None, logs
         summary = result[-1]["summary"]
     finally:
@@ -315,10 +401,26 @@ def test_an_intruder_without_acl_changes_nothing_and_its_forgeries_are_counted(t
 
     def start(_pids: dict[int, int]) -> None:
         endpoints = [f"tcp/127.0.0.1:{port + i}" for i in (0, *topo.ids)]
-        intruder.append(subprocess.Popen(
-            [sys.executable, str(HELPER), "intrude", "--run", run, "--connect", *endpoints,
-             "--ids", *map(str, topo.ids)], stdout=subprocess.PIPE, stderr=log.open("w"),
-            stdin=subprocess.DEVNULL, text=True, process_group=0))
+        intruder.append(
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    str(HELPER),
+                    "intrude",
+                    "--run",
+                    run,
+                    "--connect",
+                    *endpoints,
+                    "--ids",
+                    *map(str, topo.ids),
+                ],
+                stdout=subprocess.PIPE,
+                stderr=log.open("w"),
+                stdin=subprocess.DEVNULL,
+                text=True,
+                process_group=0,
+            )
+        )
 
     try:
         distributed = run_distributed(opts, port=port, run=run, on_started=start)

@@ -16,14 +16,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from agents.controller import Agent
-from coop.wire import keys
 from agents.node import AgentNode
-from coop.wire.transport import InMemoryTransport
-from physics_server.node import ServerNode
-from coop.scenario.scenarios import agent_config
-from physics_server.summary import finish_summary
-from coop.run.inprocess import run_inprocess
 from coop.core.errors import SchemaError
+from coop.run.inprocess import run_inprocess
+from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, agent_config, build_scenario
+from coop.wire import keys
 from coop.wire.impairments import ImpairmentConfig
 from coop.wire.messages import (
     DROP_REASONS,
@@ -35,10 +32,15 @@ from coop.wire.messages import (
     Final,
     Sensing,
 )
-from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, build_scenario
+from coop.wire.transport import InMemoryTransport
+from physics_server.node import ServerNode
+from physics_server.summary import finish_summary
 
-FUZZ = settings(max_examples=40, deadline=None,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+FUZZ = settings(
+    max_examples=40,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 RUN = "t"
 CYCLES = 12  # lockstep steps of the recorded run
 AGENT = 1  # the agent fed junk (ring4: neighbours 2 and 4)
@@ -46,14 +48,22 @@ AGENT = 1  # the agent fed junk (ring4: neighbours 2 and 4)
 
 # ---- the decoder -------------------------------------------------------------------------------
 finite = st.floats(allow_nan=False, allow_infinity=False)  # the extremes and subnormals too
-_WIRE = {"int": st.integers(-(2**63), 2**63 - 1), "float": finite, "str": st.text(max_size=20),
-         "bytes": st.binary(max_size=40)}
+_WIRE = {
+    "int": st.integers(-(2**63), 2**63 - 1),
+    "float": finite,
+    "str": st.text(max_size=20),
+    "bytes": st.binary(max_size=40),
+}
 
 
 def messages(cls) -> st.SearchStrategy:
     """Valid messages of type `cls`: any finite numbers, any sizes."""
-    fields = {f.name: (st.lists(finite, max_size=12).map(np.array) if f.name in cls.ARRAYS
-                       else _WIRE[f.type]) for f in dataclasses.fields(cls)}
+    fields = {
+        f.name: (
+            st.lists(finite, max_size=12).map(np.array) if f.name in cls.ARRAYS else _WIRE[f.type]
+        )
+        for f in dataclasses.fields(cls)
+    }
     return st.fixed_dictionaries(fields).map(lambda values: cls(**values))
 
 
@@ -141,11 +151,17 @@ def test_flipped_bytes_decode_or_raise_schema_error(cls, data):
 
 
 wire_values = st.recursive(
-    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats()
-    | st.text(max_size=8) | st.binary(max_size=24),
-    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=4), inner,
-                                                                 max_size=3),
-    max_leaves=6)
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**63), 2**64 - 1)
+    | st.floats()
+    | st.text(max_size=8)
+    | st.binary(max_size=24),
+    lambda inner: (
+        st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=4), inner, max_size=3)
+    ),
+    max_leaves=6,
+)
 
 
 def _acceptable(cls, name: str, value) -> str | None:
@@ -188,7 +204,8 @@ def test_nan_or_inf_anywhere_in_an_array_is_non_finite(cls, data):
     values = np.frombuffer(body[name], "<f8").copy()
     values = np.append(values, 0.0) if not values.size else values
     values[data.draw(st.integers(0, values.size - 1))] = data.draw(
-        st.sampled_from([np.nan, np.inf, -np.inf]))
+        st.sampled_from([np.nan, np.inf, -np.inf])
+    )
     body[name] = values.tobytes()
     assert _decode(cls, _packb(body)) == "non_finite"
 
@@ -196,8 +213,16 @@ def test_nan_or_inf_anywhere_in_an_array_is_non_finite(cls, data):
 def test_every_finite_float_is_accepted_and_nan_and_inf_are_not():
     """The finiteness check scans the top byte of each float64 (sign, 7 exponent bits): the
     finite values that share it with NaN and inf (|x| >= 2**1009) must still pass."""
-    edge = [2.0**1009, -(2.0**1009), np.nextafter(2.0**1009, 0), np.finfo(float).max,
-            -np.finfo(float).max, 5e-324, -0.0, 0.0]
+    edge = [
+        2.0**1009,
+        -(2.0**1009),
+        np.nextafter(2.0**1009, 0),
+        np.finfo(float).max,
+        -np.finfo(float).max,
+        5e-324,
+        -0.0,
+        0.0,
+    ]
     x_hat = np.array(edge)
     msg = Estimate(sender=1, step=0, x_hat=x_hat, zeta_hat=x_hat[::-1], zeta_hat_dot=x_hat)
     assert Estimate.decode(msg.encode()).x_hat.tobytes() == x_hat.tobytes()
@@ -205,8 +230,9 @@ def test_every_finite_float_is_accepted_and_nan_and_inf_are_not():
         for at in range(len(edge)):
             x = x_hat.copy()
             x[at] = bad
-            forged = Estimate(sender=1, step=0, x_hat=np.zeros(3), zeta_hat=x,
-                              zeta_hat_dot=np.zeros(2))
+            forged = Estimate(
+                sender=1, step=0, x_hat=np.zeros(3), zeta_hat=x, zeta_hat_dot=np.zeros(2)
+            )
             with pytest.raises(SchemaError, match="zeta_hat") as err:
                 Estimate.decode(forged.encode())
             assert err.value.reason == "non_finite"
@@ -217,21 +243,37 @@ def test_each_malformed_payload_names_its_reason(cls):
     msg = _example(cls)
     body = msgpack.unpackb(msg.encode())
     cases = {
-        "undecodable": [b"", b"\xc1", b"\x93\x01\x02\x03", _packb(None), "a str", None,
-                        memoryview(msg.encode()), b"\x91" * 5000],
+        "undecodable": [
+            b"",
+            b"\xc1",
+            b"\x93\x01\x02\x03",
+            _packb(None),
+            "a str",
+            None,
+            memoryview(msg.encode()),
+            b"\x91" * 5000,
+        ],
         "oversized": [_packb(dict(body, pad=bytes(MAX_PAYLOAD)))],
-        "version": [_packb(dict(body, v=SCHEMA_VERSION - 1)), _packb(dict(body, v=True)),
-                    _packb(dict(body, v=float(SCHEMA_VERSION))),
-                    _packb({k: v for k, v in body.items() if k != "v"})],
+        "version": [
+            _packb(dict(body, v=SCHEMA_VERSION - 1)),
+            _packb(dict(body, v=True)),
+            _packb(dict(body, v=float(SCHEMA_VERSION))),
+            _packb({k: v for k, v in body.items() if k != "v"}),
+        ],
         "type": [_packb(dict(body, type="other")), _packb(dict(body, type=None))],
-        "field": [_packb({k: v for k, v in body.items() if k != "step"}),
-                  _packb(dict(body, step=True)), _packb(dict(body, sender=1.0)),
-                  _packb(dict(body, step="3"))],
+        "field": [
+            _packb({k: v for k, v in body.items() if k != "step"}),
+            _packb(dict(body, step=True)),
+            _packb(dict(body, sender=1.0)),
+            _packb(dict(body, step="3")),
+        ],
     }
     if cls.ARRAYS:
         name = cls.ARRAYS[0]
-        cases["field"] += [_packb(dict(body, **{name: body[name] + b"\x00"})),
-                           _packb(dict(body, **{name: [1.0, 2.0]}))]
+        cases["field"] += [
+            _packb(dict(body, **{name: body[name] + b"\x00"})),
+            _packb(dict(body, **{name: [1.0, 2.0]})),
+        ]
         cases["non_finite"] = [_packb(dict(body, **{name: np.array([1.0, np.nan]).tobytes()}))]
     floats = [f.name for f in dataclasses.fields(cls) if f.type == "float"]
     if floats:
@@ -244,22 +286,34 @@ def test_each_malformed_payload_names_its_reason(cls):
 
 
 def test_the_largest_messages_of_a_16_robot_team_fit_with_room_to_spare():
-    scenario = build_scenario(ScenarioOptions(scenario="case2", seconds=0.01,
-                                              topology=str(TOPOLOGY_DIR / "ring16.yaml")))
+    scenario = build_scenario(
+        ScenarioOptions(scenario="case2", seconds=0.01, topology=str(TOPOLOGY_DIR / "ring16.yaml"))
+    )
     node = AgentNode(Agent(agent_config(scenario, 1)), InMemoryTransport(), RUN)
     final = node.final()
     n, m = scenario.n * 6, scenario.J_sigma.shape[0]
-    command = Command(sender=1, step=10**6, tau=np.zeros(8), x_hat=np.zeros(n),
-                      zeta_hat=np.zeros(m), h_int_hat=np.zeros(6), u_f=np.zeros(6), kappa=0.0,
-                      pi_error=0.0, s_norm=0.0, estimate_step=np.zeros(15),
-                      estimate_dropped=np.zeros(15))
+    command = Command(
+        sender=1,
+        step=10**6,
+        tau=np.zeros(8),
+        x_hat=np.zeros(n),
+        zeta_hat=np.zeros(m),
+        h_int_hat=np.zeros(6),
+        u_f=np.zeros(6),
+        kappa=0.0,
+        pi_error=0.0,
+        s_norm=0.0,
+        estimate_step=np.zeros(15),
+        estimate_dropped=np.zeros(15),
+    )
     for msg in (final, command):
         assert 4 * len(msg.encode()) < MAX_PAYLOAD
 
 
 # ---- a recorded clean run, replayed into fresh nodes with junk ---------------------------------
 IMPAIRMENTS = ImpairmentConfig.model_validate(
-    {"default": {"delay_steps": {"dist": "uniform", "low": 0, "high": 3}, "loss": 0.2}})
+    {"default": {"delay_steps": {"dist": "uniform", "low": 0, "high": 3}, "loss": 0.2}}
+)
 
 
 @dataclasses.dataclass
@@ -283,21 +337,24 @@ def _drain(taps):
 
 @pytest.fixture(scope="module")
 def recording() -> Recording:
-    opts = ScenarioOptions(scenario="case2", seconds=CYCLES * 1e-3, impairments=IMPAIRMENTS,
-                           seed=5)
+    opts = ScenarioOptions(scenario="case2", seconds=CYCLES * 1e-3, impairments=IMPAIRMENTS, seed=5)
     scenario = build_scenario(opts)
     transport = InMemoryTransport()
     server = ServerNode(scenario, transport, RUN)
-    nodes = {i: AgentNode(Agent(agent_config(scenario, i)), transport, RUN, IMPAIRMENTS, 5)
-             for i in server.ids}
-    agent_in_taps = _taps(transport, [keys.sensing_key(RUN, AGENT)] + [
-        keys.estimate_key(RUN, j) for j in nodes[AGENT].neighbours])
+    nodes = {
+        i: AgentNode(Agent(agent_config(scenario, i)), transport, RUN, IMPAIRMENTS, 5)
+        for i in server.ids
+    }
+    agent_in_taps = _taps(
+        transport,
+        [keys.sensing_key(RUN, AGENT)]
+        + [keys.estimate_key(RUN, j) for j in nodes[AGENT].neighbours],
+    )
     command_taps = _taps(transport, [keys.command_key(RUN, i) for i in server.ids])
     sensing_taps = _taps(transport, [keys.sensing_key(RUN, i) for i in server.ids])
     for node in nodes.values():
         node.announce()
-    agent_out_taps = _taps(transport, [keys.estimate_key(RUN, AGENT),
-                                       keys.command_key(RUN, AGENT)])
+    agent_out_taps = _taps(transport, [keys.estimate_key(RUN, AGENT), keys.command_key(RUN, AGENT)])
     rec = Recording(scenario, [], [], {}, [], [], b"")
     for _ in range(CYCLES):
         server.publish_sensing()
@@ -308,8 +365,9 @@ def recording() -> Recording:
         rec.agent_out.append(_drain(agent_out_taps))
         rec.server_in.append(_drain(command_taps))
         assert server.try_advance()
-    rec.priors = {int(key.split("/")[-2]): p for key, p in rec.agent_in[0]
-                  if key.endswith("estimate")}
+    rec.priors = {
+        int(key.split("/")[-2]): p for key, p in rec.agent_in[0] if key.endswith("estimate")
+    }
     rec.server_state = server.core.state_bytes()
     assert not any(n.dropped for n in nodes.values()) and not server.dropped
     return rec
@@ -333,6 +391,7 @@ def _set(index: int, value: float):
     def change(a):
         a[index] = value
         return a
+
     return change
 
 
@@ -345,8 +404,10 @@ def _estimate_junk(kind: str, valid: bytes, k: int, prior: bytes) -> tuple[bytes
         "oversized": lambda: (_with(valid, pad=bytes(MAX_PAYLOAD)), "oversized"),
         "version": lambda: (_with(valid, v=SCHEMA_VERSION - 1), "version"),
         "type": lambda: (_with(valid, type="command"), "type"),
-        "missing": lambda: (_packb({n: v for n, v in _body(valid).items()
-                                    if n != "zeta_hat"}), "field"),
+        "missing": lambda: (
+            _packb({n: v for n, v in _body(valid).items() if n != "zeta_hat"}),
+            "field",
+        ),
         "bool_step": lambda: (_with(valid, step=True), "field"),
         "ragged": lambda: (_with(valid, x_hat=_body(valid)["x_hat"][:-3]), "field"),
         "nan": lambda: (_with_array(valid, "x_hat", _set(0, np.nan)), "non_finite"),
@@ -361,9 +422,25 @@ def _estimate_junk(kind: str, valid: bytes, k: int, prior: bytes) -> tuple[bytes
     }[kind]()
 
 
-ESTIMATE_JUNK = ("garbage", "truncated", "oversized", "version", "type", "missing", "bool_step",
-                 "ragged", "nan", "inf", "size", "short", "sender", "old", "future",
-                 "far_future", "prior_copy")
+ESTIMATE_JUNK = (
+    "garbage",
+    "truncated",
+    "oversized",
+    "version",
+    "type",
+    "missing",
+    "bool_step",
+    "ragged",
+    "nan",
+    "inf",
+    "size",
+    "short",
+    "sender",
+    "old",
+    "future",
+    "far_future",
+    "prior_copy",
+)
 
 
 def _sensing_junk(kind: str, valid: bytes, k: int) -> tuple[bytes, str]:
@@ -429,18 +506,27 @@ def _assert_counted(dropped: Counter, expected: Counter) -> None:
 
 
 def test_an_agent_fed_every_kind_of_junk_at_every_step_computes_exactly_the_same(recording):
-    plan = [(k, kind, which, first) for k in range(CYCLES)
-            for kind in ESTIMATE_JUNK + SENSING_JUNK for which in (0, 1) for first in (True,
-                                                                                       False)]
+    plan = [
+        (k, kind, which, first)
+        for k in range(CYCLES)
+        for kind in ESTIMATE_JUNK + SENSING_JUNK
+        for which in (0, 1)
+        for first in (True, False)
+    ]
     node, expected = _replay_agent(recording, plan)
     _assert_counted(node.dropped, expected)
     assert set(node.dropped) == set(DROP_REASONS)  # every reason is exercised
 
 
-junk_plans = st.lists(st.tuples(
-    st.integers(0, CYCLES - 1),
-    st.sampled_from(ESTIMATE_JUNK + SENSING_JUNK) | st.binary(max_size=64),
-    st.integers(0, 2), st.booleans()), max_size=25)
+junk_plans = st.lists(
+    st.tuples(
+        st.integers(0, CYCLES - 1),
+        st.sampled_from(ESTIMATE_JUNK + SENSING_JUNK) | st.binary(max_size=64),
+        st.integers(0, 2),
+        st.booleans(),
+    ),
+    max_size=25,
+)
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -489,13 +575,21 @@ def _command_junk(k: int, valid: bytes) -> dict[str, list[bytes]]:
         "oversized": [_with(valid, pad=bytes(MAX_PAYLOAD))],
         "version": [_with(valid, v=SCHEMA_VERSION + 1)],
         "type": [_with(valid, type="estimate")],
-        "field": [_with(valid, sender=False), _with(valid, kappa="0"),
-                  _packb({n: v for n, v in _body(valid).items() if n != "tau"})],
-        "non_finite": [_with_array(valid, "tau", _set(0, np.nan)), _with(valid, kappa=math.inf),
-                       _with_array(valid, "x_hat", _set(-1, np.inf))],
-        "size": [_with_array(valid, "tau", lambda a: a[:-1]),
-                 _with_array(valid, "estimate_step", lambda a: np.append(a, 0.0)),
-                 _with_array(valid, "x_hat", lambda a: np.append(a, 0.0))],
+        "field": [
+            _with(valid, sender=False),
+            _with(valid, kappa="0"),
+            _packb({n: v for n, v in _body(valid).items() if n != "tau"}),
+        ],
+        "non_finite": [
+            _with_array(valid, "tau", _set(0, np.nan)),
+            _with(valid, kappa=math.inf),
+            _with_array(valid, "x_hat", _set(-1, np.inf)),
+        ],
+        "size": [
+            _with_array(valid, "tau", lambda a: a[:-1]),
+            _with_array(valid, "estimate_step", lambda a: np.append(a, 0.0)),
+            _with_array(valid, "x_hat", lambda a: np.append(a, 0.0)),
+        ],
         "sender": [_with(valid, sender=_body(valid)["sender"] % 4 + 1)],
         "stale": [_with(valid, step=k - 1), _with(valid, step=-(2**62))],
         "future": [_with(valid, step=k + 1), _with(valid, step=2**63 - 1)],
@@ -537,8 +631,10 @@ def test_the_agents_drops_reach_the_summary_through_their_final(recording):
     scenario = recording.scenario
     transport = InMemoryTransport()
     server = ServerNode(scenario, transport, RUN)
-    nodes = {i: AgentNode(Agent(agent_config(scenario, i)), transport, RUN, IMPAIRMENTS, 5)
-             for i in server.ids}
+    nodes = {
+        i: AgentNode(Agent(agent_config(scenario, i)), transport, RUN, IMPAIRMENTS, 5)
+        for i in server.ids
+    }
     for node in nodes.values():
         node.announce()
     transport.publish(keys.estimate_key(RUN, 2), b"junk")  # agents 1 and 3 hear 2
@@ -555,18 +651,22 @@ def test_the_agents_drops_reach_the_summary_through_their_final(recording):
     distributed = finish_summary(server, 1.0, wire)
     assert distributed == inprocess
     assert inprocess["messages_dropped_by_reason"] == dict(
-        {r: 0 for r in DROP_REASONS}, undecodable=2, sender=2, version=1)
+        {r: 0 for r in DROP_REASONS}, undecodable=2, sender=2, version=1
+    )
     assert inprocess["messages_dropped_invalid"] == 5
     assert inprocess["messages_dropped_nonneighbour"] == 2
 
 
 def test_a_bad_final_is_dropped_and_counted(recording):
     server = ServerNode(recording.scenario, InMemoryTransport(), RUN)
-    good = Final(sender=1, step=3, state=b"s", step_us_median=1.0, step_us_p99=2.0,
-                 link_stats=np.zeros(12))
+    good = Final(
+        sender=1, step=3, state=b"s", step_us_median=1.0, step_us_p99=2.0, link_stats=np.zeros(12)
+    )
     assert server.usable_final(1, good.encode()) is not None
-    bad = {"sender": dataclasses.replace(good, sender=2),
-           "size": dataclasses.replace(good, link_stats=np.zeros(6))}
+    bad = {
+        "sender": dataclasses.replace(good, sender=2),
+        "size": dataclasses.replace(good, link_stats=np.zeros(6)),
+    }
     for msg in bad.values():
         assert server.usable_final(1, msg.encode()) is None
     assert server.usable_final(1, dataclasses.replace(good, dropped=np.zeros(3)).encode()) is None

@@ -115,8 +115,9 @@ def test_memory_figures_keep_the_order_processes_appear_in():
 
 
 def test_parse_status_reads_rss_and_peak_in_kb():
-    text = ("Name:\tpython\nVmPeak:\t 1000 kB\nVmHWM:\t  204800 kB\nVmRSS:\t  102400 kB\n"
-            "Threads:\t12\n")
+    text = (
+        "Name:\tpython\nVmPeak:\t 1000 kB\nVmHWM:\t  204800 kB\nVmRSS:\t  102400 kB\nThreads:\t12\n"
+    )
     assert parse_status(text) == {"VmHWM": 204800, "VmRSS": 102400}
     assert parse_status("Name:\tpython\nState:\tZ (zombie)\n") == {}
 

@@ -22,11 +22,22 @@ NOISE_OFF = NoiseConfig(enabled=False)
 
 
 @cache
-def _run(scenario: str, seconds: float, noise: bool = False, geometry_error: float = 0.0,
-         gains: Gains = FAST_ADAPTATION, seed: int = 0):
-    opts = ScenarioOptions(scenario=scenario, seconds=seconds,
-                           noise=NoiseConfig(enabled=noise), geometry_error=geometry_error,
-                           gains=gains, seed=seed)
+def _run(
+    scenario: str,
+    seconds: float,
+    noise: bool = False,
+    geometry_error: float = 0.0,
+    gains: Gains = FAST_ADAPTATION,
+    seed: int = 0,
+):
+    opts = ScenarioOptions(
+        scenario=scenario,
+        seconds=seconds,
+        noise=NoiseConfig(enabled=noise),
+        geometry_error=geometry_error,
+        gains=gains,
+        seed=seed,
+    )
     return run_inprocess(build_scenario(opts))
 
 
@@ -57,7 +68,7 @@ def test_case2_holds_every_robot_at_its_desired_internal_wrench():
 @pytest.mark.slow
 def test_case2_kappa_rises_in_the_transient_and_decays():
     m = _run("case2", 20.0).metrics
-    kappa_max = m.kappa[:m.count].max(axis=1)
+    kappa_max = m.kappa[: m.count].max(axis=1)
     early = kappa_max[: int(2.0 / m.scenario.options.dt)].max()
     late = kappa_max[-1000:].max()
     assert early > 1.0 and late < 0.05 * early, (early, late)
@@ -67,7 +78,7 @@ def test_case2_kappa_rises_in_the_transient_and_decays():
 def test_adaptive_parameters_stay_bounded():
     for scenario, seconds in (("case2", 20.0), ("case1", 25.0)):
         m = _run(scenario, seconds).metrics
-        pi_error = m.pi_error[:m.count]
+        pi_error = m.pi_error[: m.count]
         assert np.all(np.isfinite(pi_error))
         # ||pi_hat - pi|| / ||pi|| starts at 0.15 and never runs away.
         assert pi_error.max() < 0.5, (scenario, pi_error.max())
@@ -117,17 +128,21 @@ def test_paper_noise_keeps_the_runs_bounded(scenario, seconds):
 # K_pi = 1 I: case2 observer 1.3e-2, task 1.3e-3, task rate 4.2e-2, internal-force error 76 N;
 # case1 observer 4.4e-2, task 4.1e-2, task rate 0.13. Bounds: about 3x (README quotes these).
 NOISY_BOUND = {
-    "case2": {"observer_error_final": 0.05, "task_error_final": 0.01,
-              "task_rate_error_final": 0.15, "internal_force_error_final": 250.0},
-    "case1": {"observer_error_final": 0.15, "task_error_final": 0.15,
-              "task_rate_error_final": 0.4},
+    "case2": {
+        "observer_error_final": 0.05,
+        "task_error_final": 0.01,
+        "task_rate_error_final": 0.15,
+        "internal_force_error_final": 250.0,
+    },
+    "case1": {"observer_error_final": 0.15, "task_error_final": 0.15, "task_rate_error_final": 0.4},
 }
 
 
 def test_same_seed_same_run_exactly():
     a = _run("case2", 0.3, noise=True, seed=3).summary
-    b = build_scenario(ScenarioOptions(scenario="case2", seconds=0.3, seed=3,
-                                       gains=FAST_ADAPTATION))
+    b = build_scenario(
+        ScenarioOptions(scenario="case2", seconds=0.3, seed=3, gains=FAST_ADAPTATION)
+    )
     b = run_inprocess(b).summary
     assert a["state_hash"] == b["state_hash"]
     c = _run("case2", 0.3, noise=True, seed=4).summary

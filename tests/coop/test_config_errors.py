@@ -10,38 +10,51 @@ import numpy as np
 import pytest
 
 from coop.core.config import validated
-from coop.scenario.scenarios import agent_config
-from coop.run.inprocess import run_inprocess
 from coop.core.errors import ConfigError
-from coop.scenario.scenarios import ScenarioOptions, build_scenario, grasp_residual
+from coop.run.inprocess import run_inprocess
+from coop.scenario.scenarios import ScenarioOptions, agent_config, build_scenario, grasp_residual
 from physics_server.core import PhysicsCore, cell_config
 
 ROOT = Path(__file__).resolve().parents[2]
 QUIET = {"enabled": False}
-SQUEEZE = {1: [7.5, 0, 0, 0, 0, 0], 2: [-2.5, 0, 0, 0, 0, 0], 3: [-2.5, 0, 0, 0, 0, 0],
-           4: [-2.5, 0, 0, 0, 0, 0]}  # the paper's case 2
+SQUEEZE = {
+    1: [7.5, 0, 0, 0, 0, 0],
+    2: [-2.5, 0, 0, 0, 0, 0],
+    3: [-2.5, 0, 0, 0, 0, 0],
+    4: [-2.5, 0, 0, 0, 0, 0],
+}  # the paper's case 2
 
 
-@pytest.mark.parametrize("data,text", [
-    ({"seconds": True}, "field 'seconds': expected a number, got the bool True"),
-    ({"seed": True}, "field 'seed': expected a number"),
-    ({"geometry_error": float("inf")}, "field 'geometry_error': Input should be a finite number"),
-    ({"gains": {"k_q": float("nan")}}, "field 'gains.k_q'"),
-    ({"gains": {"k_o": -1}}, "field 'gains.k_o': Input should be greater than 0"),
-    ({"noise": {"q_sd": -0.1}}, "field 'noise.q_sd'"),
-    ({"impairments": {"default": {"delay_steps": True}}},
-     "field 'impairments.default.delay_steps': expected a number"),
-    ({"impairments": {"default": {"delay_steps": {"dist": "uniform", "low": 3, "high": 1}}}},
-     "high (1) must be >= low (3)"),
-    ({"physics_dt": 3e-4}, "field 'physics_dt': 0.0003 s does not divide dt = 0.001 s"),
-    ({"physics_dt": 2e-3}, "field 'physics_dt': 0.002 s does not divide dt"),
-    ({"dt": 2e-3, "physics_dt": 1e-3 + 1e-10}, "field 'physics_dt'"),
-    ({"seconds": 0.0004}, "field 'seconds': 0.0004 s is not a whole number >= 1 of control"),
-    ({"seconds": 0.1005}, "field 'seconds'"),
-    ({"h_int_d": {1: [1, 0, 0, 0, 0]}}, "field 'h_int_d.1.5'"),
-    ({"h_int_d": {1: [True, 0, 0, 0, 0, 0]}}, "field 'h_int_d': robot 1: expected 6 numbers"),
-    ({"h_int_d": {1: [0, 0, 0, 0, 0, float("nan")]}}, "field 'h_int_d.1.5'"),
-])
+@pytest.mark.parametrize(
+    "data,text",
+    [
+        ({"seconds": True}, "field 'seconds': expected a number, got the bool True"),
+        ({"seed": True}, "field 'seed': expected a number"),
+        (
+            {"geometry_error": float("inf")},
+            "field 'geometry_error': Input should be a finite number",
+        ),
+        ({"gains": {"k_q": float("nan")}}, "field 'gains.k_q'"),
+        ({"gains": {"k_o": -1}}, "field 'gains.k_o': Input should be greater than 0"),
+        ({"noise": {"q_sd": -0.1}}, "field 'noise.q_sd'"),
+        (
+            {"impairments": {"default": {"delay_steps": True}}},
+            "field 'impairments.default.delay_steps': expected a number",
+        ),
+        (
+            {"impairments": {"default": {"delay_steps": {"dist": "uniform", "low": 3, "high": 1}}}},
+            "high (1) must be >= low (3)",
+        ),
+        ({"physics_dt": 3e-4}, "field 'physics_dt': 0.0003 s does not divide dt = 0.001 s"),
+        ({"physics_dt": 2e-3}, "field 'physics_dt': 0.002 s does not divide dt"),
+        ({"dt": 2e-3, "physics_dt": 1e-3 + 1e-10}, "field 'physics_dt'"),
+        ({"seconds": 0.0004}, "field 'seconds': 0.0004 s is not a whole number >= 1 of control"),
+        ({"seconds": 0.1005}, "field 'seconds'"),
+        ({"h_int_d": {1: [1, 0, 0, 0, 0]}}, "field 'h_int_d.1.5'"),
+        ({"h_int_d": {1: [True, 0, 0, 0, 0, 0]}}, "field 'h_int_d': robot 1: expected 6 numbers"),
+        ({"h_int_d": {1: [0, 0, 0, 0, 0, float("nan")]}}, "field 'h_int_d.1.5'"),
+    ],
+)
 def test_bad_options_are_one_line_naming_the_field(data, text):
     with pytest.raises(ConfigError) as err:
         validated(ScenarioOptions, data, "options")
@@ -50,8 +63,10 @@ def test_bad_options_are_one_line_naming_the_field(data, text):
 
 def test_physics_dt_dividing_dt_within_the_tolerance_is_accepted():
     assert validated(ScenarioOptions, {"physics_dt": 1e-3 / 3}, "o").substeps == 3
-    assert validated(ScenarioOptions, {"dt": 2e-3, "physics_dt": 1e-3 * (1 + 1e-13)},
-                     "o").substeps == 2
+    assert (
+        validated(ScenarioOptions, {"dt": 2e-3, "physics_dt": 1e-3 * (1 + 1e-13)}, "o").substeps
+        == 2
+    )
     assert ScenarioOptions().substeps == 1 and ScenarioOptions().physics_step == 1e-3
 
 
@@ -84,21 +99,35 @@ def test_user_given_internal_wrenches_reach_the_agents():
     np.testing.assert_array_equal(sc.h_int_d[[1, 3]], np.zeros((2, 6)))
     np.testing.assert_array_equal(agent_config(sc, 3).h_int_d, h[3])
     paper = build_scenario(ScenarioOptions())
-    np.testing.assert_array_equal(build_scenario(ScenarioOptions(h_int_d=SQUEEZE)).h_int_d,
-                                  paper.h_int_d)
+    np.testing.assert_array_equal(
+        build_scenario(ScenarioOptions(h_int_d=SQUEEZE)).h_int_d, paper.h_int_d
+    )
 
 
-@pytest.mark.parametrize("options,text", [
-    ({"h_int_d": {**SQUEEZE, 2: [-2.0, 0, 0, 0, 0, 0]}},
-     "field 'h_int_d': the desired wrenches are not internal: G h_int_d = [0.5, 0, 0, 0, 0, 0]"),
-    ({"h_int_d": {1: [0, 0, 0, 0.3, 0, 0]}}, "G h_int_d = [0, 0, 0, 0.3, 0, 0]"),
-    ({"h_int_d": {9: [0] * 6}}, "field 'h_int_d': unknown robot id(s) 9; ids of topology "
-     "'ring4': 1, 2, 3, 4"),
-    ({"h_int_d": SQUEEZE, "control": "kinematic"}, "only interaction control"),
-    ({"scenario": "case1", "control": "interaction",
-      "h_int_d": {1: [1, 0, 0, 0, 0, 0], 3: [-1, 0, 0, 0, 0, 0]}},
-     "field 'h_int_d': motion/force compatibility violated"),
-])
+@pytest.mark.parametrize(
+    "options,text",
+    [
+        (
+            {"h_int_d": {**SQUEEZE, 2: [-2.0, 0, 0, 0, 0, 0]}},
+            "field 'h_int_d': the desired wrenches are not internal: "
+            "G h_int_d = [0.5, 0, 0, 0, 0, 0]",
+        ),
+        ({"h_int_d": {1: [0, 0, 0, 0.3, 0, 0]}}, "G h_int_d = [0, 0, 0, 0.3, 0, 0]"),
+        (
+            {"h_int_d": {9: [0] * 6}},
+            "field 'h_int_d': unknown robot id(s) 9; ids of topology 'ring4': 1, 2, 3, 4",
+        ),
+        ({"h_int_d": SQUEEZE, "control": "kinematic"}, "only interaction control"),
+        (
+            {
+                "scenario": "case1",
+                "control": "interaction",
+                "h_int_d": {1: [1, 0, 0, 0, 0, 0], 3: [-1, 0, 0, 0, 0, 0]},
+            },
+            "field 'h_int_d': motion/force compatibility violated",
+        ),
+    ],
+)
 def test_desired_internal_wrenches_must_be_internal_and_compatible(options, text):
     with pytest.raises(ConfigError) as err:
         build_scenario(ScenarioOptions(**options))
@@ -135,35 +164,71 @@ def test_half_the_physics_step_gives_a_different_finite_converging_run():
 
 # ---- the command line: exit code 2, exactly one line naming the field --------------------------
 EXPERIMENT = "version: 1\nscenario: case2\ntopology: ring4\nseconds: 0.1\nnoise: false\n"
-DISCONNECTED = ("version: 1\nname: split\nagents:\n  - {id: 1, robot: ur5_base, leader: true}\n"
-                "  - {id: 2, robot: ur5_base}\n  - {id: 3, robot: ur5_base}\n"
-                "edges: [[1, 2]]\n")
+DISCONNECTED = (
+    "version: 1\nname: split\nagents:\n  - {id: 1, robot: ur5_base, leader: true}\n"
+    "  - {id: 2, robot: ur5_base}\n  - {id: 3, robot: ur5_base}\n"
+    "edges: [[1, 2]]\n"
+)
 
 
-@pytest.mark.parametrize("args,files,text", [
-    (["run", "exp.yaml", "--mode", "inprocess"], {"exp.yaml": EXPERIMENT + "seconds: [\n"},
-     "exp.yaml: malformed YAML at line"),
-    (["run", "exp.yaml", "--mode", "inprocess"], {"exp.yaml": EXPERIMENT + "sedd: 3\n"},
-     "unknown key(s) 'sedd'"),
-    (["run", "exp.yaml", "--mode", "inprocess", "--set", "seconds=soon"],
-     {"exp.yaml": EXPERIMENT}, "field 'seconds': Input should be a valid number"),
-    (["run", "exp.yaml", "--mode", "inprocess", "--set", "gains.k_q=-80"],
-     {"exp.yaml": EXPERIMENT}, "field 'gains.k_q': Input should be greater than 0"),
-    (["run", "exp.yaml", "--mode", "inprocess", "--set", "physics_dt=0.0003"],
-     {"exp.yaml": EXPERIMENT}, "field 'physics_dt': 0.0003 s does not divide dt = 0.001 s"),
-    (["run", "exp.yaml", "--mode", "inprocess", "--set",
-      "h_int_d={1: [7.5, 0, 0, 0, 0, 0], 2: [-2.5, 0, 0, 0, 0, 0]}"],
-     {"exp.yaml": EXPERIMENT}, "field 'h_int_d': the desired wrenches are not internal"),
-    (["simulate", "case2", "--seconds", "0.0004"], {}, "field 'seconds'"),
-    (["simulate", "case2", "--topology", "split.yaml"], {"split.yaml": DISCONNECTED},
-     "split.yaml: graph is disconnected: components {1, 2} and {3}"),
-])
-def test_cli_bad_config_is_one_line_naming_the_field_and_exit_code_2(tmp_path, args, files,
-                                                                     text):
+@pytest.mark.parametrize(
+    "args,files,text",
+    [
+        (
+            ["run", "exp.yaml", "--mode", "inprocess"],
+            {"exp.yaml": EXPERIMENT + "seconds: [\n"},
+            "exp.yaml: malformed YAML at line",
+        ),
+        (
+            ["run", "exp.yaml", "--mode", "inprocess"],
+            {"exp.yaml": EXPERIMENT + "sedd: 3\n"},
+            "unknown key(s) 'sedd'",
+        ),
+        (
+            ["run", "exp.yaml", "--mode", "inprocess", "--set", "seconds=soon"],
+            {"exp.yaml": EXPERIMENT},
+            "field 'seconds': Input should be a valid number",
+        ),
+        (
+            ["run", "exp.yaml", "--mode", "inprocess", "--set", "gains.k_q=-80"],
+            {"exp.yaml": EXPERIMENT},
+            "field 'gains.k_q': Input should be greater than 0",
+        ),
+        (
+            ["run", "exp.yaml", "--mode", "inprocess", "--set", "physics_dt=0.0003"],
+            {"exp.yaml": EXPERIMENT},
+            "field 'physics_dt': 0.0003 s does not divide dt = 0.001 s",
+        ),
+        (
+            [
+                "run",
+                "exp.yaml",
+                "--mode",
+                "inprocess",
+                "--set",
+                "h_int_d={1: [7.5, 0, 0, 0, 0, 0], 2: [-2.5, 0, 0, 0, 0, 0]}",
+            ],
+            {"exp.yaml": EXPERIMENT},
+            "field 'h_int_d': the desired wrenches are not internal",
+        ),
+        (["simulate", "case2", "--seconds", "0.0004"], {}, "field 'seconds'"),
+        (
+            ["simulate", "case2", "--topology", "split.yaml"],
+            {"split.yaml": DISCONNECTED},
+            "split.yaml: graph is disconnected: components {1, 2} and {3}",
+        ),
+    ],
+)
+def test_cli_bad_config_is_one_line_naming_the_field_and_exit_code_2(tmp_path, args, files, text):
     for name, content in files.items():
         (tmp_path / name).write_text(content)
-    result = subprocess.run([sys.executable, str(ROOT / "cli.py"), *args, "--no-record"],
-                            cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "cli.py"), *args, "--no-record"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert result.returncode == 2, result.stderr
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1, result.stderr

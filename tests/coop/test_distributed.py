@@ -36,8 +36,9 @@ def _alive(pid: int) -> bool:
 
 
 def _options(topology: str = "ring4", seconds: float = 2.0, **kw) -> ScenarioOptions:
-    return ScenarioOptions(scenario="case2", topology=str(TOPOLOGY_DIR / f"{topology}.yaml"),
-                           seconds=seconds, **kw)
+    return ScenarioOptions(
+        scenario="case2", topology=str(TOPOLOGY_DIR / f"{topology}.yaml"), seconds=seconds, **kw
+    )
 
 
 @pytest.mark.parametrize("topology", ["ring4", "mixed4"])
@@ -59,19 +60,39 @@ def test_distributed_run_with_impairments_is_bit_identical_to_the_inprocess_run(
     lost commands: decided at the receivers from the seed, so timing cannot change a thing."""
     from coop.wire.impairments import ImpairmentConfig
 
-    imp = ImpairmentConfig.model_validate({
-        "default": {"delay_steps": {"dist": "uniform", "low": 0, "high": 10}, "loss": 0.2},
-        "links": [{"from": 2, "to": 1, "burst": {"p_good_to_bad": 0.05, "p_bad_to_good": 0.2},
-                   "loss": 0.0}],
-        "sensing": {"delay_steps": 2, "loss": 0.05}, "command": {"loss": 0.05}})
+    imp = ImpairmentConfig.model_validate(
+        {
+            "default": {"delay_steps": {"dist": "uniform", "low": 0, "high": 10}, "loss": 0.2},
+            "links": [
+                {
+                    "from": 2,
+                    "to": 1,
+                    "burst": {"p_good_to_bad": 0.05, "p_bad_to_good": 0.2},
+                    "loss": 0.0,
+                }
+            ],
+            "sensing": {"delay_steps": 2, "loss": 0.05},
+            "command": {"loss": 0.05},
+        }
+    )
     opts = _options("ring4", 1.0, seed=3, impairments=imp)
     distributed = run_distributed(opts)
     inprocess = run_inprocess(build_scenario(opts)).summary
     assert distributed["state_hash"] == inprocess["state_hash"]
     assert distributed["messages_dropped"] > 0
-    for key in ("links", "messages_delivered", "messages_dropped", "messages_stale",
-                "estimate_age_mean", "estimate_age_max", "sensing_dropped", "command_dropped",
-                "torque_reused", "observer_error_final", "internal_force_error_final"):
+    for key in (
+        "links",
+        "messages_delivered",
+        "messages_dropped",
+        "messages_stale",
+        "estimate_age_mean",
+        "estimate_age_max",
+        "sensing_dropped",
+        "command_dropped",
+        "torque_reused",
+        "observer_error_final",
+        "internal_force_error_final",
+    ):
         assert distributed[key] == inprocess[key], key
 
 
@@ -79,8 +100,13 @@ def test_cli_run_and_simulate_print_the_same_state_hash(tmp_path):
     args = ["case2", "--seconds", "0.5", "--json"]
     outs = []
     for command in ("run", "simulate"):
-        proc = subprocess.run([sys.executable, "-m", "cli", command, *args], cwd=tmp_path,
-                              capture_output=True, text=True, timeout=300)
+        proc = subprocess.run(
+            [sys.executable, "-m", "cli", command, *args],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert proc.returncode == 0, proc.stderr
         outs.append(json.loads(proc.stdout))
     assert outs[0]["state_hash"] == outs[1]["state_hash"]
@@ -90,7 +116,7 @@ def test_cli_run_and_simulate_print_the_same_state_hash(tmp_path):
 def test_ring8_completes_and_converges():
     """Eight robot processes around the box: the run completes and the errors settle (K_pi = 1 I,
     noise off: the paper's adaptation is too slow for 1e-3 in this time, see
-    tests/test_cases.py). Measured in process, 10 s: observer 3.7e-3 (0.17 at 1 s), task
+    tests/coop/test_cases.py). Measured in process, 10 s: observer 3.7e-3 (0.17 at 1 s), task
     5.5e-4, internal-force error 0.64 N (1.75 N at 2 s); lambda_L = 0.07 on ring8 against
     0.19 on ring4, so the observer is slower than with 4 robots."""
     opts = _options("ring8", 10.0, gains=Gains(k_pi=1.0), noise=NoiseConfig(enabled=False))
@@ -140,8 +166,10 @@ def test_hung_agent_ends_the_run_within_the_deadline():
     assert not any(_alive(p) for p in pids.values())
 
 
-@pytest.mark.parametrize(("sig", "message"), [
-    (signal.SIGKILL, "server went away"), (signal.SIGSTOP, "no sensing from the server for 5 s")])
+@pytest.mark.parametrize(
+    ("sig", "message"),
+    [(signal.SIGKILL, "server went away"), (signal.SIGSTOP, "no sensing from the server for 5 s")],
+)
 def test_agents_exit_when_the_server_goes_away(sig, message):
     """Start the processes by hand (as a user on several terminals would), kill (or hang) the
     server mid-run: every agent exits on its own within a few seconds (a hung server keeps its
@@ -151,11 +179,22 @@ def test_agents_exit_when_the_server_goes_away(sig, message):
     port = free_port_block(5)
     common = ["--options-json", opts.model_dump_json(), "--run", "orphans", "--port", str(port)]
     cli = [sys.executable, "-m", "cli"]
-    server = subprocess.Popen(cli + ["server", *common], stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL, start_new_session=True)
-    agents = [subprocess.Popen(cli + ["agent", "--id", str(i), *common],
-                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                               start_new_session=True) for i in (1, 2, 3, 4)]
+    server = subprocess.Popen(
+        cli + ["server", *common],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    agents = [
+        subprocess.Popen(
+            cli + ["agent", "--id", str(i), *common],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+        )
+        for i in (1, 2, 3, 4)
+    ]
     try:
         time.sleep(6.0)  # start-up plus a few seconds of run
         assert server.poll() is None, "server ended early"

@@ -45,8 +45,11 @@ def _interpolate(value, env: dict[str, str]):
 
 
 def _agent_services(compose: dict) -> dict[str, dict]:
-    return {name: svc for name, svc in compose["services"].items()
-            if svc.get("command", [None])[0] == "agent"}
+    return {
+        name: svc
+        for name, svc in compose["services"].items()
+        if svc.get("command", [None])[0] == "agent"
+    }
 
 
 def test_there_is_a_compose_file():
@@ -55,9 +58,19 @@ def test_there_is_a_compose_file():
 
 @pytest.mark.parametrize("path", COMPOSE_FILES, ids=lambda p: p.name)
 def test_compose_file_is_valid_against_the_compose_spec(path):
-    proc = subprocess.run([sys.executable, "-m", "check_jsonschema", "--builtin-schema",
-                           "vendor.compose-spec", str(path)], capture_output=True, text=True,
-                          timeout=120)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "check_jsonschema",
+            "--builtin-schema",
+            "vendor.compose-spec",
+            str(path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
@@ -94,14 +107,18 @@ def test_agent_services_are_the_topology_s_robots():
     ids = sorted(int(svc["environment"]["COOP_AGENT_ID"]) for svc in agents.values())
     assert ids == sorted(topology.ids)
     server = compose["services"]["server"]
-    assert server["environment"]["COOP_TOPOLOGY"] == agents["agent1"]["environment"][
-        "COOP_TOPOLOGY"]
+    assert (
+        server["environment"]["COOP_TOPOLOGY"] == agents["agent1"]["environment"]["COOP_TOPOLOGY"]
+    )
     for name, svc in [("server", server), *agents.items()]:
         cmd = svc["command"]
         scenario = cmd[1]
         assert scenario == "case2", name
-        connect = (cmd[cmd.index("--connect") + 1] if "--connect" in cmd
-                   else svc["environment"]["COOP_CONNECT"])
+        connect = (
+            cmd[cmd.index("--connect") + 1]
+            if "--connect" in cmd
+            else svc["environment"]["COOP_CONNECT"]
+        )
         assert connect == ROUTER_IN_COMPOSE, name
         assert "runs" in " ".join(server.get("volumes", []))
 
@@ -134,15 +151,24 @@ def _argv_env(svc: dict, env: dict[str, str], router: str) -> tuple[list[str], d
 
 
 def _healthcheck(svc: dict, env: dict[str, str], router: str) -> subprocess.CompletedProcess:
-    argv, child_env = _argv_env({"command": svc["healthcheck"]["test"][2:],
-                                 "environment": svc.get("environment")}, env, router)
+    argv, child_env = _argv_env(
+        {"command": svc["healthcheck"]["test"][2:], "environment": svc.get("environment")},
+        env,
+        router,
+    )
     if "--connect" in argv:
         argv[argv.index("--connect") + 1] = router
     return subprocess.run(argv, env=child_env, capture_output=True, text=True, timeout=60)
 
 
-def _wait_healthy(svc: dict, env: dict[str, str], router: str, proc: subprocess.Popen,
-                  logs: callable, attempts: int = 30) -> None:
+def _wait_healthy(
+    svc: dict,
+    env: dict[str, str],
+    router: str,
+    proc: subprocess.Popen,
+    logs: callable,
+    attempts: int = 30,
+) -> None:
     """Run the service's healthcheck as compose would, until it passes (or the process dies)."""
     for _ in range(attempts):
         check = _healthcheck(svc, env, router)  # each attempt waits up to its --timeout
@@ -178,14 +204,21 @@ def test_compose_command_lines_run_through_a_router_on_loopback(tmp_path):
         child_env["PYTHONPATH"] = str(ROOT)
         log = (tmp_path / f"{name}.log").open("w")
         procs[name] = subprocess.Popen(
-            argv, env=child_env, cwd=tmp_path, start_new_session=True,
-            stdin=subprocess.DEVNULL, stderr=log,
-            stdout=subprocess.PIPE if name == "server" else log, text=True)
+            argv,
+            env=child_env,
+            cwd=tmp_path,
+            start_new_session=True,
+            stdin=subprocess.DEVNULL,
+            stderr=log,
+            stdout=subprocess.PIPE if name == "server" else log,
+            text=True,
+        )
         return procs[name]
 
     def logs() -> str:
-        return "\n".join(f"--- {n} ---\n{(tmp_path / f'{n}.log').read_text()[-3000:]}"
-                         for n in procs)
+        return "\n".join(
+            f"--- {n} ---\n{(tmp_path / f'{n}.log').read_text()[-3000:]}" for n in procs
+        )
 
     agents = sorted(_agent_services(compose))
     try:
@@ -194,8 +227,24 @@ def test_compose_command_lines_run_through_a_router_on_loopback(tmp_path):
             _wait_healthy(services[name], env, router, start(name), logs)
         _wait_healthy(services["server"], env, router, start("server"), logs)
         missing = subprocess.run(
-            [sys.executable, "-m", "cli", "health", "--connect", router, "--run", env["COOP_RUN"],
-             "--id", "99", "--timeout", "1"], capture_output=True, text=True, timeout=60)
+            [
+                sys.executable,
+                "-m",
+                "cli",
+                "health",
+                "--connect",
+                router,
+                "--run",
+                env["COOP_RUN"],
+                "--id",
+                "99",
+                "--timeout",
+                "1",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert missing.returncode == 1 and "no liveliness token" in missing.stderr
         start(agents[-1])
         out, _ = procs["server"].communicate(timeout=600)
@@ -213,9 +262,24 @@ def test_compose_command_lines_run_through_a_router_on_loopback(tmp_path):
                     except subprocess.TimeoutExpired:
                         pass
     assert not any(_alive(p.pid) for p in procs.values()), "a process outlived the test"
-    simulate = subprocess.run([sys.executable, "-m", "cli", "simulate", "case2", "--seconds", "1",
-                               "--json", "--no-record"], cwd=tmp_path, capture_output=True,
-                              text=True, timeout=600, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    simulate = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cli",
+            "simulate",
+            "case2",
+            "--seconds",
+            "1",
+            "--json",
+            "--no-record",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
     assert simulate.returncode == 0, simulate.stderr
     inprocess = json.loads(simulate.stdout)
     assert distributed["steps"] == inprocess["steps"] == 1000
@@ -234,8 +298,7 @@ def test_a_process_that_only_connects_is_a_zenoh_client():
     assert cli._zenoh_settings(server_settings(), ["tcp/r:7447"], None, None).mode == "client"
     both = cli._zenoh_settings(server_settings(), ["tcp/r:7447"], ["tcp/0.0.0.0:7448"], None)
     assert both.mode == "peer"
-    assert cli._zenoh_settings(server_settings(), ["tcp/r:7447"], None, None,
-                               "peer").mode == "peer"
+    assert cli._zenoh_settings(server_settings(), ["tcp/r:7447"], None, None, "peer").mode == "peer"
     assert cli._zenoh_settings(server_settings(7000), None, None, None) == server_settings(7000)
 
 
@@ -244,16 +307,32 @@ def test_agent_options_come_from_the_environment():
 
     import cli
 
-    result = CliRunner().invoke(cli.app, ["agent", "case2"], env={
-        "COOP_AGENT_ID": "9", "COOP_TOPOLOGY": str(ROOT / "topologies" / "line4.yaml")})
+    result = CliRunner().invoke(
+        cli.app,
+        ["agent", "case2"],
+        env={"COOP_AGENT_ID": "9", "COOP_TOPOLOGY": str(ROOT / "topologies" / "line4.yaml")},
+    )
     assert result.exit_code == 2
     assert "agent id 9 is not in topology 'line4'" in result.output
 
 
 def test_health_fails_cleanly_without_a_router():
-    proc = subprocess.run([sys.executable, "-m", "cli", "health", "--connect",
-                           f"tcp/127.0.0.1:{_free_port()}", "--timeout", "0.5"],
-                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cli",
+            "health",
+            "--connect",
+            f"tcp/127.0.0.1:{_free_port()}",
+            "--timeout",
+            "0.5",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
     assert proc.returncode == 1
     assert proc.stderr.startswith("unhealthy: no Zenoh router at tcp/127.0.0.1:")
     assert len(proc.stderr.strip().splitlines()) == 1

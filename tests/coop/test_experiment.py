@@ -1,5 +1,5 @@
-"""Experiment files (coop.scenario.experiment) and sweeps (coop.run.sweep): validation, overrides, the grid,
-and a reduced robustness sweep run end to end (CSV and heatmaps)."""
+"""Experiment files (coop.scenario.experiment) and sweeps (coop.run.sweep): validation,
+overrides, the grid, and a reduced robustness sweep run end to end (CSV and heatmaps)."""
 
 import csv
 import json
@@ -10,11 +10,11 @@ from pathlib import Path
 import pytest
 import yaml
 
-from coop.run.inprocess import run_inprocess
 from coop.core.errors import ConfigError
+from coop.run.inprocess import run_inprocess
+from coop.run.sweep import HEATMAPS, run_sweep, write_sweep
 from coop.scenario.experiment import load_experiment, parse_experiment
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, build_scenario
-from coop.run.sweep import HEATMAPS, run_sweep, write_sweep
 
 ROOT = Path(__file__).resolve().parents[2]
 EXPERIMENTS = sorted((ROOT / "experiments").glob("*.yaml"))
@@ -39,16 +39,19 @@ def test_the_robustness_experiment_is_the_grid_of_the_issue():
 BASE = {"version": 1, "scenario": "case2", "topology": "ring4", "seconds": 0.1, "noise": False}
 
 
-@pytest.mark.parametrize(("data", "text"), [
-    ({**BASE, "version": 7}, "field 'version'"),
-    ({**BASE, "sedd": 1}, "unknown key(s) 'sedd'"),
-    ({**BASE, "control": "fuzzy"}, "field 'control'"),
-    ({**BASE, "impairments": {"default": {"loss": 2}}}, "field 'impairments.default.loss'"),
-    ({**BASE, "sweep": {"loss": [0.1, 3.0]}}, "sweep point {'loss': 3.0}"),
-    ({**BASE, "sweep": {"speed": [1]}}, "field 'sweep.speed': unknown option"),
-    ({**BASE, "seeds": [1, 1]}, "repeats"),
-    ({**BASE, "seed": 1, "seeds": [2]}, "either 'seed' or 'seeds'"),
-])
+@pytest.mark.parametrize(
+    ("data", "text"),
+    [
+        ({**BASE, "version": 7}, "field 'version'"),
+        ({**BASE, "sedd": 1}, "unknown key(s) 'sedd'"),
+        ({**BASE, "control": "fuzzy"}, "field 'control'"),
+        ({**BASE, "impairments": {"default": {"loss": 2}}}, "field 'impairments.default.loss'"),
+        ({**BASE, "sweep": {"loss": [0.1, 3.0]}}, "sweep point {'loss': 3.0}"),
+        ({**BASE, "sweep": {"speed": [1]}}, "field 'sweep.speed': unknown option"),
+        ({**BASE, "seeds": [1, 1]}, "repeats"),
+        ({**BASE, "seed": 1, "seeds": [2]}, "either 'seed' or 'seeds'"),
+    ],
+)
 def test_experiment_errors_are_one_line_naming_the_field(data, text):
     with pytest.raises(ConfigError) as err:
         parse_experiment(data, "exp.yaml")
@@ -56,25 +59,44 @@ def test_experiment_errors_are_one_line_naming_the_field(data, text):
 
 
 def test_overrides_set_any_option_before_validation():
-    exp = parse_experiment(BASE, "exp.yaml", ["control=kinematic", "loss=0.25",
-                                              "impairments.sensing.delay_steps=3",
-                                              "gains.k_o=12", "seeds=[4, 5]", "noise=true",
-                                              "sweep.delay_steps=[0, 7]"])
+    exp = parse_experiment(
+        BASE,
+        "exp.yaml",
+        [
+            "control=kinematic",
+            "loss=0.25",
+            "impairments.sensing.delay_steps=3",
+            "gains.k_o=12",
+            "seeds=[4, 5]",
+            "noise=true",
+            "sweep.delay_steps=[0, 7]",
+        ],
+    )
     opts = exp.options()
     assert opts.control == "kinematic" and opts.gains.k_o == 12 and opts.noise.enabled
     assert opts.impairments.default.loss == 0.25 and opts.impairments.sensing.delay_steps == 3
     assert [(p.values["delay_steps"], p.seed) for p in exp.points()] == [
-        (0, 4), (0, 5), (7, 4), (7, 5)]
+        (0, 4),
+        (0, 5),
+        (7, 4),
+        (7, 5),
+    ]
     with pytest.raises(ConfigError, match="KEY=VALUE"):
         parse_experiment(BASE, "exp.yaml", ["loss"])
 
 
 def test_an_experiment_runs_the_same_run_as_its_options():
     exp = parse_experiment(BASE, "exp.yaml")
-    direct = ScenarioOptions(scenario="case2", topology=str(TOPOLOGY_DIR / "ring4.yaml"),
-                             seconds=0.1, noise={"enabled": False})
-    assert run_inprocess(build_scenario(exp.options())).summary["state_hash"] == \
-        run_inprocess(build_scenario(direct)).summary["state_hash"]
+    direct = ScenarioOptions(
+        scenario="case2",
+        topology=str(TOPOLOGY_DIR / "ring4.yaml"),
+        seconds=0.1,
+        noise={"enabled": False},
+    )
+    assert (
+        run_inprocess(build_scenario(exp.options())).summary["state_hash"]
+        == run_inprocess(build_scenario(direct)).summary["state_hash"]
+    )
 
 
 @pytest.mark.slow
@@ -88,12 +110,15 @@ def test_a_reduced_robustness_sweep_runs_to_completion(tmp_path):
     paths = write_sweep(result, tmp_path, tuple(sets))
     rows = list(csv.DictReader(paths["csv"].open()))
     assert len(rows) == 4 and not any(r["error"] for r in rows)
-    assert [(r["delay_steps"], r["loss"]) for r in rows] == [("0", "0"), ("0", "0.4"),
-                                                              ("20", "0"), ("20", "0.4")]
+    assert [(r["delay_steps"], r["loss"]) for r in rows] == [
+        ("0", "0"),
+        ("0", "0.4"),
+        ("20", "0"),
+        ("20", "0.4"),
+    ]
     for key, _, _ in HEATMAPS:
         assert (tmp_path / f"heatmap_{key}.png").stat().st_size > 1000
-    plain = ScenarioOptions(scenario="case2", topology=str(TOPOLOGY_DIR / "ring4.yaml"),
-                            seconds=1)
+    plain = ScenarioOptions(scenario="case2", topology=str(TOPOLOGY_DIR / "ring4.yaml"), seconds=1)
     assert rows[0]["state_hash"] == run_inprocess(build_scenario(plain)).summary["state_hash"]
     assert int(rows[1]["messages_dropped"]) > 0 and float(rows[2]["estimate_age_mean"]) > 20
     assert len({r["state_hash"] for r in rows}) == 4
@@ -102,17 +127,39 @@ def test_a_reduced_robustness_sweep_runs_to_completion(tmp_path):
 @pytest.mark.slow
 def test_cli_run_and_sweep_of_an_experiment(tmp_path):
     exp = tmp_path / "e.yaml"
-    exp.write_text(yaml.safe_dump({**BASE, "topology": str(TOPOLOGY_DIR / "line4.yaml"),
-                                   "sweep": {"loss": [0.0, 0.3]}}))
+    exp.write_text(
+        yaml.safe_dump(
+            {**BASE, "topology": str(TOPOLOGY_DIR / "line4.yaml"), "sweep": {"loss": [0.0, 0.3]}}
+        )
+    )
     cmd = [sys.executable, "-m", "cli"]
-    run = subprocess.run([*cmd, "run", str(exp), "--mode", "inprocess", "--set", "loss=0.3",
-                          "--no-record", "--json"], cwd=ROOT, capture_output=True, text=True,
-                         timeout=300)
+    run = subprocess.run(
+        [
+            *cmd,
+            "run",
+            str(exp),
+            "--mode",
+            "inprocess",
+            "--set",
+            "loss=0.3",
+            "--no-record",
+            "--json",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert run.returncode == 0, run.stderr
     one = json.loads(run.stdout)
     assert one["experiment"] == "e" and one["messages_dropped"] > 0
-    sweep = subprocess.run([*cmd, "sweep", str(exp), "--jobs", "2", "--out", str(tmp_path / "s"),
-                            "--json"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    sweep = subprocess.run(
+        [*cmd, "sweep", str(exp), "--jobs", "2", "--out", str(tmp_path / "s"), "--json"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert sweep.returncode == 0, sweep.stderr
     rows = list(csv.DictReader((tmp_path / "s" / "results.csv").open()))
     assert rows[1]["state_hash"] == one["state_hash"]  # the same point, the same bits
@@ -121,15 +168,26 @@ def test_cli_run_and_sweep_of_an_experiment(tmp_path):
     journal = tmp_path / "s" / "journal.jsonl"
     first = journal.read_text().splitlines()[0]
     journal.write_text(first + "\n" + '{"point": 1, "mo')
-    again = subprocess.run([*cmd, "sweep", str(exp), "--jobs", "2", "--out", str(tmp_path / "s"),
-                            "--json"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    again = subprocess.run(
+        [*cmd, "sweep", str(exp), "--jobs", "2", "--out", str(tmp_path / "s"), "--json"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert again.returncode == 0, again.stderr
     resumed = list(csv.DictReader((tmp_path / "s" / "results.csv").open()))
-    assert [{k: v for k, v in r.items() if k != "wall_s"} for r in resumed] == \
-        [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+    assert [{k: v for k, v in r.items() if k != "wall_s"} for r in resumed] == [
+        {k: v for k, v in r.items() if k != "wall_s"} for r in rows
+    ]
     assert len(journal.read_text().splitlines()) == 3  # first, the torn line, the rerun point
-    bad = subprocess.run([*cmd, "sweep", str(exp), "--set", "loss=7"], cwd=ROOT,
-                         capture_output=True, text=True, timeout=120)
+    bad = subprocess.run(
+        [*cmd, "sweep", str(exp), "--set", "loss=7"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1, bad.stderr
 
 
@@ -137,8 +195,15 @@ def test_cli_run_and_sweep_of_an_experiment(tmp_path):
 def test_a_distributed_sweep_gives_the_inprocess_bits():
     """`coop sweep --mode distributed`: every point runs as separate processes over Zenoh (two
     points at once on their own ports) and gives the in-process point's state hash."""
-    exp = parse_experiment({**BASE, "seconds": 0.2, "impairments": {"default": {"delay_steps": 2}},
-                            "sweep": {"loss": [0.0, 0.3]}}, "exp.yaml")
+    exp = parse_experiment(
+        {
+            **BASE,
+            "seconds": 0.2,
+            "impairments": {"default": {"delay_steps": 2}},
+            "sweep": {"loss": [0.0, 0.3]},
+        },
+        "exp.yaml",
+    )
     inproc = run_sweep(exp, "inprocess", jobs=1)
     dist = run_sweep(exp, "distributed", jobs=2)
     assert not any(r["error"] for r in dist.rows), [r["error"] for r in dist.rows]

@@ -1,12 +1,14 @@
-"""Link impairments (coop.wire.impairments): delay, loss and bursty loss decided at the receiver from
-a seed, the zero-order hold, and their effect on a run (exactness when off, determinism)."""
+"""Link impairments (coop.wire.impairments): delay, loss and bursty loss decided at the receiver
+from a seed, the zero-order hold, and their effect on a run (exactness when off, determinism)."""
 
 import numpy as np
 import pytest
 
 from coop.core.config import validated
-from coop.run.inprocess import run_inprocess
 from coop.core.errors import ConfigError, TopologyError
+from coop.run.inprocess import run_inprocess
+from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, build_scenario
+from coop.scenario.topology import parse_topology
 from coop.wire.impairments import (
     HeldLink,
     ImpairmentConfig,
@@ -15,14 +17,13 @@ from coop.wire.impairments import (
     held_link,
     link_generators,
 )
-from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, build_scenario
-from coop.scenario.topology import parse_topology
 
 
 def _link(cfg: dict, seed: int = 0, latency: int = 1, first: int = -1) -> HeldLink:
     loss_rng, delay_rng = link_generators(seed, "estimate", 1, 2)
-    return HeldLink(LinkImpairment(LinkConfig.model_validate(cfg), loss_rng, delay_rng,
-                                   latency, first))
+    return HeldLink(
+        LinkImpairment(LinkConfig.model_validate(cfg), loss_rng, delay_rng, latency, first)
+    )
 
 
 def _used(link: HeldLink, steps: int, order=None) -> list[int]:
@@ -112,15 +113,20 @@ def test_sensing_and_command_links_start_with_step_0_and_no_latency():
     assert out == [0, 0, 0, 1, 2, 3]
 
 
-@pytest.mark.parametrize(("data", "field"), [
-    ({"default": {"loss": 1.5}}, "default.loss"),
-    ({"default": {"delay_steps": -1}}, "default"),
-    ({"default": {"delay_steps": {"dist": "uniform", "low": 5, "high": 2}}}, "default"),
-    ({"default": {"loss": 0.1, "burst": {"p_good_to_bad": 0.1, "p_bad_to_good": 0.5}}},
-     "default"),
-    ({"sensing": {"jitter": 1}}, "sensing.jitter"),
-    ({"links": [{"from": 1, "loss": 0.1}]}, "links.0.to"),
-])
+@pytest.mark.parametrize(
+    ("data", "field"),
+    [
+        ({"default": {"loss": 1.5}}, "default.loss"),
+        ({"default": {"delay_steps": -1}}, "default"),
+        ({"default": {"delay_steps": {"dist": "uniform", "low": 5, "high": 2}}}, "default"),
+        (
+            {"default": {"loss": 0.1, "burst": {"p_good_to_bad": 0.1, "p_bad_to_good": 0.5}}},
+            "default",
+        ),
+        ({"sensing": {"jitter": 1}}, "sensing.jitter"),
+        ({"links": [{"from": 1, "loss": 0.1}]}, "links.0.to"),
+    ],
+)
 def test_config_errors_are_one_line_and_name_the_field(data, field):
     with pytest.raises(ConfigError) as err:
         validated(ImpairmentConfig, data, "exp.yaml: impairments")
@@ -129,17 +135,25 @@ def test_config_errors_are_one_line_and_name_the_field(data, field):
 
 
 def test_a_link_override_replaces_only_its_fields():
-    cfg = ImpairmentConfig.model_validate({"default": {"delay_steps": 4, "loss": 0.1},
-                                           "links": [{"from": 2, "to": 1, "loss": 0.5}]})
+    cfg = ImpairmentConfig.model_validate(
+        {"default": {"delay_steps": 4, "loss": 0.1}, "links": [{"from": 2, "to": 1, "loss": 0.5}]}
+    )
     assert cfg.link(2, 1) == LinkConfig(delay_steps=4, loss=0.5)
     assert cfg.link(1, 2) == LinkConfig(delay_steps=4, loss=0.1)
 
 
 def _ring(impairments):
-    return {"version": 1, "name": "r3", "agents": [{"id": 1, "robot": "ur5_base", "leader": True},
-                                                   {"id": 2, "robot": "ur5_base"},
-                                                   {"id": 3, "robot": "ur5_base"}],
-            "edges": [[1, 2], [2, 3]], "impairments": impairments}
+    return {
+        "version": 1,
+        "name": "r3",
+        "agents": [
+            {"id": 1, "robot": "ur5_base", "leader": True},
+            {"id": 2, "robot": "ur5_base"},
+            {"id": 3, "robot": "ur5_base"},
+        ],
+        "edges": [[1, 2], [2, 3]],
+        "impairments": impairments,
+    }
 
 
 def test_topology_files_may_carry_impairments():
@@ -153,14 +167,20 @@ def test_topology_files_may_carry_impairments():
 
 # ---- effect on runs --------------------------------------------------------------------------
 def _opts(**kw) -> ScenarioOptions:
-    return ScenarioOptions(scenario="case2", topology=str(TOPOLOGY_DIR / "ring4.yaml"),
-                           seconds=0.3, **kw)
+    return ScenarioOptions(
+        scenario="case2", topology=str(TOPOLOGY_DIR / "ring4.yaml"), seconds=0.3, **kw
+    )
 
 
 def test_zero_delay_and_zero_loss_reproduce_the_unimpaired_run_exactly():
     plain = run_inprocess(build_scenario(_opts())).summary
-    zero = ImpairmentConfig.model_validate({"default": {"delay_steps": 0, "loss": 0.0},
-                                            "sensing": {"loss": 0.0}, "command": {"loss": 0}})
+    zero = ImpairmentConfig.model_validate(
+        {
+            "default": {"delay_steps": 0, "loss": 0.0},
+            "sensing": {"loss": 0.0},
+            "command": {"loss": 0},
+        }
+    )
     explicit = run_inprocess(build_scenario(_opts(impairments=zero))).summary
     assert explicit["state_hash"] == plain["state_hash"]
     assert plain["estimate_age_mean"] == 1.0 and plain["messages_dropped"] == 0
@@ -168,11 +188,21 @@ def test_zero_delay_and_zero_loss_reproduce_the_unimpaired_run_exactly():
 
 
 def test_impaired_runs_are_reproducible_and_report_their_links():
-    imp = ImpairmentConfig.model_validate({
-        "default": {"delay_steps": {"dist": "uniform", "low": 0, "high": 8}, "loss": 0.2},
-        "links": [{"from": 2, "to": 1, "burst": {"p_good_to_bad": 0.05, "p_bad_to_good": 0.2},
-                   "loss": 0.0}],
-        "sensing": {"delay_steps": 1, "loss": 0.05}, "command": {"loss": 0.05}})
+    imp = ImpairmentConfig.model_validate(
+        {
+            "default": {"delay_steps": {"dist": "uniform", "low": 0, "high": 8}, "loss": 0.2},
+            "links": [
+                {
+                    "from": 2,
+                    "to": 1,
+                    "burst": {"p_good_to_bad": 0.05, "p_bad_to_good": 0.2},
+                    "loss": 0.0,
+                }
+            ],
+            "sensing": {"delay_steps": 1, "loss": 0.05},
+            "command": {"loss": 0.05},
+        }
+    )
     a = run_inprocess(build_scenario(_opts(impairments=imp))).summary
     b = run_inprocess(build_scenario(_opts(impairments=imp))).summary
     plain = run_inprocess(build_scenario(_opts())).summary

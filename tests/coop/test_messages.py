@@ -6,8 +6,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from coop.wire import keys
 from coop.core.errors import ConfigError, SchemaError
+from coop.wire import keys
 from coop.wire.messages import MESSAGE_TYPES, SCHEMA_VERSION
 
 
@@ -45,8 +45,11 @@ def test_message_contract(cls):
     assert body["v"] == SCHEMA_VERSION and body["type"] == cls.TYPE
     assert "sender" in body and "step" in body
     # a different schema version, a different type, a missing field, garbage: SchemaError
-    for bad in (dict(body, v=SCHEMA_VERSION + 1), dict(body, type="nope"),
-                {k: v for k, v in body.items() if k != "step"}):
+    for bad in (
+        dict(body, v=SCHEMA_VERSION + 1),
+        dict(body, type="nope"),
+        {k: v for k, v in body.items() if k != "step"},
+    ):
         with pytest.raises(SchemaError):
             cls.decode(msgpack.packb(bad))
     with pytest.raises(SchemaError):
@@ -61,8 +64,11 @@ def test_message_types_are_distinct():
 
 def test_keys_name_each_agent_and_keep_the_control_plane_apart():
     run = "r1"
-    per_agent = [f(run, i) for f in (keys.sensing_key, keys.command_key, keys.estimate_key,
-                                      keys.final_key) for i in (1, 2, 3)]
+    per_agent = [
+        f(run, i)
+        for f in (keys.sensing_key, keys.command_key, keys.estimate_key, keys.final_key)
+        for i in (1, 2, 3)
+    ]
     assert len(set(per_agent)) == len(per_agent)
     assert all("*" not in k and k.startswith("coop/r1/agent/") for k in per_agent)
     control = [keys.ready_key(run, 1), keys.control_key(run), keys.liveliness_key(run, 1)]

@@ -52,14 +52,18 @@ def test_case2_across_namespaces_equals_the_inprocess_run(netns):
 
     # a leftover of a crashed run is removed before the run starts
     subprocess.run(["ip", "netns", "add", f"{netns.PREFIX}-leftover"], check=True)
-    proc = subprocess.run([sys.executable, str(SCRIPT), "case2", "--seconds", "2", "--json"],
-                          capture_output=True, text=True, timeout=900, cwd=ROOT)
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), "case2", "--seconds", "2", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        cwd=ROOT,
+    )
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     assert netns.leftovers() == ([], []), "namespaces or links left behind"
     assert len(result["layout"]) == 6  # router, server, four agents
-    opts = ScenarioOptions(scenario="case2", topology=str(TOPOLOGY_DIR / "ring4.yaml"),
-                           seconds=2.0)
+    opts = ScenarioOptions(scenario="case2", topology=str(TOPOLOGY_DIR / "ring4.yaml"), seconds=2.0)
     inprocess = run_inprocess(build_scenario(opts)).summary
     distributed = result["summary"]
     assert distributed["steps"] == inprocess["steps"] == 2000
@@ -75,23 +79,42 @@ def test_real_packet_loss_on_a_link_changes_timing_not_the_result(netns):
     from coop.run.inprocess import run_inprocess
     from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, build_scenario
 
-    proc = subprocess.run([sys.executable, str(SCRIPT), "case2", "--seconds", "1", "--drop",
-                           "a1=0.05", "--rto-min-ms", "5", "--json"],
-                          capture_output=True, text=True, timeout=900, cwd=ROOT)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(SCRIPT),
+            "case2",
+            "--seconds",
+            "1",
+            "--drop",
+            "a1=0.05",
+            "--rto-min-ms",
+            "5",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        cwd=ROOT,
+    )
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     assert netns.leftovers() == ([], [])
     assert result["dropped_packets"]["a1"] > 0
-    opts = ScenarioOptions(scenario="case2", topology=str(TOPOLOGY_DIR / "ring4.yaml"),
-                           seconds=1.0)
-    assert result["summary"]["state_hash"] == \
-        run_inprocess(build_scenario(opts)).summary["state_hash"]
+    opts = ScenarioOptions(scenario="case2", topology=str(TOPOLOGY_DIR / "ring4.yaml"), seconds=1.0)
+    assert (
+        result["summary"]["state_hash"] == run_inprocess(build_scenario(opts)).summary["state_hash"]
+    )
 
 
 def test_wall_clock_mode_across_namespaces_reports_late_commands_and_latency(netns):
-    proc = subprocess.run([sys.executable, str(SCRIPT), "case2", "--seconds", "0.5",
-                           "--realtime", "0.25", "--json"],
-                          capture_output=True, text=True, timeout=900, cwd=ROOT)
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), "case2", "--seconds", "0.5", "--realtime", "0.25", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        cwd=ROOT,
+    )
     assert proc.returncode == 0, proc.stderr
     s = json.loads(proc.stdout)["summary"]
     assert s["steps"] == 500 and s["realtime"] == 0.25 and s["wall_s"] >= 0.5 / 0.25 * 0.98

@@ -15,7 +15,6 @@ from typer.testing import CliRunner
 
 from cli import app
 from coop.core.config import Gains, NoiseConfig
-from coop.run.inprocess import run_inprocess
 from coop.core.errors import RecordError
 from coop.results.record import MAGIC, RECORD_FILE, StepRecorder, directed_links, read_record
 from coop.results.rundir import (
@@ -28,6 +27,7 @@ from coop.results.rundir import (
     load_run,
     read_config,
 )
+from coop.run.inprocess import run_inprocess
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, build_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -52,8 +52,17 @@ def test_the_record_holds_what_the_run_computed(recorded):
     n = scenario.options.steps
     assert rec.n == n and not rec.torn_tail
     assert np.array_equal(a["k"], np.arange(n))
-    for name in ("t", "observer_error", "task_error", "task_rate_error", "reference_error",
-                 "h_int_true", "h_int_hat", "kappa", "pi_error"):
+    for name in (
+        "t",
+        "observer_error",
+        "task_error",
+        "task_rate_error",
+        "reference_error",
+        "h_int_true",
+        "h_int_hat",
+        "kappa",
+        "pi_error",
+    ):
         assert np.array_equal(a[name], getattr(m, name)), name
     for k, i in enumerate(scenario.topology.ids):
         assert np.allclose(np.linalg.norm(a[f"tau/{i}"], axis=1), m.tau_norm[:, k], rtol=1e-12)
@@ -85,7 +94,7 @@ def test_the_reader_stops_at_the_first_torn_or_corrupt_chunk(recorded, tmp_path)
         assert rec.torn_tail == (rec.n < full.n or cut < len(data))
         for name, a in rec.arrays.items():
             assert a.shape[0] == rec.n
-            assert np.array_equal(a, full.arrays[name][:rec.n]), name
+            assert np.array_equal(a, full.arrays[name][: rec.n]), name
         seen.add(rec.n)
     assert len(seen) > 5  # the cuts fell in many different chunks
     # one flipped byte in the middle of the file: everything before its chunk is kept
@@ -94,13 +103,13 @@ def test_the_reader_stops_at_the_first_torn_or_corrupt_chunk(recorded, tmp_path)
     cut_path.write_bytes(bytes(bad))
     rec = read_record(cut_path)
     assert 0 < rec.n < full.n and rec.torn_tail
-    assert np.array_equal(rec.arrays["x_hat"], full.arrays["x_hat"][:rec.n])
+    assert np.array_equal(rec.arrays["x_hat"], full.arrays["x_hat"][: rec.n])
 
 
 def test_a_record_without_a_complete_header_or_magic_is_refused(recorded, tmp_path):
     _, _, path = recorded
     p = tmp_path / "r.bin"
-    p.write_bytes(path.read_bytes()[:len(MAGIC) + 20])
+    p.write_bytes(path.read_bytes()[: len(MAGIC) + 20])
     with pytest.raises(RecordError, match="no complete header"):
         read_record(p)
     p.write_bytes(b"PNG....." + path.read_bytes()[8:])
@@ -122,11 +131,19 @@ def test_records_are_never_overwritten(recorded, tmp_path):
 
 
 def test_the_configuration_round_trips_through_yaml(tmp_path):
-    opts = ScenarioOptions(scenario="case1", topology=str(TOPOLOGY_DIR / "mixed4.yaml"),
-                           seconds=1.25, control="interaction", seed=7, geometry_error=0.01,
-                           dt=5e-4, param_error=1 / 3, prior_error=1e-10,
-                           noise=NoiseConfig(enabled=False, q_sd=0.1 / 3),
-                           gains=Gains(k_pi=1.0, k_f=0.3 / 7, eps=1e-12))
+    opts = ScenarioOptions(
+        scenario="case1",
+        topology=str(TOPOLOGY_DIR / "mixed4.yaml"),
+        seconds=1.25,
+        control="interaction",
+        seed=7,
+        geometry_error=0.01,
+        dt=5e-4,
+        param_error=1 / 3,
+        prior_error=1e-10,
+        noise=NoiseConfig(enabled=False, q_sd=0.1 / 3),
+        gains=Gains(k_pi=1.0, k_f=0.3 / 7, eps=1e-12),
+    )
     path = tmp_path / CONFIG_FILE
     path.write_text(config_yaml(opts))
     back = read_config(path)
@@ -136,8 +153,9 @@ def test_the_configuration_round_trips_through_yaml(tmp_path):
 
 def test_simulate_leaves_a_complete_run_directory(tmp_path):
     out = tmp_path / "run"
-    result = runner.invoke(app, ["simulate", "case2", "--seconds", "0.05", "--json", "--out",
-                                 str(out)])
+    result = runner.invoke(
+        app, ["simulate", "case2", "--seconds", "0.05", "--json", "--out", str(out)]
+    )
     assert result.exit_code == 0, result.output
     summary = json.loads(result.output)
     for name in (CONFIG_FILE, TOPOLOGY_FILE, VERSIONS_FILE, RECORD_FILE, SUMMARY_FILE):
@@ -155,8 +173,7 @@ def test_simulate_leaves_a_complete_run_directory(tmp_path):
 
 def test_no_record_leaves_nothing(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    result = runner.invoke(app, ["simulate", "case2", "--seconds", "0.02", "--json",
-                                 "--no-record"])
+    result = runner.invoke(app, ["simulate", "case2", "--seconds", "0.02", "--json", "--no-record"])
     assert result.exit_code == 0, result.output
     assert list(tmp_path.iterdir()) == []
 
@@ -173,9 +190,13 @@ def test_the_default_run_directory_is_under_runs(tmp_path, monkeypatch):
 @pytest.mark.slow
 def test_a_killed_run_leaves_a_record_readable_up_to_the_kill(tmp_path):
     out = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "cli", "simulate", "case2", "--seconds", "5",
-                             "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, process_group=0)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cli", "simulate", "case2", "--seconds", "5", "--out", str(out)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        process_group=0,
+    )
     try:
         t_end = time.monotonic() + 120.0
         n = 0

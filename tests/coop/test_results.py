@@ -22,16 +22,23 @@ from coop.scenario.scenarios import ScenarioOptions, build_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 runner = CliRunner()
-PAPER_FIGURES = ("errors", "torques", "internal_forces", "internal_force_estimation_error",
-                 "internal_force_tracking_error", "kappa")
+PAPER_FIGURES = (
+    "errors",
+    "torques",
+    "internal_forces",
+    "internal_force_estimation_error",
+    "internal_force_tracking_error",
+    "kappa",
+)
 
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory) -> Path:
     """A short recorded case-2 run (0.3 s, with noise)."""
     out = tmp_path_factory.mktemp("results") / "case2"
-    result = runner.invoke(app, ["simulate", "case2", "--seconds", "0.3", "--json", "--out",
-                                 str(out)])
+    result = runner.invoke(
+        app, ["simulate", "case2", "--seconds", "0.3", "--json", "--out", str(out)]
+    )
     assert result.exit_code == 0, result.output
     return out
 
@@ -49,14 +56,15 @@ def _expected_series(run) -> dict[str, list[list[tuple[str, np.ndarray]]]]:
         panel += [(f"f_{ax} desired", np.full(run.n, d[a, c])) for c, ax in enumerate("xyz")]
         forces.append(panel)
     return {
-        "errors": [[("observer", run["observer_error"])], [("task", run["task_error"])],
-                   [("task rate", run["task_rate_error"])]],
+        "errors": [
+            [("observer", run["observer_error"])],
+            [("task", run["task_error"])],
+            [("task rate", run["task_rate_error"])],
+        ],
         "torques": [[(None, run.tau[i][:, j]) for j in range(run.tau[i].shape[1])] for i in ids],
         "internal_forces": forces,
-        "internal_force_estimation_error": [[(f"robot {i}", est[:, a])
-                                             for a, i in enumerate(ids)]],
-        "internal_force_tracking_error": [[(f"robot {i}", track[:, a])
-                                           for a, i in enumerate(ids)]],
+        "internal_force_estimation_error": [[(f"robot {i}", est[:, a]) for a, i in enumerate(ids)]],
+        "internal_force_tracking_error": [[(f"robot {i}", track[:, a]) for a, i in enumerate(ids)]],
         "kappa": [[(f"robot {i}", run["kappa"][:, a]) for a, i in enumerate(ids)]],
     }
 
@@ -75,8 +83,9 @@ def test_plot_draws_every_paper_figure_from_the_recorded_data(run_dir, tmp_path)
         assert len(drawn) == len(expected[name]), name
         for panel_drawn, panel_expected in zip(drawn, expected[name], strict=True):
             assert len(panel_drawn) == len(panel_expected), name
-            for (label, x, y), (want_label, want_y) in zip(panel_drawn, panel_expected,
-                                                           strict=True):
+            for (label, x, y), (want_label, want_y) in zip(
+                panel_drawn, panel_expected, strict=True
+            ):
                 assert want_label is None or label == want_label, (name, label)
                 assert np.array_equal(x, run.t), (name, label)
                 assert np.array_equal(y, want_y), (name, label)
@@ -157,14 +166,20 @@ def test_snapshots_follow_the_task_phases():
 @pytest.mark.slow
 def test_render_writes_a_gif_of_duration_times_fps_frames_and_four_snapshots(tmp_path):
     run_dir = tmp_path / "short"
-    result = runner.invoke(app, ["simulate", "case2", "--seconds", "0.5", "--json", "--out",
-                                 str(run_dir)])
+    result = runner.invoke(
+        app, ["simulate", "case2", "--seconds", "0.5", "--json", "--out", str(run_dir)]
+    )
     assert result.exit_code == 0, result.output
     env = dict(os.environ)
     env.pop("MUJOCO_GL", None)  # the command picks a headless backend itself
-    proc = subprocess.run([sys.executable, "-m", "cli", "render", str(run_dir), "--fps", "20",
-                           "--format", "gif"], cwd=ROOT, env=env, capture_output=True,
-                          text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-m", "cli", "render", str(run_dir), "--fps", "20", "--format", "gif"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     with Image.open(run_dir / "video.gif") as gif:
         assert gif.n_frames == 10  # 0.5 s x 20 fps
@@ -178,9 +193,25 @@ def test_render_writes_a_gif_of_duration_times_fps_frames_and_four_snapshots(tmp
         assert sheet.size == (2 * 480, 2 * 360)
     assert "four evenly spaced instants" in proc.stdout
     mp4 = pytest.importorskip("imageio_ffmpeg")
-    proc = subprocess.run([sys.executable, "-m", "cli", "render", str(run_dir), "--fps", "20",
-                           "--format", "mp4", "--out", str(tmp_path / "mp4")], cwd=ROOT,
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cli",
+            "render",
+            str(run_dir),
+            "--fps",
+            "20",
+            "--format",
+            "mp4",
+            "--out",
+            str(tmp_path / "mp4"),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     frames, _ = mp4.count_frames_and_secs(str(tmp_path / "mp4" / "video.mp4"))
     assert frames == 10
@@ -209,8 +240,7 @@ def test_replay_confirms_a_run_and_refutes_a_tampered_one(run_dir, tmp_path):
 @pytest.mark.slow
 def test_a_distributed_run_records_the_same_steps_as_the_in_process_one(run_dir, tmp_path):
     out = tmp_path / "dist"
-    result = runner.invoke(app, ["run", "case2", "--seconds", "0.3", "--json", "--out",
-                                 str(out)])
+    result = runner.invoke(app, ["run", "case2", "--seconds", "0.3", "--json", "--out", str(out)])
     assert result.exit_code == 0, result.output
     dist, local = load_run(out), load_run(run_dir)
     assert dist.summary["state_hash"] == local.summary["state_hash"]
@@ -225,12 +255,17 @@ def test_an_impaired_run_records_ages_and_losses_and_draws_them(tmp_path):
     shows it; the config written down rebuilds the same impairments."""
     if "impairments" not in ScenarioOptions.model_fields:
         pytest.skip("this tree has no communication impairments")
-    from coop.run.inprocess import run_inprocess
     from coop.results.record import RECORD_FILE, StepRecorder
     from coop.results.rundir import create_run_dir, resolved_options, write_summary
+    from coop.run.inprocess import run_inprocess
 
-    opts = ScenarioOptions(scenario="case2", seconds=0.3, impairments={
-        "default": {"delay_steps": {"dist": "uniform", "low": 0, "high": 3}, "loss": 0.2}})
+    opts = ScenarioOptions(
+        scenario="case2",
+        seconds=0.3,
+        impairments={
+            "default": {"delay_steps": {"dist": "uniform", "low": 0, "high": 3}, "loss": 0.2}
+        },
+    )
     scenario = build_scenario(opts)
     out = create_run_dir(tmp_path / "impaired", resolved_options(scenario), "simulate")
     with StepRecorder(out / RECORD_FILE) as recorder:

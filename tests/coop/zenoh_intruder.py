@@ -1,5 +1,5 @@
-"""Hostile and probing Zenoh processes for tests/test_acl.py, run as their own OS processes (the
-test process never opens a Zenoh session, so it can go on forking children).
+"""Hostile and probing Zenoh processes for tests/coop/test_acl.py, run as their own OS processes
+(the test process never opens a Zenoh session, so it can go on forking children).
 
 `intrude`: a peer that connects to every process of an embedded-layout run, listens to the real
 estimates and sensing and republishes each, perturbed, only in ways the receivers can reject:
@@ -7,7 +7,7 @@ an estimate on every other agent's key with its true sender (a sender that does 
 key), on its own key under an id outside the topology, and on its own key with its true sender
 but a step the lockstep cannot have reached (+FUTURE_STEPS); a sensing under an agent's id
 instead of the server's. It never forges sender j on j's own key with a plausible step: nothing
-but authentication can tell that from j (tests/test_acl.py covers it through the router). Runs
+but authentication can tell that from j (tests/coop/test_acl.py covers it through the router). Runs
 until SIGTERM, then prints {"forged": n, "future": m} as JSON.
 
 `probe`: clients of an access-controlled router (`coop router --acl-from`), one per user of a
@@ -40,8 +40,13 @@ WAIT = 20.0  # [s] longest wait for any one expected message
 
 
 def _perturbed(msg: Estimate, **changes) -> bytes:
-    return replace(msg, x_hat=msg.x_hat + 1.0, zeta_hat=msg.zeta_hat + 1.0,
-                   zeta_hat_dot=msg.zeta_hat_dot + 1.0, **changes).encode()
+    return replace(
+        msg,
+        x_hat=msg.x_hat + 1.0,
+        zeta_hat=msg.zeta_hat + 1.0,
+        zeta_hat_dot=msg.zeta_hat_dot + 1.0,
+        **changes,
+    ).encode()
 
 
 def intrude(run: str, connect: list[str], ids: list[int]) -> dict:
@@ -51,18 +56,28 @@ def intrude(run: str, connect: list[str], ids: list[int]) -> dict:
     real: queue.Queue[tuple[str, int, bytes]] = queue.Queue()
     subscribers = []
     for j in ids:
-        for kind, key in (("estimate", keys.estimate_key(run, j)),
-                          ("sensing", keys.sensing_key(run, j))):
+        for kind, key in (
+            ("estimate", keys.estimate_key(run, j)),
+            ("sensing", keys.sensing_key(run, j)),
+        ):
+
             def on_sample(sample: zenoh.Sample, kind: str = kind, j: int = j) -> None:
                 real.put((kind, j, sample.payload.to_bytes()))
+
             subscribers.append(session.declare_subscriber(key, on_sample))
     # REMOTE: the forgeries never come back to this session's own subscribers
-    estimates = {t: session.declare_publisher(keys.estimate_key(run, t),
-                                              allowed_destination=zenoh.Locality.REMOTE)
-                 for t in ids}
-    sensing = {t: session.declare_publisher(keys.sensing_key(run, t),
-                                            allowed_destination=zenoh.Locality.REMOTE)
-               for t in ids}
+    estimates = {
+        t: session.declare_publisher(
+            keys.estimate_key(run, t), allowed_destination=zenoh.Locality.REMOTE
+        )
+        for t in ids
+    }
+    sensing = {
+        t: session.declare_publisher(
+            keys.sensing_key(run, t), allowed_destination=zenoh.Locality.REMOTE
+        )
+        for t in ids
+    }
     forged = future = 0
     while not stop.is_set():
         try:
@@ -107,8 +122,9 @@ class _Inbox:
 
 
 def _client(connect: str, user: str | None, password: str | None) -> zenoh.Session:
-    config = ZenohSettings(mode="client", connect=(connect,), user=user,
-                           password=password).to_config()
+    config = ZenohSettings(
+        mode="client", connect=(connect,), user=user, password=password
+    ).to_config()
     config.insert_json5("connect/timeout_ms", "3000")
     config.insert_json5("connect/exit_on_failure", "true")
     return zenoh.open(config)
@@ -128,23 +144,32 @@ def probe(run: str, connect: str, credentials_file: str) -> dict:
     a = {i: _client(connect, agent_user(i), creds[agent_user(i)]) for i in (1, 2, 3, 4)}
     e, s = keys.estimate_key, keys.sensing_key
     inbox = {name: _Inbox() for name in ("a4_e1", "a1_s1", "a3_e1", "a3_s1", "a3_e2", "a3_e4")}
-    subs = [a[4].declare_subscriber(e(run, 1), inbox["a4_e1"]),  # 1's neighbour: allowed
-            a[1].declare_subscriber(s(run, 1), inbox["a1_s1"]),  # its own sensing: allowed
-            a[3].declare_subscriber(e(run, 1), inbox["a3_e1"]),  # not 3's neighbour: denied
-            a[3].declare_subscriber(s(run, 1), inbox["a3_s1"]),  # 1's sensing: denied
-            a[3].declare_subscriber(e(run, 2), inbox["a3_e2"]),  # neighbours: allowed
-            a[3].declare_subscriber(e(run, 4), inbox["a3_e4"])]
+    subs = [
+        a[4].declare_subscriber(e(run, 1), inbox["a4_e1"]),  # 1's neighbour: allowed
+        a[1].declare_subscriber(s(run, 1), inbox["a1_s1"]),  # its own sensing: allowed
+        a[3].declare_subscriber(e(run, 1), inbox["a3_e1"]),  # not 3's neighbour: denied
+        a[3].declare_subscriber(s(run, 1), inbox["a3_s1"]),  # 1's sensing: denied
+        a[3].declare_subscriber(e(run, 2), inbox["a3_e2"]),  # neighbours: allowed
+        a[3].declare_subscriber(e(run, 4), inbox["a3_e4"]),
+    ]
     p1 = a[1].declare_publisher(e(run, 1))
     p2 = a[2].declare_publisher(e(run, 2))
     p4 = a[4].declare_publisher(e(run, 4))
     ps = srv.declare_publisher(s(run, 1))
     forged_estimate = a[2].declare_publisher(e(run, 1))  # agent 2 claiming to be agent 1
     forged_sensing = a[2].declare_publisher(s(run, 1))  # agent 2 claiming to be the server
-    for pub, what in ((p1, "agent 1's estimate"), (p2, "agent 2's estimate"),
-                      (p4, "agent 4's estimate"), (ps, "the server's sensing of agent 1")):
+    for pub, what in (
+        (p1, "agent 1's estimate"),
+        (p2, "agent 2's estimate"),
+        (p4, "agent 4's estimate"),
+        (ps, "the server's sensing of agent 1"),
+    ):
         _wait_matching(pub, what)
-    result = {"forger_matched": bool(forged_estimate.matching_status.matching
-                                     or forged_sensing.matching_status.matching)}
+    result = {
+        "forger_matched": bool(
+            forged_estimate.matching_status.matching or forged_sensing.matching_status.matching
+        )
+    }
     # Forged first; then a marker on the forger's own key: once it is in, the router has
     # handled every forged message before it (one link, in order).
     for _ in range(5):
@@ -169,21 +194,32 @@ def probe(run: str, connect: str, credentials_file: str) -> dict:
             alive.append(str(sample.key_expr))
             alive_cond.notify_all()
 
-    watch = srv.liveliness().declare_subscriber(keys.liveliness_key(run, "*"), on_alive,
-                                                history=True)
-    tokens = [a[2].liveliness().declare_token(keys.liveliness_key(run, 3)),
-              a[2].liveliness().declare_token(keys.liveliness_key(run, 2))]
+    watch = srv.liveliness().declare_subscriber(
+        keys.liveliness_key(run, "*"), on_alive, history=True
+    )
+    tokens = [
+        a[2].liveliness().declare_token(keys.liveliness_key(run, 3)),
+        a[2].liveliness().declare_token(keys.liveliness_key(run, 2)),
+    ]
     with alive_cond:
         if not alive_cond.wait_for(lambda: keys.liveliness_key(run, 2) in alive, WAIT):
             raise SystemExit("probe: agent 2's own token never reached the server")
     monitor = _client(connect, MONITOR_USER, creds[MONITOR_USER])
-    monitored = sorted(str(r.ok.key_expr) for r in monitor.liveliness().get(
-        keys.liveliness_key(run, "*"), timeout=5.0) if r.ok is not None)
-    result.update({name: box.got for name, box in inbox.items()}, server_saw_alive=alive,
-                  monitor_saw_alive=monitored)
+    monitored = sorted(
+        str(r.ok.key_expr)
+        for r in monitor.liveliness().get(keys.liveliness_key(run, "*"), timeout=5.0)
+        if r.ok is not None
+    )
+    result.update(
+        {name: box.got for name, box in inbox.items()},
+        server_saw_alive=alive,
+        monitor_saw_alive=monitored,
+    )
     refused = {}
-    for label, user, password in (("wrong_password", agent_user(1), "not-the-password"),
-                                  ("no_credentials", None, None)):
+    for label, user, password in (
+        ("wrong_password", agent_user(1), "not-the-password"),
+        ("no_credentials", None, None),
+    ):
         try:
             _client(connect, user, password).close()
             refused[label] = False

@@ -30,15 +30,17 @@ def _alive(pid: int) -> bool:
 
 
 def _options(seconds: float, **kw) -> ScenarioOptions:
-    return ScenarioOptions(scenario="case2", topology=str(TOPOLOGY_DIR / "ring4.yaml"),
-                           seconds=seconds, **kw)
+    return ScenarioOptions(
+        scenario="case2", topology=str(TOPOLOGY_DIR / "ring4.yaml"), seconds=seconds, **kw
+    )
 
 
 def test_an_exception_in_an_agent_step_aborts_the_run_naming_agent_step_and_error():
     pids = {}
     with pytest.raises(RunFailed) as info:
-        run_distributed(_options(1.0), on_started=pids.update,
-                        agent_args={2: ["--fail-at-step", "300"]})
+        run_distributed(
+            _options(1.0), on_started=pids.update, agent_args={2: ["--fail-at-step", "300"]}
+        )
     message = str(info.value)
     assert "agent 2 failed at step 300" in message and "injected fault" in message, message
     assert info.value.summary["steps"] == 300  # everything up to the fault is in the summary
@@ -53,8 +55,12 @@ def test_hold_without_rejoin_aborts_after_the_hold_steps():
             os.kill(pids[3], signal.SIGKILL)
 
     with pytest.raises(RunFailed) as info:
-        run_distributed(_options(3.0), on_started=pids.update, progress=kill_agent_3,
-                        server_args=["--on-agent-loss", "hold", "--hold-steps", "300"])
+        run_distributed(
+            _options(3.0),
+            on_started=pids.update,
+            progress=kill_agent_3,
+            server_args=["--on-agent-loss", "hold", "--hold-steps", "300"],
+        )
     message = str(info.value)
     assert "agent 3 died at step" in message and "not back after 300 held steps" in message
     summary = info.value.summary
@@ -82,13 +88,21 @@ def test_a_killed_agent_restarted_with_rejoin_takes_its_robot_back_and_the_team_
         if k >= 2000 and state["restarted"] is None:
             os.kill(pids[3], signal.SIGKILL)
             state["restarted"] = subprocess.Popen(
-                agent_argv(opts, 3, run, port, rejoin=True), stdin=subprocess.DEVNULL,
-                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                agent_argv(opts, 3, run, port, rejoin=True),
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
 
     try:
-        summary = run_distributed(opts, port=port, run=run, on_started=pids.update,
-                                  progress=kill_and_restart,
-                                  server_args=["--on-agent-loss", "hold", "--hold-steps", "8000"])
+        summary = run_distributed(
+            opts,
+            port=port,
+            run=run,
+            on_started=pids.update,
+            progress=kill_and_restart,
+            server_args=["--on-agent-loss", "hold", "--hold-steps", "8000"],
+        )
     finally:
         if state["restarted"] is not None:
             state["restarted"].wait(timeout=20)
@@ -138,6 +152,11 @@ def test_a_hung_agent_is_lost_in_wall_clock_mode_too():
             os.kill(pids.pop(3), signal.SIGSTOP)
 
     with pytest.raises(RunFailed) as info:
-        run_distributed(_options(5.0), on_started=pids.update, progress=hang_agent_3,
-                        deadline=1.0, server_args=["--realtime", "0.2"])
+        run_distributed(
+            _options(5.0),
+            on_started=pids.update,
+            progress=hang_agent_3,
+            deadline=1.0,
+            server_args=["--realtime", "0.2"],
+        )
     assert "agent 3 sent no command for 1 s" in str(info.value), str(info.value)

@@ -11,10 +11,9 @@ import pytest
 
 import agents.controller as controller
 from agents.controller import Agent, EstimateOut
-from coop.scenario.scenarios import agent_config
-from coop.run.inprocess import run_inprocess
 from coop.core.errors import CoopError, NumericalFault, PhysicsError
-from coop.scenario.scenarios import ScenarioOptions, build_scenario
+from coop.run.inprocess import run_inprocess
+from coop.scenario.scenarios import ScenarioOptions, agent_config, build_scenario
 from physics_server.core import PhysicsCore
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -46,17 +45,21 @@ def test_a_finite_step_passes_the_screen(scenario):
 
 def test_a_non_finite_torque_names_robot_quantity_and_step(scenario, monkeypatch):
     agent, s, neighbours = _step_inputs(scenario, 3)
-    monkeypatch.setattr(controller, "slotine_li_torque",
-                        lambda *args: np.full(args[0].shape[0], np.nan))
+    monkeypatch.setattr(
+        controller, "slotine_li_torque", lambda *args: np.full(args[0].shape[0], np.nan)
+    )
     with pytest.raises(NumericalFault, match=r"^robot 3: non-finite tau at step 1234$"):
         agent.step(1234, s.q, s.q_dot, s.wrench, neighbours)
 
 
-@pytest.mark.parametrize("corrupt,quantity", [
-    ("q_dot", "q_dot (sensed)"),
-    ("wrench", "wrench (sensed)"),
-    ("neighbour", "x_hat from robot 1"),
-])
+@pytest.mark.parametrize(
+    "corrupt,quantity",
+    [
+        ("q_dot", "q_dot (sensed)"),
+        ("wrench", "wrench (sensed)"),
+        ("neighbour", "x_hat from robot 1"),
+    ],
+)
 def test_a_non_finite_input_is_named_where_it_came_from(scenario, corrupt, quantity):
     agent, s, neighbours = _step_inputs(scenario, 2)
     q_dot, wrench = s.q_dot.copy(), s.wrench.copy()
@@ -74,8 +77,9 @@ def test_a_non_finite_input_is_named_where_it_came_from(scenario, corrupt, quant
 
 
 def test_a_gain_that_blows_the_controller_up_stops_the_run_naming_robot_and_step():
-    sc = build_scenario(ScenarioOptions(scenario="case2", seconds=0.5, noise=QUIET,
-                                        gains={"k_o": 1e4}))  # k_o dt = 10: unstable observer
+    sc = build_scenario(
+        ScenarioOptions(scenario="case2", seconds=0.5, noise=QUIET, gains={"k_o": 1e4})
+    )  # k_o dt = 10: unstable observer
     with np.errstate(all="ignore"), pytest.raises(NumericalFault) as err:
         run_inprocess(sc)
     message = str(err.value)
@@ -131,8 +135,9 @@ def test_torques_beyond_the_limits_are_clipped_and_counted(scenario):
 
 def test_the_saturation_count_reaches_the_summary(monkeypatch):
     # every controller asks for twice its limits on every joint, every step
-    monkeypatch.setattr(controller, "slotine_li_torque",
-                        lambda Y, *args: np.full(Y.shape[0], 2e3))  # [N, N m] > every effort
+    monkeypatch.setattr(
+        controller, "slotine_li_torque", lambda Y, *args: np.full(Y.shape[0], 2e3)
+    )  # [N, N m] > every effort
     sc = build_scenario(ScenarioOptions(seconds=0.02, noise=QUIET))
     summary = run_inprocess(sc).summary
     joints = sum(r.q_start.size for r in sc.layout.robots)
@@ -143,9 +148,22 @@ def test_cli_numerical_fault_is_one_error_line_and_exit_code_1(tmp_path):
     exp = tmp_path / "exp.yaml"
     exp.write_text("version: 1\nscenario: case2\ntopology: ring4\nseconds: 0.3\nnoise: false\n")
     result = subprocess.run(
-        [sys.executable, str(ROOT / "cli.py"), "run", str(exp), "--mode", "inprocess",
-         "--set", "gains.k_o=1e4", "--no-record"],
-        cwd=tmp_path, capture_output=True, text=True, timeout=300)
+        [
+            sys.executable,
+            str(ROOT / "cli.py"),
+            "run",
+            str(exp),
+            "--mode",
+            "inprocess",
+            "--set",
+            "gains.k_o=1e4",
+            "--no-record",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 1, result.stderr
     assert "Traceback" not in result.stderr
     # numpy's overflow RuntimeWarnings may precede it (see the README's fault table)

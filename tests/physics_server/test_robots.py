@@ -5,10 +5,10 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from coop.core.types import BasePose
 from agents.model import build_model, tool_frame_id
 from coop.core.errors import RobotModelError
 from coop.core.robots import get_robot_type, robot_type_names
+from coop.core.types import BasePose
 from physics_server.robot import robot_spec
 
 TYPES = robot_type_names()
@@ -56,20 +56,22 @@ def test_pinocchio_and_mujoco_agree(name):
         M_pin = pin.crba(model, data, q)
         M_pin = np.triu(M_pin) + np.triu(M_pin, 1).T
         np.testing.assert_allclose(M_pin, M_mj, atol=1e-9, rtol=0)
-        np.testing.assert_allclose(pin.rnea(model, data, q, v, np.zeros(model.nv)),
-                                   mjd.qfrc_bias, atol=1e-9, rtol=0)
+        np.testing.assert_allclose(
+            pin.rnea(model, data, q, v, np.zeros(model.nv)), mjd.qfrc_bias, atol=1e-9, rtol=0
+        )
         np.testing.assert_allclose(mjd.qfrc_passive, -rt.damping * v, atol=1e-9, rtol=0)
         J = pin.computeFrameJacobian(model, data, q, tool_frame_id(model), pin.LOCAL_WORLD_ALIGNED)
         jacp = np.zeros((3, mjm.nv))
         jacr = np.zeros((3, mjm.nv))
         mujoco.mj_jacBody(mjm, mjd, jacp, jacr, tool)
         np.testing.assert_allclose(J, np.vstack([jacp, jacr]), atol=1e-9, rtol=0)
-        np.testing.assert_allclose(data.oMf[tool_frame_id(model)].translation, mjd.xpos[tool],
-                                   atol=1e-9, rtol=0)
+        np.testing.assert_allclose(
+            data.oMf[tool_frame_id(model)].translation, mjd.xpos[tool], atol=1e-9, rtol=0
+        )
 
 
 def test_armature_makes_the_papers_velocity_gain_stable():
-    """k_q dt / M_jj < 2 on every joint at the paper's k_q = 80 and dt = 1 ms (NOTES.md); the
+    """k_q dt / M_jj < 2 on every joint at the paper's k_q = 80 and dt = 1 ms (docs/NOTES.md); the
     bare example-robot-data wrist would give 4.7."""
     k_q, dt = 80.0, 1e-3
     for name in TYPES:
@@ -91,5 +93,6 @@ def test_base_placement_moves_the_robot():
     pin.framesForwardKinematics(ref, dr, q)
     p_ref = dr.oMf[tool_frame_id(ref)].translation
     R = pin.utils.rotate("z", np.pi / 2)
-    np.testing.assert_allclose(d.oMf[tool_frame_id(model)].translation,
-                               R @ p_ref + [1.0, -2.0, 0.5], atol=1e-12)
+    np.testing.assert_allclose(
+        d.oMf[tool_frame_id(model)].translation, R @ p_ref + [1.0, -2.0, 0.5], atol=1e-12
+    )

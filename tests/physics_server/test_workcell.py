@@ -10,11 +10,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from coop.core.types import BasePose
 from agents.model import build_model, tool_frame_id
 from coop.core.config import NoiseConfig
 from coop.core.errors import ConfigError, CoopError, PhysicsError, RobotModelError
 from coop.core.robots import get_robot_type
+from coop.core.types import BasePose
 from physics_server.robot import robot_spec
 from physics_server.workcell import (
     CellConfig,
@@ -37,7 +37,8 @@ def ring_config(robots: tuple[str, ...], **kw) -> CellConfig:
     corners = [(0.6, 0.9), (-0.6, 0.9), (-0.6, -0.9), (0.6, -0.9)]
     cell_robots = tuple(
         CellRobot(i, name, BasePose(x, y, 0.0, float(np.arctan2(-y, -x))))
-        for i, (name, (x, y)) in enumerate(zip(robots, corners, strict=False)))
+        for i, (name, (x, y)) in enumerate(zip(robots, corners, strict=False))
+    )
     return CellConfig(robots=cell_robots, **kw)
 
 
@@ -91,23 +92,30 @@ def test_cell_compiles_with_consistent_index_maps(robots):
             assert sl.stop - sl.start == rt.nv
         covered_qpos += list(range(ix.qpos.start, ix.qpos.stop))
         # joint order per robot is coop.core.robots' order, in qpos, qvel and ctrl alike
-        by_qpos = sorted((int(m.jnt_qposadr[j]), m.joint(j).name) for j in range(m.njnt)
-                         if m.joint(j).name.startswith(p))
+        by_qpos = sorted(
+            (int(m.jnt_qposadr[j]), m.joint(j).name)
+            for j in range(m.njnt)
+            if m.joint(j).name.startswith(p)
+        )
         assert tuple(n for _, n in by_qpos) == tuple(p + j for j in rt.joint_names)
-        assert [m.actuator(k).name for k in range(ix.ctrl.start, ix.ctrl.stop)] == \
-            [p + j for j in rt.joint_names]
-        assert [int(m.jnt_dofadr[m.joint(p + j).id]) for j in rt.joint_names] == \
-            list(range(ix.qvel.start, ix.qvel.stop))
+        assert [m.actuator(k).name for k in range(ix.ctrl.start, ix.ctrl.stop)] == [
+            p + j for j in rt.joint_names
+        ]
+        assert [int(m.jnt_dofadr[m.joint(p + j).id]) for j in rt.joint_names] == list(
+            range(ix.qvel.start, ix.qvel.stop)
+        )
         # efforts and joint ranges as in the one-robot model (attach keeps radians)
         single = robot_spec(name).compile()
         np.testing.assert_array_equal(ix.effort, single.jnt_actfrcrange[:, 1])
         np.testing.assert_array_equal(m.actuator_ctrlrange[ix.ctrl, 0], -ix.effort)
         np.testing.assert_array_equal(
-            m.jnt_range[[m.joint(p + j).id for j in rt.joint_names]], single.jnt_range)
+            m.jnt_range[[m.joint(p + j).id for j in rt.joint_names]], single.jnt_range
+        )
         # the robot collides with nothing; its welds start inactive
         robot_geoms = [g for g in range(m.ngeom) if m.body(m.geom_bodyid[g]).name.startswith(p)]
-        assert robot_geoms and all(m.geom_contype[g] == 0 and m.geom_conaffinity[g] == 0
-                                   for g in robot_geoms)
+        assert robot_geoms and all(
+            m.geom_contype[g] == 0 and m.geom_conaffinity[g] == 0 for g in robot_geoms
+        )
         assert not cell.is_grasped(a)
     assert sorted(covered_qpos) == list(range(m.nq))
 
@@ -120,8 +128,12 @@ def test_tool_pose_matches_pinocchio_at_the_base_pose(robots):
     rng = np.random.default_rng(3)
     for cr in cell.config.robots:
         rt = get_robot_type(cr.robot)
-        q = np.concatenate([rng.uniform(-0.3, 0.3, 2), np.asarray(rt.nominal_arm_q)
-                            + rng.uniform(-0.2, 0.2, rt.nv - 2)])
+        q = np.concatenate(
+            [
+                rng.uniform(-0.3, 0.3, 2),
+                np.asarray(rt.nominal_arm_q) + rng.uniform(-0.2, 0.2, rt.nv - 2),
+            ]
+        )
         cell.set_robot_state(cr.agent_id, q, np.zeros(rt.nv))
         model = build_model(cr.robot, cr.base)
         data = model.createData()
@@ -205,8 +217,9 @@ def test_sensor_is_the_weld_wrench_at_every_instant():
         reaction = cell.weld_reaction(a)
         np.testing.assert_allclose(sensed, transport(reaction, com, box_point), atol=1e-8)
         at_tool = transport(reaction, com, tool_point)
-        np.testing.assert_allclose(sensed[3:] - at_tool[3:],
-                                   np.cross(tool_point - box_point, sensed[:3]), atol=1e-8)
+        np.testing.assert_allclose(
+            sensed[3:] - at_tool[3:], np.cross(tool_point - box_point, sensed[:3]), atol=1e-8
+        )
         assert np.linalg.norm(box_point - tool_point) < 1e-3  # [m]
 
 
@@ -219,13 +232,13 @@ def test_weld_stiffness_measured_matches_the_documented_value():
     assert modes.omega.max() * cell.timestep < 0.2
     report = measure_weld_stiffness(cell)
     for a in cell.agent_ids:
-        assert report.translational[a] == pytest.approx(report.predicted_translational[a],
-                                                        rel=1e-4)
+        assert report.translational[a] == pytest.approx(report.predicted_translational[a], rel=1e-4)
         assert report.rotational[a] == pytest.approx(report.predicted_rotational[a], rel=1e-4)
         assert report.translational[a] == pytest.approx(5.1e4, rel=0.01)  # [N/m] docstring
         assert report.rotational[a] == pytest.approx(6.5e3, rel=0.01)  # [N m/rad] docstring
     assert report.combined_translational == pytest.approx(
-        sum(report.translational.values()), rel=0.01)
+        sum(report.translational.values()), rel=0.01
+    )
 
 
 def test_released_box_falls_and_lands_on_the_floor():
@@ -317,8 +330,7 @@ def test_noise_sample_sd_matches_the_configured_sd(one_robot_cell):
     true = cell.true_sensing(0)
     rng = np.random.default_rng(2018)
     draws = [cell.noisy_sensing(0, rng, NOISE) for _ in range(2000)]
-    for field, sd in (("q", NOISE.q_sd), ("q_dot", NOISE.qd_sd),
-                      ("wrench_tool", NOISE.wrench_sd)):
+    for field, sd in (("q", NOISE.q_sd), ("q_dot", NOISE.qd_sd), ("wrench_tool", NOISE.wrench_sd)):
         err = np.array([getattr(r, field) for r in draws]) - getattr(true, field)
         sample_sd = err.std(axis=0, ddof=1)  # per component
         assert np.all(np.abs(sample_sd / sd - 1.0) < 0.1), (field, sample_sd)
