@@ -6,10 +6,8 @@ from __future__ import annotations
 import re
 import types
 import typing
-from pathlib import Path
 from typing import Any
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from coop.core.errors import ConfigError
@@ -105,25 +103,6 @@ def _is_numeric(annotation: Any) -> bool:
     if typing.get_origin(annotation) in (typing.Union, types.UnionType):
         return any(_is_numeric(arg) for arg in typing.get_args(annotation))
     return False
-
-
-def read_yaml_file(path: str | Path, what: str, error: type[ConfigError] = ConfigError) -> Any:
-    """The parsed content of the YAML file `path` (a `what` file), or `error` with one line
-    naming the file and the problem (not found, unreadable, malformed at line L)."""
-    source = str(path)
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise error(f"{source}: {what} file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise error(f"{source}: cannot read {what} file: {_one_line(exc)}") from None
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark is not None else ""
-        problem = getattr(exc, "problem", None) or str(exc)
-        raise error(f"{source}: malformed YAML{where}: {_one_line(problem)}") from None
 
 
 def _one_line(text: Any) -> str:

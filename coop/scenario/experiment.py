@@ -37,8 +37,9 @@ from typing import Any
 
 import yaml
 
-from coop.core.config import read_yaml_file, validated
+from coop.core.config import validated
 from coop.core.errors import ConfigError
+from coop.scenario.files import read_yaml_file
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions
 
 SUPPORTED_VERSIONS = (1,)

@@ -29,8 +29,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from coop.core.config import read_yaml_file
 from coop.core.errors import TopologyError
+from coop.scenario.files import read_yaml_file
 
 FloatArray = NDArray[np.float64]
 
