@@ -57,7 +57,7 @@ from agents.tasks import pseudo_inverse
 from coop.core.config import Gains
 from coop.core.errors import ConfigError, NumericalFault
 from coop.core.robots import get_robot_type
-from coop.core.types import BasePose
+from coop.core.types import BasePose, ControlMode
 
 POSE = 6  # p: size of x_i
 
@@ -76,7 +76,7 @@ class AgentConfig:
     neighbours: tuple[int, ...]
     J_sigma: np.ndarray  # (m, N p)
     gains: Gains
-    control: str  # "kinematic" | "interaction"
+    control: ControlMode
     dt: float  # [s]
     q_start: np.ndarray  # planned initial joint configuration of this robot
     x_prior: np.ndarray  # (N, p) the team's planned initial x_j: the prior of x_hat^i(0)
@@ -91,7 +91,7 @@ class AgentConfig:
     prior_error: float = 0.05  # sd of the error of the prior on the others' x_j [m, rad]
     seed: int = 0
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.control not in ("kinematic", "interaction"):
             raise ConfigError(
                 f"agent {self.agent_id}: unknown control mode '{self.control}' "

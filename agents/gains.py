@@ -21,19 +21,24 @@ Nothing here raises for an unmet condition; the report says which ones fail.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
+import pinocchio as pin
 from numpy.typing import NDArray
 
+from agents.model import build_model, tool_frame_id
 from agents.observer import lambda_L as observer_lambda_L
 from coop.core.config import Gains
 from coop.core.errors import ConfigError
+from coop.core.robots import get_robot_type
 
 FloatArray = NDArray[np.float64]
 
 RHO_1_PER_N_SQUARED = 2.0  # rho_1 = 2 N^2, eq. (32)
 POSE_SIZE = 6  # p: position + ZYX Euler angles of one end-effector
+JACOBIAN_SAMPLES = 200  # joint configurations sampled per robot type for alpha
 
 
 @dataclass(frozen=True)
@@ -172,3 +177,31 @@ def gain_report(
         k_f_min_eq42=k_f_min_eq42,
         cond42_k_f_met=margin > 0.0 and gains.k_f > k_f_min,
     )
+
+
+def jacobian_bound(
+    robots: Iterable[str], rng: np.random.Generator, samples: int = JACOBIAN_SAMPLES
+) -> float:
+    """alpha of Assumption 3.1, sampled: the largest ||J_i(q)||_2 (tool frame, world axes) over
+    `samples` configurations per robot type of `robots` (type names, in any order, repeats
+    allowed), drawn uniformly within the joint limits clipped to [-pi, pi] [rad], types in
+    sorted order (being sampled, it can only under-estimate the supremum)."""
+    alpha = 0.0
+    for name in sorted(set(robots)):
+        model = build_model(name)
+        data = model.createData()
+        frame = tool_frame_id(model)
+        lower = np.maximum(model.lowerPositionLimit, -np.pi)
+        upper = np.minimum(model.upperPositionLimit, np.pi)
+        for _ in range(samples):
+            J = pin.computeFrameJacobian(
+                model, data, rng.uniform(lower, upper), frame, pin.LOCAL_WORLD_ALIGNED
+            )
+            alpha = max(alpha, float(np.linalg.norm(J, 2)))
+    return alpha
+
+
+def friction_diagonal(robots: Iterable[str]) -> FloatArray:
+    """The diagonal of the team's viscous friction matrix F [N m s / rad]: every joint's
+    damping, robots (robot-type names) in team order."""
+    return np.array([d for name in robots for d in get_robot_type(name).damping], dtype=float)

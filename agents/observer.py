@@ -12,6 +12,8 @@ slicing.
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -97,7 +99,7 @@ def observer_error_matrix(laplacian: FloatArray, p: int) -> FloatArray:
     """
     n_agents = laplacian.shape[0]
     n_state = n_agents * p
-    matrix = np.kron(laplacian, np.eye(n_state))
+    matrix = cast(FloatArray, np.kron(laplacian, np.eye(n_state)))  # float64 (numpy's stub: any)
     # Pi_i selects block i of robot i's estimate: rows i * Np + i * p ... + p.
     own = (np.arange(n_agents)[:, None] * (n_state + p) + np.arange(p)[None, :]).ravel()
     matrix[own, own] += 1.0

@@ -6,7 +6,9 @@ priors (Estimate(-1)) until every neighbour's priors have arrived, and `Ready` u
 sensing arrives. Then step whenever the inbox allows (agents.node.AgentNode). The run ends on the
 server's `finish` (reply with `Final`), its `abort`, the loss of its liveliness token, or no
 message from it for `server_timeout` seconds (a hung server keeps its token for Zenoh's 10 s
-lease).
+lease). An agent that has waited HEARTBEAT_PERIOD for its next step (for a neighbour, or the
+server) re-sends `Ready` with its last step as a heartbeat: in wall-clock mode the server then
+tells the hung agent (silent) from the ones waiting for it (physics_server.team).
 
 A step that fails (an exception, a non-finite torque or estimate) is reported to the server on
 the fault key, naming the step and the error, and ends this process (exit 1).
@@ -20,7 +22,9 @@ controller then re-initialises its estimates from its neighbours' (Agent.rejoin)
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 from agents.controller import Agent, AgentConfig
 from agents.node import AgentNode
@@ -31,6 +35,7 @@ from coop.wire.messages import SERVER_ID, Control, Ready
 from coop.wire.zenoh_transport import ZenohSettings, ZenohTransport
 
 HANDSHAKE_PERIOD = 0.05  # [s] priors and Ready are re-sent this often until the run starts
+HEARTBEAT_PERIOD = 0.25  # [s] a running agent waiting this long for a step says it is alive
 
 
 class AgentFailed(CoopError):
@@ -77,14 +82,15 @@ def run_agent(
         transport.publisher(keys.fault_key(run, agent_id))  # declared early: ready when needed
         ready = Ready(sender=agent_id, step=-1).encode()
         started = False
-        t_start = last_handshake = last_heard = time.monotonic()
+        ready_key = keys.ready_key(run, agent_id)
+        t_start = last_handshake = last_heard = last_beat = time.monotonic()
         while True:
             now = time.monotonic()
             if not started and now - last_handshake >= HANDSHAKE_PERIOD:
                 if not rejoin:
                     node.announce()
                 if node.has_priors() and transport.matched(command_key):
-                    transport.publish(keys.ready_key(run, agent_id), ready)
+                    transport.publish(ready_key, ready)
                 last_handshake = now
             transport.wait(HANDSHAKE_PERIOD)
             for payload in control.drain():
@@ -115,6 +121,10 @@ def run_agent(
                 started = True
                 last_heard = time.monotonic()
             now = time.monotonic()
+            if started and now - max(last_heard, last_beat) >= HEARTBEAT_PERIOD:
+                # blocked (its neighbours, the server): tell the server it is alive, not hung
+                transport.publish(ready_key, Ready(sender=agent_id, step=node.k).encode())
+                last_beat = now
             if server["lost"]:
                 return AgentOutcome(node.steps_done, "the physics server went away")
             if started and now - last_heard > server_timeout:
@@ -130,8 +140,11 @@ def run_agent(
         transport.close()
 
 
-def _failing_at(step, k_fail: int):
-    def failing_step(k, *args):
+_R = TypeVar("_R")
+
+
+def _failing_at(step: Callable[..., _R], k_fail: int) -> Callable[..., _R]:
+    def failing_step(k: int, *args: Any) -> _R:
         if k == k_fail:
             raise RuntimeError(f"injected fault (--fail-at-step {k_fail})")
         return step(k, *args)

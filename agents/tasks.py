@@ -13,6 +13,8 @@ condition J_sigma h_int_d = 0 of Theorem 6.1.
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -41,7 +43,8 @@ def relative(N: int, p: int = POSE_SIZE) -> FloatArray:
     """J_sigma,2 of eqs. (47)-(48): ((N - 1) p, N p), block row k is x_{k+1} - x_k."""
     _check_sizes(N, p, minimum_agents=2)
     difference = np.eye(N - 1, N, k=1) - np.eye(N - 1, N)
-    return np.kron(difference, np.eye(p))
+    # the casts: numpy's stubs type kron and pinv of float64 arrays as of any float dtype
+    return cast(FloatArray, np.kron(difference, np.eye(p)))
 
 
 def stacked(*blocks: FloatArray) -> FloatArray:
@@ -101,7 +104,7 @@ def custom(J: FloatArray, N: int, p: int = POSE_SIZE) -> FloatArray:
 
 def pseudo_inverse(J_sigma: FloatArray) -> FloatArray:
     """Moore-Penrose pseudo-inverse J_sigma^+ (N p, m); J_sigma is constant, so compute it once."""
-    return np.linalg.pinv(J_sigma)
+    return cast(FloatArray, np.linalg.pinv(J_sigma))
 
 
 def check_compatibility(

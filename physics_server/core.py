@@ -15,6 +15,8 @@ PhysicsError. The checks cost a few us per step against ~90 us of MuJoCo per sub
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from coop.core.config import NoiseConfig
@@ -23,12 +25,19 @@ from coop.core.rotations import quat_from_matrix
 from coop.wire.messages import SERVER_ID, Sensing
 from physics_server.workcell import BoxSpec, CellConfig, CellRobot, WeldSpec, WorkCell
 
+if TYPE_CHECKING:  # annotations only: the scenario is built by the caller
+    from coop.scenario.scenarios import Scenario
 
-def cell_config(scenario) -> CellConfig:
+# The true state of a step (PhysicsCore.truth): per robot in topology order q, q_dot and
+# (wrench [f; m] at the tool point [N, N m], tool position [m]); the box position [m].
+Truth = tuple[list[np.ndarray], list[np.ndarray], list[tuple[np.ndarray, np.ndarray]], np.ndarray]
+
+
+def cell_config(scenario: Scenario) -> CellConfig:
     """The work-cell of `scenario`: its robots at their bases, its box, its tables, its clock.
     The one place that turns a scenario into a CellConfig (the server and `coop render`)."""
     layout = scenario.layout
-    box = BoxSpec(size=tuple(layout.box.size))
+    box = BoxSpec(size=layout.box.size)
     robots = tuple(
         CellRobot(agent_id=r.agent_id, robot=r.robot, base=r.base) for r in layout.robots
     )
@@ -57,7 +66,7 @@ class PhysicsCore:
     """The work-cell of one scenario and its clock. Sensor noise is drawn from one
     numpy Generator seeded by the scenario seed, in topology order, so runs repeat exactly."""
 
-    def __init__(self, scenario):
+    def __init__(self, scenario: Scenario) -> None:
         self.scenario = scenario
         opts = scenario.options
         layout = scenario.layout
@@ -88,7 +97,7 @@ class PhysicsCore:
             out[i] = Sensing(sender=SERVER_ID, step=k, q=r.q, q_dot=r.q_dot, wrench=r.wrench_tool)
         return out
 
-    def truth(self):
+    def truth(self) -> Truth:
         """Noise-free joint states, tool wrenches (with the tool position) and box position."""
         qs, qds, wrenches = [], [], []
         for i in self.ids:

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import hashlib
 import math
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pinocchio as pin
@@ -23,6 +25,10 @@ from agents.interaction import true_internal_wrenches
 from agents.kinematics import analytic_map, shift_wrench
 from agents.model import add_offset_frame, build_model, tool_frame_id
 from coop.core.rotations import euler_zyx_from_matrix
+
+if TYPE_CHECKING:
+    from coop.scenario.scenarios import Scenario
+    from coop.wire.messages import Command
 
 SETTLE_THRESHOLD_POSE = 1e-3  # [m, rad] observer and task errors
 SETTLE_THRESHOLD_FORCE = 0.1  # [N] internal-force error
@@ -33,7 +39,7 @@ class TrueFrames:
     """x_i and x_dot_i of every robot's controlled frame from the true q, q_dot (Pinocchio on
     the same generated model the controllers use)."""
 
-    def __init__(self, scenario):
+    def __init__(self, scenario: Scenario) -> None:
         self._models = []
         for k, r in enumerate(scenario.layout.robots):
             model = build_model(r.robot, r.base)
@@ -43,7 +49,9 @@ class TrueFrames:
             self._models.append((model, model.createData(), fid))
         self._phi = np.array(scenario.phi_reference, dtype=float)
 
-    def __call__(self, q_list, q_dot_list) -> tuple[np.ndarray, np.ndarray]:
+    def __call__(
+        self, q_list: Sequence[np.ndarray], q_dot_list: Sequence[np.ndarray]
+    ) -> tuple[np.ndarray, np.ndarray]:
         n = len(self._models)
         x = np.empty((n, 6))
         x_dot = np.empty((n, 6))
@@ -64,7 +72,7 @@ class TrueFrames:
 class MetricsRecorder:
     """Accumulates the per-step errors of a run and turns them into the summary."""
 
-    def __init__(self, scenario):
+    def __init__(self, scenario: Scenario) -> None:
         self.scenario = scenario
         n, steps = scenario.n, scenario.options.steps
         self.truth = TrueFrames(scenario)
@@ -81,7 +89,15 @@ class MetricsRecorder:
         self.saturated = 0
         self.count = 0
 
-    def record(self, k: int, q_list, q_dot_list, wrench_list, box_pos, commands) -> None:
+    def record(
+        self,
+        k: int,
+        q_list: Sequence[np.ndarray],
+        q_dot_list: Sequence[np.ndarray],
+        wrench_list: Sequence[tuple[np.ndarray, np.ndarray]],
+        box_pos: np.ndarray,
+        commands: Sequence[Command],
+    ) -> None:
         """Step k: the true joint state and tool wrenches (noise-free) before the physics step,
         and the agents' Commands of step k in topology order."""
         sc = self.scenario
@@ -123,14 +139,14 @@ class MetricsRecorder:
             return None
         return float(self.t[last + 1])
 
-    def summary(self) -> dict:
+    def summary(self) -> dict[str, Any]:
         sc = self.scenario
         n = self.count
         interaction = sc.options.control_mode == "interaction"
         track = np.linalg.norm(self.h_int_true[:n] - sc.h_int_d[None], axis=2).max(axis=1)
         est = np.linalg.norm(self.h_int_hat[:n] - self.h_int_true[:n], axis=2).max(axis=1)
         force_norm = np.linalg.norm(self.h_int_true[:n, :, :3], axis=2)
-        out = {
+        out: dict[str, Any] = {
             "observer_error_final": self._final(self.observer_error),
             "reference_error_final": self._final(self.reference_error),
             "task_error_final": self._final(self.task_error),

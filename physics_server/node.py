@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import time
 from collections import Counter
-from typing import Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -31,6 +31,9 @@ from coop.wire.messages import DROP_REASONS, SERVER_ID, Command, Final, Sensing,
 from coop.wire.transport import Transport
 from physics_server.core import PhysicsCore
 from physics_server.metrics import MetricsRecorder
+
+if TYPE_CHECKING:
+    from coop.scenario.scenarios import Scenario
 
 
 class StepSink(Protocol):
@@ -50,7 +53,7 @@ class StepSink(Protocol):
 class ServerNode:
     """The server's message logic: sensing out, commands in, physics stepped in lockstep."""
 
-    def __init__(self, scenario, transport: Transport, run: str):
+    def __init__(self, scenario: Scenario, transport: Transport, run: str) -> None:
         self.scenario = scenario
         self.core = PhysicsCore(scenario)
         self.ids = self.core.ids
@@ -144,7 +147,7 @@ class ServerNode:
         if not self.try_advance():
             raise AssertionError("advance_late: commands still missing")
 
-    def latency_summary(self) -> dict:
+    def latency_summary(self) -> dict[str, Any]:
         """Per server <-> agent link: wall time from Sensing(k) published to Command(k)
         received [ms], p50 and p99 (the round trip, the agent's step and its wait for its
         neighbours included); and the late commands of the wall-clock mode."""
@@ -239,7 +242,9 @@ class ServerNode:
         return out
 
 
-def _expected_sizes(scenario) -> tuple[dict[int, dict[str, int]], dict[int, dict[str, int]]]:
+def _expected_sizes(
+    scenario: Scenario,
+) -> tuple[dict[int, dict[str, int]], dict[int, dict[str, int]]]:
     """Per robot, the array sizes of its Command and of its Final."""
     n_pose = scenario.n * POSE
     m = scenario.J_sigma.shape[0]

@@ -14,13 +14,15 @@ wall time from publishing Sensing(k) to receiving Command(k) (p50, p99).
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 from coop.core.errors import CoopError, LockstepTimeout
 from coop.scenario.scenarios import Scenario
 from coop.wire import keys
 from coop.wire.messages import SERVER_ID, Control, Final
+from coop.wire.transport import Inbox
 from coop.wire.zenoh_transport import ZenohSettings, ZenohTransport
 from physics_server.node import ServerNode, StepSink
 from physics_server.pacer import Pacer
@@ -32,7 +34,7 @@ WAIT_SLICE = 0.05  # [s] longest uninterrupted wait (liveliness changes wake it 
 
 @dataclass
 class ServerResult:
-    summary: dict
+    summary: dict[str, Any]
     error: str | None = None
     node: ServerNode | None = field(default=None, repr=False)
 
@@ -170,7 +172,13 @@ def _start_barrier(
 
 
 def _collect_finals(
-    transport: ZenohTransport, finals, ids, run: str, k: int, timeout: float, node: ServerNode
+    transport: ZenohTransport,
+    finals: Mapping[int, Inbox],
+    ids: tuple[int, ...],
+    run: str,
+    k: int,
+    timeout: float,
+    node: ServerNode,
 ) -> dict[int, Final]:
     got: dict[int, Final] = {}
     finish = Control(sender=SERVER_ID, step=k, command="finish").encode()

@@ -6,6 +6,7 @@ drop counts from the server node and the agents' Final messages.
 from __future__ import annotations
 
 from collections import Counter
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -14,8 +15,11 @@ from coop.wire.messages import DROP_REASONS, Final, drop_report
 from physics_server.metrics import state_hash
 from physics_server.node import ServerNode
 
+if TYPE_CHECKING:
+    from coop.scenario.scenarios import Scenario
 
-def base_summary(scenario, steps: int, wall_s: float) -> dict:
+
+def base_summary(scenario: Scenario, steps: int, wall_s: float) -> dict[str, Any]:
     opts = scenario.options
     return {
         "scenario": opts.scenario,
@@ -33,7 +37,9 @@ def base_summary(scenario, steps: int, wall_s: float) -> dict:
     }
 
 
-def finish_summary(server: ServerNode, wall: float, finals: dict[int, Final] | None) -> dict:
+def finish_summary(
+    server: ServerNode, wall: float, finals: dict[int, Final] | None
+) -> dict[str, Any]:
     """The run's summary (the `--json` object), the same keys in-process and distributed.
     Without `finals` (a run that ended on a fault) there is no state hash."""
     scenario = server.scenario
@@ -55,7 +61,7 @@ def finish_summary(server: ServerNode, wall: float, finals: dict[int, Final] | N
     ordered = [finals[i] for i in server.ids]
     summary["agent_step_us_median"] = float(np.median([f.step_us_median for f in ordered]))
     summary["agent_step_us_p99"] = float(max(f.step_us_p99 for f in ordered))
-    agents_dropped = Counter()
+    agents_dropped: Counter[str] = Counter()
     for f in ordered:
         agents_dropped.update(drop_report(f.dropped))
     # the estimates (or sensing) an agent got claiming a sender other than the key's owner
@@ -66,15 +72,15 @@ def finish_summary(server: ServerNode, wall: float, finals: dict[int, Final] | N
     return summary
 
 
-def _add_drop_summary(summary: dict, dropped: Counter) -> None:
+def _add_drop_summary(summary: dict[str, Any], dropped: Counter[str]) -> None:
     """The messages dropped, in total and per reason (every reason of DROP_REASONS)."""
     summary["messages_dropped_invalid"] = sum(dropped.values())
     summary["messages_dropped_by_reason"] = {r: dropped[r] for r in DROP_REASONS}
 
 
-def _server_link_summary(server: ServerNode) -> dict:
+def _server_link_summary(server: ServerNode) -> dict[str, Any]:
     """The sensing and command links, as the server saw them (both modes alike)."""
-    out = {}
+    out: dict[str, Any] = {}
     for channel, links in (("sensing", server.sensing_links), ("command", server.command_links)):
         stats = [links[i].stats for i in server.ids]
         out[f"{channel}_dropped"] = sum(s.dropped for s in stats)
@@ -84,11 +90,11 @@ def _server_link_summary(server: ServerNode) -> dict:
     return out
 
 
-def link_summary(scenario, finals: list[Final]) -> dict:
+def link_summary(scenario: Scenario, finals: list[Final]) -> dict[str, Any]:
     """Per directed estimate link j->i: delivered / dropped / stale counts and the mean and max
     age [steps] of the estimates i used; and the totals over the team. From the agents'
     Final messages, so that in-process and distributed runs report the same numbers."""
-    links: dict[str, dict] = {}
+    links: dict[str, dict[str, float]] = {}
     stats_all: list[LinkStats] = []
     width = len(LinkStats().as_array())
     for f in finals:

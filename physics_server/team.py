@@ -20,6 +20,7 @@ from __future__ import annotations
 import sys
 import time
 from dataclasses import dataclass
+from typing import Any
 
 from coop.core.errors import ConfigError, CoopError, SchemaError
 from coop.wire import keys
@@ -41,7 +42,7 @@ class _Hold:
     reason: str
     to_step: int | None = None  # the step from which the agent's commands count again
 
-    def report(self) -> dict:
+    def report(self) -> dict[str, Any]:
         return {
             "agent": self.agent,
             "from_step": self.from_step,
@@ -70,6 +71,7 @@ class Team:
         self._readies = {i: transport.subscribe(keys.ready_key(run, i)) for i in node.ids}
         self._faults = {i: transport.subscribe(keys.fault_key(run, i)) for i in node.ids}
         self.holds: list[_Hold] = []
+        self._ready: set[int] = set()  # agents whose Ready (step -1) came, not yet taken
 
     def on_liveliness(self, key: str, is_alive: bool) -> None:
         """A liveliness token of the run appeared (`is_alive`) or vanished."""
@@ -81,7 +83,8 @@ class Team:
         self.alive[agent_id] = is_alive
 
     def lose_faulted(self) -> None:
-        """Every agent newly lost (faults()) is lost by the policy."""
+        """Every agent newly lost (faults()) is lost by the policy; heartbeats are noted."""
+        self.poll_ready_keys()
         for agent, why in self.faults():
             self.lose(agent, why)
 
@@ -105,16 +108,29 @@ class Team:
                 first.setdefault(i, why)
         return list(first.items())
 
-    def ready_senders(self) -> set[int]:
-        """The agents whose valid Ready arrived since the last call (bad ones counted)."""
-        ready = set()
+    def poll_ready_keys(self) -> None:
+        """Drain the ready keys (bad messages counted). A Ready of step -1 says that its agent
+        is ready (the start barrier, a rejoin); one of a step >= 0 is the heartbeat of a running
+        agent that has waited a while for its neighbours (agents.process): it is alive, which
+        tells it from a hung one in wall-clock mode."""
         for i, inbox in self._readies.items():
             for payload in inbox.drain():
                 try:
-                    if Ready.decode(payload).sender == i:
-                        ready.add(i)
+                    msg = Ready.decode(payload)
                 except SchemaError as exc:
                     self.node.dropped[exc.reason] += 1
+                    continue
+                if msg.sender != i:
+                    continue
+                if msg.step < 0:
+                    self._ready.add(i)
+                else:
+                    self.node.last_heard[i] = time.perf_counter()
+
+    def ready_senders(self) -> set[int]:
+        """The agents whose valid Ready (step -1) arrived since the last call."""
+        self.poll_ready_keys()
+        ready, self._ready = self._ready, set()
         return ready
 
     def lose(self, agent: int, reason: str) -> None:
@@ -171,7 +187,9 @@ class Team:
     def lose_hung(self, deadline: float) -> bool:
         """Wall-clock mode, at the end of a step's slot: a late agent is not lost, but one
         silent for longer than `deadline` is (hung). Agents wait for each other, so only the one
-        silent longest stopped first. True if it was lost."""
+        silent longest stopped first; the others, waiting for it, send heartbeats
+        (poll_ready_keys). True if it was lost."""
+        self.poll_ready_keys()
         now = time.perf_counter()
         silent = {i: now - self.node.last_heard.get(i, now) for i in self.node.missing()}
         if not silent:

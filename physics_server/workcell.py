@@ -75,7 +75,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import mujoco
 import numpy as np
@@ -116,7 +116,7 @@ def robot_prefix(agent_id: int) -> str:
 # Configuration
 
 
-def _check(cond: bool, msg: str) -> None:
+def _check(cond: bool | np.bool_, msg: str) -> None:
     if not cond:
         raise ConfigError(msg)
 
@@ -986,14 +986,18 @@ def measure_weld_stiffness(cell: WorkCell, probe: StiffnessProbe | None = None) 
     n_steps = int(round(probe.settle_time / cell.timestep))
     xfrc = cell.data.xfrc_applied[cell.model.body(BOX_BODY).id]
 
-    def settle(wrench: np.ndarray) -> dict:
+    def settle(wrench: np.ndarray) -> dict[str | int, Any]:
+        """The box's offset from the tools' mean ("box_rel") and, per robot id, its weld's
+        (error, reaction force, torque at the weld), once settled under `wrench`."""
         xfrc[:] = wrench
         for _ in range(n_steps):
             for a in ids:
                 cell.apply_torques(a, hold_torques(cell, a, q_hold[a], probe.hold_omega))
             cell.step()
         com = cell.box_state().pos
-        out = {"box_rel": com - np.mean([cell.tool_pose(a).pos for a in ids], axis=0)}
+        out: dict[str | int, Any] = {
+            "box_rel": com - np.mean([cell.tool_pose(a).pos for a in ids], axis=0)
+        }
         for a in ids:
             box_pt, _ = cell.weld_points(a)
             reaction = cell.weld_reaction(a)

@@ -292,7 +292,7 @@ def run(
             server = procs.start(
                 "server",
                 "server",
-                _cli() + ["server", *common, "--json", "--realtime", str(realtime)],
+                _cli() + ["server", *common, "--json", "--no-record", "--realtime", str(realtime)],
                 stdout=subprocess.PIPE,
             )
             for i in ids:

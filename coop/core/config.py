@@ -6,7 +6,8 @@ from __future__ import annotations
 import re
 import types
 import typing
-from typing import Any
+from collections.abc import Mapping
+from typing import Any, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -71,7 +72,10 @@ class NoiseConfig(_Frozen):
     wrench_sd: float = Field(0.2, ge=0, description="force/torque readings [N, N m]")
 
 
-def validated(model: type[BaseModel], data: dict, where: str) -> BaseModel:
+_Model = TypeVar("_Model", bound=BaseModel)
+
+
+def validated(model: type[_Model], data: Mapping[str, Any], where: str) -> _Model:
     """Build `model` from `data`, turning pydantic's report into a one-line ConfigError."""
     try:
         return model.model_validate(data)

@@ -1,11 +1,17 @@
 """The project's exceptions: one root, one subclass per concern. Messages name what is wrong and,
 where there is a finite set of valid choices, list them."""
 
+from __future__ import annotations
+
+from typing import Any
+
 
 class CoopError(Exception):
-    """Root of every error this project raises on purpose."""
+    """Root of every error this project raises on purpose. `summary`: the summary (the `--json`
+    object) of the run up to the error, where a run that failed attaches it (coop.run)."""
 
     exit_code = 1
+    summary: dict[str, Any] | None = None
 
 
 class ConfigError(CoopError):

@@ -29,6 +29,7 @@ import functools
 import site
 import sys
 import xml.etree.ElementTree as ET
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -162,7 +163,7 @@ def get_robot_type(name: str) -> RobotType:
         raise RobotModelError(f"unknown robot type '{name}' (valid: {valid})") from None
 
 
-def _fmt(values) -> str:
+def _fmt(values: Iterable[float]) -> str:
     return " ".join(repr(float(v)) for v in values)
 
 
@@ -191,7 +192,7 @@ def _add_link(
         inertial = ET.SubElement(link, "inertial")
         ET.SubElement(inertial, "origin", xyz=_fmt(geom_xyz), rpy="0 0 0")
         ET.SubElement(inertial, "mass", value=repr(mass))
-        ET.SubElement(inertial, "inertia", **_box_inertia(mass, size))
+        ET.SubElement(inertial, "inertia", _box_inertia(mass, size))
         collision = ET.SubElement(link, "collision")
         ET.SubElement(collision, "origin", xyz=_fmt(geom_xyz), rpy="0 0 0")
         geometry = ET.SubElement(collision, "geometry")
@@ -204,10 +205,10 @@ def _add_joint(
     kind: str,
     parent: str,
     child: str,
-    xyz=(0.0, 0.0, 0.0),
-    rpy=(0.0, 0.0, 0.0),
-    axis=None,
-    limit=None,
+    xyz: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    rpy: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    axis: tuple[float, float, float] | None = None,
+    limit: tuple[float, float, float, float] | None = None,  # lower, upper, effort, velocity
     damping: float | None = None,
 ) -> None:
     joint = ET.SubElement(root, "joint", name=name, type=kind)
@@ -307,7 +308,13 @@ def _generate_urdf(rt: RobotType) -> str:
                     mesh.set("filename", str(data_dir / fn[len(prefix) :]))
             robot.append(el)
         elif el.tag == "joint":
-            if {el.find("child").get("link"), el.find("parent").get("link")} & dropped:
+            child, parent = el.find("child"), el.find("parent")
+            if child is None or parent is None:
+                raise RobotModelError(
+                    f"robot type '{rt.name}': joint '{el.get('name')}' of {path} has no "
+                    "parent or child link"
+                )
+            if {child.get("link"), parent.get("link")} & dropped:
                 continue
             name = el.get("name")
             if name in rt.fixed_joints:

@@ -27,7 +27,7 @@ def euler_zyx_from_matrix(R: np.ndarray, near: np.ndarray | None = None) -> np.n
     (r00, _, _), (r10, _, _), (r20, r21, r22) = np.asarray(R, dtype=float).tolist()
     phi = (math.atan2(r10, r00), math.atan2(-r20, math.hypot(r21, r22)), math.atan2(r21, r22))
     if near is not None:
-        phi = map(_unwrap, phi, np.asarray(near, dtype=float).tolist())
+        return np.array(list(map(_unwrap, phi, np.asarray(near, dtype=float).tolist())))
     return np.array(list(phi))
 
 

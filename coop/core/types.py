@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
+
+ControlMode = Literal["kinematic", "interaction"]  # pure kinematic control | interaction control
 
 
 @dataclass(frozen=True)

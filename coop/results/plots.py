@@ -16,10 +16,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from coop.core.robots import get_robot_type
+
+if TYPE_CHECKING:  # annotations only: matplotlib is imported when a figure is drawn
+    from matplotlib.axes import Axes
+
+    from coop.results.rundir import Run
 
 FORCE_AXES = ("x", "y", "z")
 REPORT_FILE = "report.md"
@@ -71,14 +77,14 @@ def _joint_units(robot: str) -> tuple[str, ...]:
     return tuple("N" if k < 2 else "N m" for k in range(len(rt.joint_names)))
 
 
-def has_impairments(run) -> bool:
+def has_impairments(run: Run) -> bool:
     """Whether any estimate arrived late or was lost. In lockstep every estimate used is one
     step old and none is lost."""
     age = run["link_used"] - run["link_sent"]
     return bool(np.any(age != 1) or np.any(run["link_dropped"] != 0))
 
 
-def figure_specs(run) -> list[FigureSpec]:
+def figure_specs(run: Run) -> list[FigureSpec]:
     """Every figure of `run` as data (see the module docstring)."""
     t = run.t
     ids = run.ids
@@ -279,7 +285,7 @@ def draw(
     return drawn
 
 
-def _log_limits(ax, panel: Panel) -> None:
+def _log_limits(ax: Axes, panel: Panel) -> None:
     """Keep exact zeros and round-off (1e-16 at a start on the reference) from stretching a
     log axis over ten decades of nothing."""
     ys = np.concatenate([np.asarray(s.y, float).ravel() for s in panel.series])
@@ -290,15 +296,15 @@ def _log_limits(ax, panel: Panel) -> None:
         ax.set_ylim(bottom / 1.5, top * 1.5)
 
 
-def _fit(ax, panel: Panel) -> str:
+def _fit(ax: Axes, panel: Panel) -> str:
     """Fit the y-axis to t >= fit_from when the earlier data reach TRANSIENT_RATIO times
     further; returns the note for the title ('' if not fitted)."""
-    late, early = [], []
+    late_parts, early_parts = [], []
     for s in panel.series:
         x, y = np.asarray(s.x), np.asarray(s.y, float)
-        late.append(y[x >= panel.fit_from])
-        early.append(y[x < panel.fit_from])
-    late, early = np.concatenate(late), np.concatenate(early)
+        late_parts.append(y[x >= panel.fit_from])
+        early_parts.append(y[x < panel.fit_from])
+    late, early = np.concatenate(late_parts), np.concatenate(early_parts)
     if late.size < 2 or early.size == 0:
         return ""
     lo, hi = float(late.min()), float(late.max())
@@ -319,7 +325,7 @@ class PlotResult:
     skipped: tuple[str, ...]
 
 
-def plot_run(run, out: Path | None = None, dpi: int = DPI) -> PlotResult:
+def plot_run(run: Run, out: Path | None = None, dpi: int = DPI) -> PlotResult:
     """Every figure of `run` under out/figures/ and out/report.md (out: the run directory)."""
     out = Path(out) if out is not None else run.path
     fig_dir = out / FIGURE_DIR
@@ -362,7 +368,7 @@ _KEY_NUMBERS = (
 )
 
 
-def _fmt(value) -> str:
+def _fmt(value: object) -> str:
     if value is None:
         return "-"
     if isinstance(value, float):
@@ -376,7 +382,7 @@ def _cell(text: str) -> str:
 
 
 def report_markdown(
-    run, figures: list[tuple[FigureSpec, Path]], skipped: tuple[str, ...] = ()
+    run: Run, figures: list[tuple[FigureSpec, Path]], skipped: tuple[str, ...] = ()
 ) -> str:
     """The index page: what the run was, its key numbers, every figure."""
     h = run.header

@@ -40,13 +40,21 @@ import os
 import struct
 import time
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, BinaryIO
 
 import msgpack
 import numpy as np
 
 from coop.core.errors import RecordError
+
+if TYPE_CHECKING:  # annotations only (the server loads this module to record)
+    from coop.scenario.scenarios import Scenario
+    from coop.wire.messages import Command
+    from physics_server.core import PhysicsCore
+    from physics_server.metrics import MetricsRecorder
 
 MAGIC = b"COOPREC1"
 FORMAT = "coop-record"
@@ -100,10 +108,10 @@ class RecordHeader:
     nv: tuple[int, ...]
     links: tuple[tuple[int, int], ...]  # (j, i): i uses j's estimate
     h_int_d: np.ndarray  # (N, 6) [N, N m]
-    impairments: dict | None
+    impairments: dict[str, Any] | None
     fields: tuple[FieldSpec, ...]
 
-    def to_msg(self) -> dict:
+    def to_msg(self) -> dict[str, Any]:
         return {
             "format": FORMAT,
             "version": VERSION,
@@ -147,14 +155,14 @@ class RecordHeader:
             raise RecordError(f"{where}: malformed record header ({exc})") from None
 
 
-def directed_links(scenario) -> tuple[tuple[int, int], ...]:
+def directed_links(scenario: Scenario) -> tuple[tuple[int, int], ...]:
     """Every (j, i) such that agent i uses agent j's estimate, i in topology order, j in i's
     neighbour order."""
     topo = scenario.topology
     return tuple((j, i) for i in topo.ids for j in topo.neighbours(i))
 
 
-def header_for(scenario, commands) -> RecordHeader:
+def header_for(scenario: Scenario, commands: Sequence[Command]) -> RecordHeader:
     """The header of a record of `scenario`, the team-field sizes taken from step 0's
     Commands (topology order). The field order is the writer's row layout: the vectors of
     one step first, then its scalars, then its integers."""
@@ -180,9 +188,6 @@ def header_for(scenario, commands) -> RecordHeader:
     fields += [FieldSpec(name, "<f8", ()) for name in _ERRORS]
     fields += [FieldSpec("k", "<i8", ())]
     fields += [FieldSpec(name, "<i8", (len(links),)) for name in _LINKS]
-    impairments = getattr(scenario, "impairments", None)
-    if impairments is not None and hasattr(impairments, "model_dump"):
-        impairments = impairments.model_dump(mode="json")
     return RecordHeader(
         scenario=opts.scenario,
         control=opts.control_mode,
@@ -192,7 +197,7 @@ def header_for(scenario, commands) -> RecordHeader:
         nv=nv,
         links=links,
         h_int_d=np.asarray(scenario.h_int_d, float),
-        impairments=impairments,
+        impairments=scenario.impairments.model_dump(mode="json"),
         fields=tuple(fields),
     )
 
@@ -222,14 +227,14 @@ class StepRecorder:
         self.fsync_interval = fsync_interval
         self.header: RecordHeader | None = None
         self.steps = 0  # steps written to the file
-        self._file = None
+        self._file: BinaryIO | None = None
         self._rows = 0
         self._k0 = 0
         self._t_flush = 0.0
         self._t_fsync = 0.0
 
     # -- writing ------------------------------------------------------------------------------
-    def _start(self, scenario, commands) -> None:
+    def _start(self, scenario: Scenario, commands: Sequence[Command]) -> None:
         self.header = header_for(scenario, commands)
         try:
             self._file = open(self.path, "xb")  # noqa: SIM115 (kept open for the whole run)
@@ -238,17 +243,17 @@ class StepRecorder:
         except OSError as exc:
             raise RecordError(f"cannot create {self.path}: {exc.strerror}") from None
         self._file.write(MAGIC + _frame(msgpack.packb(self.header.to_msg(), use_bin_type=True)))
-        self._columns: list[tuple[str, np.ndarray, slice]] = []  # field, buffer, its columns
+        layout: list[tuple[str, str, slice]] = []  # field, dtype kind, its columns
         widths = {"f": 0, "i": 0}
         for f in self.header.fields:
             kind = np.dtype(f.dtype).kind
             width = int(np.prod(f.shape, dtype=np.int64))
-            self._columns.append((f.name, kind, slice(widths[kind], widths[kind] + width)))
+            layout.append((f.name, kind, slice(widths[kind], widths[kind] + width)))
             widths[kind] += width
         self._f = np.empty((self.block_steps, widths["f"]), "<f8")
         self._i = np.empty((self.block_steps, widths["i"]), "<i8")
-        self._columns = [
-            (name, self._f if kind == "f" else self._i, cols) for name, kind, cols in self._columns
+        self._columns: list[tuple[str, np.ndarray, slice]] = [  # field, buffer, its columns
+            (name, self._f if kind == "f" else self._i, cols) for name, kind, cols in layout
         ]
         first_scalar = next(cols.start for name, _, cols in self._columns if name == "t")
         self._vec_cols = slice(0, first_scalar)
@@ -265,7 +270,15 @@ class StepRecorder:
         self._lost_before = np.zeros(self._n_links, np.int64)
         self._sync(force=True)
 
-    def record(self, k: int, commands, qs, qds, metrics, core) -> None:
+    def record(
+        self,
+        k: int,
+        commands: Sequence[Command],
+        qs: Sequence[np.ndarray],
+        qds: Sequence[np.ndarray],
+        metrics: MetricsRecorder,
+        core: PhysicsCore,
+    ) -> None:
         """Step k: the Commands of step k and the true q, q_dot (topology order), the metrics
         recorder (the error norms and true internal wrenches of step k), the physics core (the
         box pose). Called before the physics steps."""
@@ -275,7 +288,7 @@ class StepRecorder:
             self._start(core.scenario, commands)
             self._k0 = k
         r = self._rows
-        vectors = []
+        vectors: list[np.ndarray] = []
         for c, q, qd in zip(commands, qs, qds, strict=True):
             vectors += (q, qd, c.tau)
         vectors += [c.x_hat for c in commands]
@@ -319,7 +332,7 @@ class StepRecorder:
         if self._file is None or self._rows == 0:
             return
         n = self._rows
-        chunk = {"k0": self._k0 + self.steps, "n": n}
+        chunk: dict[str, int | bytes] = {"k0": self._k0 + self.steps, "n": n}
         for name, buf, cols in self._columns:
             chunk[name] = buf[:n, cols].tobytes()
         self._file.write(_frame(msgpack.packb(chunk, use_bin_type=True)))
@@ -328,6 +341,8 @@ class StepRecorder:
         self._sync()
 
     def _sync(self, force: bool = False) -> None:
+        if self._file is None:  # closed (or never opened): nothing to hand to the OS
+            return
         self._file.flush()
         now = time.monotonic()
         self._t_flush = now
@@ -346,7 +361,7 @@ class StepRecorder:
     def __enter__(self) -> StepRecorder:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
 
@@ -425,7 +440,7 @@ def _frames(data: bytes, offset: int) -> tuple[list[bytes], int]:
     return frames, offset
 
 
-def _unpack(payload: bytes, path: Path) -> dict:
+def _unpack(payload: bytes, path: Path) -> dict[str, Any]:
     try:
         msg = msgpack.unpackb(payload, raw=False)
     except Exception as exc:  # msgpack raises several unrelated types

@@ -24,12 +24,22 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from coop.core.errors import RecordError, RenderError
+
+if TYPE_CHECKING:  # annotations only: mujoco is imported after select_gl_backend, PIL on use
+    import mujoco
+    from PIL import Image
+
+    from coop.results.rundir import Run
+    from coop.scenario.scenarios import Scenario
 
 GL_BACKENDS = ("egl", "osmesa")  # headless OpenGL, in order of preference
 FORMATS = ("auto", "mp4", "gif")
@@ -93,7 +103,7 @@ def frame_steps(n_steps: int, dt: float, fps: float) -> np.ndarray:
     return np.minimum(np.rint(times / dt).astype(np.int64), n_steps - 1)
 
 
-def snapshot_instants(scenario, t_end: float) -> list[tuple[str, float]]:
+def snapshot_instants(scenario: Scenario, t_end: float) -> list[tuple[str, float]]:
     """(label, t [s]) of the four snapshots (module docstring), clamped to [0, t_end]."""
     grasps = [e.t for e in scenario.events if e.grasp]
     releases = [e.t for e in scenario.events if not e.grasp]
@@ -124,7 +134,7 @@ class RenderResult:
 class CellView:
     """The recorded scenario's work-cell and an offscreen renderer looking at it."""
 
-    def __init__(self, scenario, box_path: np.ndarray, width: int, height: int):
+    def __init__(self, scenario: Scenario, box_path: np.ndarray, width: int, height: int) -> None:
         """box_path: (n, 3) recorded box positions [m]."""
         import mujoco
 
@@ -151,7 +161,13 @@ class CellView:
         self.camera.elevation = CAMERA_ELEVATION
 
     @staticmethod
-    def _style(m, mujoco, box_geom: str, floor_geom: str, robot_prefix) -> None:
+    def _style(
+        m: mujoco.MjModel,
+        mujoco: ModuleType,
+        box_geom: str,
+        floor_geom: str,
+        robot_prefix: Callable[[int], str],
+    ) -> None:
         m.vis.headlight.ambient[:] = 0.45
         m.vis.headlight.diffuse[:] = 0.65
         m.vis.headlight.specular[:] = 0.15
@@ -172,7 +188,7 @@ class CellView:
                         m.geom_rgba[g, 3] = 1.0
                         break
 
-    def draw(self, run, step: int) -> np.ndarray:
+    def draw(self, run: Run, step: int) -> np.ndarray:
         """(height, width, 3) uint8 picture of recorded step `step`."""
         for i in run.ids:
             q = run.q[i][step]
@@ -188,7 +204,7 @@ class CellView:
         self.renderer.close()
 
 
-def _agent_ids(m) -> set[int]:
+def _agent_ids(m: mujoco.MjModel) -> set[int]:
     ids = set()
     for b in range(m.nbody):
         name = m.body(b).name
@@ -197,7 +213,7 @@ def _agent_ids(m) -> set[int]:
     return ids
 
 
-def _label(img: np.ndarray, text: str):
+def _label(img: np.ndarray, text: str) -> Image.Image:
     from PIL import Image, ImageDraw, ImageFont
 
     pic = Image.fromarray(img)
@@ -223,7 +239,7 @@ def _video_format(fmt: str) -> str:
 
 
 class _Mp4Writer:
-    def __init__(self, path: Path, size: tuple[int, int], fps: float):
+    def __init__(self, path: Path, size: tuple[int, int], fps: float) -> None:
         try:
             import imageio_ffmpeg
         except ImportError:
@@ -235,7 +251,7 @@ class _Mp4Writer:
         )
         self._gen.send(None)
 
-    def add(self, pic) -> None:
+    def add(self, pic: Image.Image) -> None:
         self._gen.send(np.ascontiguousarray(np.asarray(pic)).tobytes())
 
     def close(self) -> None:
@@ -243,11 +259,11 @@ class _Mp4Writer:
 
 
 class _GifWriter:
-    def __init__(self, path: Path, fps: float):
+    def __init__(self, path: Path, fps: float) -> None:
         self.path, self.fps = path, fps
-        self._frames = []  # palette images: 1 byte per pixel
+        self._frames: list[Image.Image] = []  # palette images: 1 byte per pixel
 
-    def add(self, pic) -> None:
+    def add(self, pic: Image.Image) -> None:
         from PIL import Image
 
         self._frames.append(pic.convert("P", palette=Image.Palette.ADAPTIVE, colors=255))
@@ -277,7 +293,7 @@ def _montage(paths: list[Path], out: Path) -> None:
 
 
 def render_run(
-    run,
+    run: Run,
     out: Path | None = None,
     fps: float = 30.0,
     width: int | None = None,

@@ -29,7 +29,7 @@ import yaml
 from coop.core.config import validated
 from coop.core.errors import RecordError
 from coop.results.record import PER_ROBOT, RECORD_FILE, RecordHeader, read_record
-from coop.scenario.scenarios import ScenarioOptions
+from coop.scenario.scenarios import Scenario, ScenarioOptions
 
 CONFIG_FILE = "config.yaml"
 TOPOLOGY_FILE = "topology.yaml"
@@ -63,7 +63,7 @@ def package_versions() -> dict[str, str | None]:
     return out
 
 
-def resolved_options(scenario) -> ScenarioOptions:
+def resolved_options(scenario: Scenario) -> ScenarioOptions:
     """The options of a built scenario with every default it resolved written out: duration,
     control mode, gains and impairments. (A scenario may choose gains the options leave unset,
     and an option written out counts as set when read back: written unresolved, the options
@@ -72,11 +72,10 @@ def resolved_options(scenario) -> ScenarioOptions:
     update = {
         "seconds": opts.duration,
         "control": opts.control_mode,
-        "gains": getattr(scenario, "gains", opts.gains),
-    }  # the scenario's, if it has them
-    # Impairments come from the options or else the topology file: write down which applied.
-    if "impairments" in type(opts).model_fields and getattr(scenario, "impairments", None):
-        update["impairments"] = scenario.impairments
+        "gains": scenario.gains,  # the options' gains with the scenario's defaults filled in
+        # Impairments come from the options or else the topology file: write down which applied.
+        "impairments": scenario.impairments,
+    }
     return opts.model_copy(update=update)
 
 

@@ -16,11 +16,13 @@ from __future__ import annotations
 import tempfile
 import threading
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import yaml
+from numpy.typing import ArrayLike
 
 from coop.core.config import NoiseConfig
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, build_scenario
@@ -94,7 +96,7 @@ def parse_status(text: str) -> dict[str, int]:
     return out
 
 
-def slope(x, y) -> float:
+def slope(x: ArrayLike, y: ArrayLike) -> float:
     """Least-squares slope dy/dx of the points (x, y); 0.0 with fewer than two distinct x."""
     x = np.asarray(x, dtype=float)
     y = np.asarray(y, dtype=float)
@@ -104,7 +106,9 @@ def slope(x, y) -> float:
     return float(dx.dot(y - y.mean()) / dx.dot(dx))
 
 
-def window_medians(t, values, window: float, t0: float | None = None) -> list[float]:
+def window_medians(
+    t: ArrayLike, values: ArrayLike, window: float, t0: float | None = None
+) -> list[float]:
     """Medians of `values` over consecutive windows [t0 + i w, t0 + (i + 1) w) of their times
     `t` (default t0: t[0]): complete windows only, so that the last is comparable with the
     first; a series shorter than one window gives one median over all of it, an empty one
@@ -121,7 +125,7 @@ def window_medians(t, values, window: float, t0: float | None = None) -> list[fl
     return [float(np.median(values[index == i])) for i in range(complete) if (index == i).any()]
 
 
-def step_windows(step_us, window: float = STEP_WINDOW) -> list[float]:
+def step_windows(step_us: ArrayLike, window: float = STEP_WINDOW) -> list[float]:
     """Window medians (window_medians) of per-step wall times [us], each step placed at its
     end, the running sum of the step times from 0: what a server can report from its own."""
     us = np.asarray(step_us, dtype=float)
@@ -181,7 +185,7 @@ def memory_figures(
     return out
 
 
-def series_bytes_per_step(arrays, steps: int) -> float:
+def series_bytes_per_step(arrays: Iterable[object], steps: int) -> float:
     """Bytes per step of the arrays among `arrays` whose first axis runs over the `steps`: the
     per-step series a process fills as it runs (np.zeros pages become resident when written)."""
     return (
@@ -231,7 +235,7 @@ class MemorySampler:
         self._thread.start()
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self._stop.set()
         self._thread.join()
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 from agents.controller import Agent
 from agents.node import AgentNode
@@ -15,18 +16,24 @@ from coop.core.errors import CoopError, LockstepTimeout
 from coop.scenario.scenarios import agent_config
 from coop.wire.transport import InMemoryTransport
 from physics_server.metrics import MetricsRecorder
-from physics_server.node import ServerNode
+from physics_server.node import ServerNode, StepSink
 from physics_server.summary import finish_summary
+
+if TYPE_CHECKING:
+    from coop.scenario.scenarios import Scenario
 
 
 @dataclass
 class RunResult:
-    summary: dict
+    summary: dict[str, Any]
     metrics: MetricsRecorder = field(repr=False)
 
 
 def run_inprocess(
-    scenario, progress: Callable[[int, int], None] | None = None, run: str = "local", recorder=None
+    scenario: Scenario,
+    progress: Callable[[int, int], None] | None = None,
+    run: str = "local",
+    recorder: StepSink | None = None,
 ) -> RunResult:
     """Run `scenario` in this process: one ServerNode and N AgentNodes over the in-memory
     transport, in lockstep. `recorder` (a coop.results.record.StepRecorder) gets every step."""

@@ -92,7 +92,8 @@ def run_distributed(
 ) -> dict:
     """Run `options` with one OS process per robot plus the physics server; return the summary
     (the same object as the in-process run's). Raises RunFailed on any fault. With
-    `record_dir`, the server writes the per-step record (coop.results.record) into it. `server_args`
+    `record_dir` (an existing run directory), the server writes the per-step record
+    (coop.results.record) into it; without, it records nothing. `server_args`
     go to `coop server` as they are (e.g. the agent-loss policy), `agent_args[i]` to agent i's.
 
     on_started({agent_id: pid}) is called once the processes exist (tests use it to inject
@@ -107,10 +108,16 @@ def run_distributed(
     pgid = None
     try:
         server_log = logdir / "server.log"
+        # The run directory is the caller's (it writes the summary): the server only records
+        # into it, and makes none of its own.
+        record = (
+            ["--record-dir", str(Path(record_dir).resolve())]
+            if record_dir is not None
+            else ["--no-record"]
+        )
         server = subprocess.Popen(
             _cli()
-            + ["server", *common, "--deadline", str(deadline), "--jsonl", *server_args]
-            + (["--record-dir", str(Path(record_dir).resolve())] if record_dir is not None else []),
+            + ["server", *common, "--deadline", str(deadline), "--jsonl", *record, *server_args],
             stdout=subprocess.PIPE,
             stderr=server_log.open("w"),
             stdin=subprocess.DEVNULL,
@@ -137,6 +144,7 @@ def run_distributed(
         if on_children is not None:
             on_children({c.name: c.proc.pid for c in children})
         summary, error = None, None
+        assert server.stdout is not None  # stdout=PIPE
         for line in server.stdout:
             try:
                 event = json.loads(line)

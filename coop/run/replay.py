@@ -78,6 +78,7 @@ def replay_run(run: Run, progress: Callable[[int, int], None] | None = None) -> 
         recorded_hash=recorded_hash,
         replayed_hash=replayed_hash,
         compared_steps=n,
-        first_difference=None if step < 0 else (int(run["k"][step]), field),
+        # field is None exactly when no step differs (step < 0)
+        first_difference=None if step < 0 or field is None else (int(run["k"][step]), field),
         version_changes=changes,
     )

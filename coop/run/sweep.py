@@ -14,17 +14,20 @@ import csv
 import json
 import math
 import multiprocessing
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
 from coop.core.errors import ConfigError, CoopError
 from coop.scenario.experiment import Experiment, Point
 from coop.scenario.scenarios import ScenarioOptions
+
+if TYPE_CHECKING:
+    from physics_server.node import StepSink
 
 MODES = ("inprocess", "distributed")
 # Scalars of the summary that go into the results table, in this order.
@@ -72,9 +75,9 @@ def run_options(
     *,
     port_start: int = PORT_BASE,
     progress: Callable[[int, int], None] | None = None,
-    recorder=None,
+    recorder: StepSink | None = None,
     record_dir: Path | None = None,
-) -> dict:
+) -> dict[str, Any]:
     """One run of `options`; its summary."""
     if mode == "inprocess":
         from coop.run.inprocess import run_inprocess
@@ -91,7 +94,7 @@ def run_options(
     raise ConfigError(f"unknown mode '{mode}' (valid: {', '.join(MODES)})")
 
 
-def _worker(options_json: str, mode: str, port_start: int) -> dict:
+def _worker(options_json: str, mode: str, port_start: int) -> dict[str, Any]:
     """A sweep point in a worker process: its summary, or {'error': ...}."""
     from coop.core.config import validated
 
@@ -107,8 +110,8 @@ def _worker(options_json: str, mode: str, port_start: int) -> dict:
 @dataclass
 class SweepResult:
     experiment: Experiment
-    rows: list[dict]  # one per point, in point order
-    summaries: list[dict]
+    rows: list[dict[str, Any]]  # one per point, in point order
+    summaries: list[dict[str, Any]]
 
 
 def run_sweep(
@@ -129,7 +132,7 @@ def run_sweep(
         raise ConfigError("--jobs must be >= 1")
     points = experiment.points()
     specs = [p.options.model_dump_json(exclude_unset=True) for p in points]
-    summaries: list[dict | None] = [None] * len(points)
+    summaries: list[dict[str, Any] | None] = [None] * len(points)
     for index, summary in _read_journal(journal, specs, mode).items():
         summaries[index] = summary
     todo = [p for p in points if summaries[p.index] is None]
@@ -137,10 +140,15 @@ def run_sweep(
     if progress is not None:
         progress(done, len(points))
     if not todo:
-        return SweepResult(experiment, _rows(experiment, points, summaries), summaries)
+        return _result(experiment, points, summaries)
     ctx = multiprocessing.get_context("spawn")
     log = journal.open("a") if journal is not None else None
-    if log is not None and log.tell() and not journal.read_bytes().endswith(b"\n"):
+    if (
+        log is not None
+        and journal is not None
+        and log.tell()
+        and not journal.read_bytes().endswith(b"\n")
+    ):
         log.write("\n")  # end a torn last line so the next entry stands alone
     try:
         with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx) as pool:
@@ -177,11 +185,16 @@ def run_sweep(
     finally:
         if log is not None:
             log.close()
-    return SweepResult(experiment, _rows(experiment, points, summaries), summaries)
+    return _result(experiment, points, summaries)
 
 
-def _rows(experiment: Experiment, points: list[Point], summaries: list) -> list[dict]:
-    return [result_row(experiment, p, s) for p, s in zip(points, summaries, strict=True)]
+def _result(
+    experiment: Experiment, points: list[Point], summaries: list[dict[str, Any] | None]
+) -> SweepResult:
+    """The result of a sweep whose every point has its summary."""
+    done = cast(list[dict[str, Any]], summaries)  # no None left: every point has run
+    rows = [result_row(experiment, p, s) for p, s in zip(points, done, strict=True)]
+    return SweepResult(experiment, rows, done)
 
 
 def _read_journal(journal: Path | None, specs: list[str], mode: str) -> dict[int, dict]:
@@ -230,7 +243,9 @@ def write_csv(rows: list[dict], path: Path) -> Path:
     return path
 
 
-def grid_means(rows: list[dict], axes: tuple[str, ...], key: str):
+def grid_means(
+    rows: list[dict[str, Any]], axes: tuple[str, ...], key: str
+) -> tuple[list[Any], list[Any], np.ndarray, np.ndarray]:
     """(y values, x values, (ny, nx) mean of `key` over seeds and any further axes; NaN where
     no run gave a finite value, and the fraction of runs that gave one). y = axes[0], x =
     axes[1] (a single axis: one row)."""
@@ -250,7 +265,7 @@ def grid_means(rows: list[dict], axes: tuple[str, ...], key: str):
     return ys, xs, mean, finite
 
 
-def _unique(values) -> list:
+def _unique(values: Iterable[Any]) -> list[Any]:
     out = []
     for v in values:
         if v not in out:

@@ -65,7 +65,7 @@ class Point:
 class Experiment:
     name: str
     source: str
-    base: dict  # the option mapping, topology resolved, before seed and sweep values
+    base: dict[str, Any]  # the option mapping, topology resolved, before seed and sweep values
     seeds: tuple[int, ...]
     sweep: tuple[tuple[str, tuple[Any, ...]], ...]
     description: str = ""
@@ -90,7 +90,7 @@ class Experiment:
     def points(self) -> list[Point]:
         """The grid of the sweep (axes in file order, the last varying fastest) x seeds."""
         grid = itertools.product(*(values for _, values in self.sweep)) if self.sweep else [()]
-        out = []
+        out: list[Point] = []
         for combo in grid:
             values = dict(zip(self.axes, combo, strict=True))
             for seed in self.seeds:

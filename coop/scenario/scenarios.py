@@ -30,18 +30,20 @@ at both ends), as the paper requires sigma_d three times differentiable.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal, Self
 
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
 from agents import tasks
 from agents.controller import AgentConfig
-from coop.core.config import Gains, NoiseConfig, _Frozen
+from coop.core.config import Gains, NoiseConfig, _Frozen, validated
 from coop.core.errors import ConfigError
 from coop.core.rotations import euler_zyx_from_matrix, unwrap_near
+from coop.core.types import ControlMode
 from coop.scenario.layout import BoxGeometry, Layout, plan_layout, tool_euler_reference
 from coop.scenario.topology import Topology, load_topology
 from coop.wire.impairments import NO_IMPAIRMENTS, ImpairmentConfig
@@ -141,7 +143,7 @@ class ScenarioOptions(_Frozen):
 
     @field_validator("h_int_d", mode="before")
     @classmethod
-    def _wrench_numbers(cls, value):
+    def _wrench_numbers(cls, value: Any) -> Any:
         if isinstance(value, dict):
             for agent_id, wrench in value.items():
                 if isinstance(wrench, list | tuple) and any(isinstance(v, bool) for v in wrench):
@@ -151,7 +153,7 @@ class ScenarioOptions(_Frozen):
         return value
 
     @model_validator(mode="after")
-    def _whole_periods(self):
+    def _whole_periods(self) -> Self:
         if self.physics_dt is not None:
             ratio = self.dt / self.physics_dt
             if ratio < 1 - PERIOD_TOL or abs(ratio - round(ratio)) > PERIOD_TOL * ratio:
@@ -188,7 +190,7 @@ class ScenarioOptions(_Frozen):
         return 25.0 if self.scenario == "case1" else 20.0
 
     @property
-    def control_mode(self) -> str:
+    def control_mode(self) -> ControlMode:
         if self.control is not None:
             return self.control
         return "kinematic" if self.scenario == "case1" else "interaction"
@@ -196,6 +198,48 @@ class ScenarioOptions(_Frozen):
     @property
     def steps(self) -> int:
         return int(round(self.duration / self.dt))
+
+
+def options_from_args(
+    scenario: str | None,
+    topology: Path | None = None,
+    seconds: float | None = None,
+    control: str | None = None,
+    noise: bool = True,
+    seed: int = 0,
+    geometry_error: float = 0.0,
+    options_json: str | None = None,
+) -> ScenarioOptions:
+    """The options of a command line (`coop simulate`, `run`, `server`, `agent`), validated;
+    None leaves an option at its default. `options_json` (what the launcher hands its
+    processes: ScenarioOptions as JSON) replaces all the others.
+
+    Raises:
+        ConfigError: an unknown scenario, or a field out of range (named), or bad JSON.
+    """
+    if options_json is not None:
+        try:
+            data = json.loads(options_json)
+        except json.JSONDecodeError as exc:
+            raise ConfigError(
+                f"--options-json: not JSON: {exc.msg} at line {exc.lineno} column {exc.colno}"
+            ) from None
+        return validated(ScenarioOptions, data, "options")
+    if scenario not in SCENARIOS:
+        raise ConfigError(f"unknown scenario '{scenario}' (valid: {', '.join(SCENARIOS)})")
+    data = {
+        "scenario": scenario,
+        "noise": NoiseConfig(enabled=noise).model_dump(),
+        "seed": seed,
+        "geometry_error": geometry_error,
+    }
+    if topology is not None:
+        data["topology"] = str(topology.resolve())
+    if seconds is not None:
+        data["seconds"] = seconds
+    if control is not None:
+        data["control"] = control
+    return validated(ScenarioOptions, data, "options")
 
 
 @dataclass(frozen=True)
@@ -362,19 +406,19 @@ def _case1(options: ScenarioOptions, topology: Topology, layout: Layout) -> Scen
         [_x_of(r.p_start, r.R_grasp, phi_ref[k]) for k, r in enumerate(layout.robots)]
     )
     half_x = layout.box.size[0] / 2
-    x_grasp_planned = []
+    grasp_rows = []
     for k, r in enumerate(layout.robots):
         p = r.p_grasp.copy()
         if abs(abs(p[0] - layout.box.center[0]) - half_x) < 1e-9:  # on an x face
             p[0] += np.sign(p[0] - layout.box.center[0]) * options.geometry_error / 2
-        x_grasp_planned.append(_x_of(p, r.R_grasp, phi_ref[k]))
-    x_grasp_planned = np.array(x_grasp_planned)
+        grasp_rows.append(_x_of(p, r.R_grasp, phi_ref[k]))
+    x_grasp_planned = np.array(grasp_rows)
     J_sigma = tasks.stacked(tasks.centroid(n), tasks.relative(n))
     sigma_start = J_sigma @ x_start.ravel()
     sigma_grasp = J_sigma @ x_grasp_planned.ravel()
     m = J_sigma.shape[0]
 
-    def centroid_step(dp) -> np.ndarray:
+    def centroid_step(dp: list[float]) -> np.ndarray:
         d = np.zeros(m)
         d[:3] = dp
         return d

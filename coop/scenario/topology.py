@@ -24,13 +24,16 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
 
 from coop.core.errors import TopologyError
 from coop.scenario.files import read_yaml_file
+
+if TYPE_CHECKING:  # imported where a file has an impairments block (pydantic)
+    from coop.wire.impairments import ImpairmentConfig
 
 FloatArray = NDArray[np.float64]
 
@@ -72,7 +75,7 @@ class Topology:
     agents: tuple[AgentSpec, ...]
     edges: tuple[tuple[int, int], ...]
     source: str = "<memory>"
-    impairments: Any = None  # coop.wire.impairments.ImpairmentConfig | None
+    impairments: ImpairmentConfig | None = None
 
     @property
     def n(self) -> int:
@@ -141,7 +144,7 @@ class Topology:
 def spectrum(topology: Topology) -> FloatArray:
     """Laplacian eigenvalues in ascending order; [0] = 0 and [1] > 0 (the Fiedler value) if
     the graph is connected."""
-    return np.linalg.eigvalsh(topology.laplacian())
+    return cast(FloatArray, np.linalg.eigvalsh(topology.laplacian()))  # float64 (stub: any)
 
 
 def load_topology(path: str | Path) -> Topology:
@@ -237,7 +240,9 @@ def _parse_agents(raw: Any, source: str) -> tuple[AgentSpec, ...]:
     return tuple(agents)
 
 
-def _parse_impairments(raw: Any, edges: tuple[tuple[int, int], ...], source: str):
+def _parse_impairments(
+    raw: Any, edges: tuple[tuple[int, int], ...], source: str
+) -> ImpairmentConfig:
     from coop.core.config import validated
     from coop.core.errors import ConfigError
     from coop.wire.impairments import ImpairmentConfig

@@ -23,7 +23,7 @@ import secrets
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 from coop.core.errors import ConfigError
 from coop.wire import keys
@@ -33,7 +33,6 @@ SERVER_USER = "server"
 MONITOR_USER = "monitor"  # may only look at liveliness tokens (`coop health`)
 PASSWORD_BYTES = 18  # of randomness per generated password (24 URL-safe characters)
 _USER_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
-
 
 
 class Topology(Protocol):
@@ -104,7 +103,9 @@ def users(topology: Topology) -> tuple[str, ...]:
     return (SERVER_USER, *(agent_user(i) for i in topology.ids), MONITOR_USER)
 
 
-def _rule(rule_id: str, flow: str, messages: Sequence[str], key_exprs: Sequence[str]) -> dict:
+def _rule(
+    rule_id: str, flow: str, messages: Sequence[str], key_exprs: Sequence[str]
+) -> dict[str, Any]:
     return {
         "id": rule_id,
         "permission": "allow",
@@ -114,7 +115,7 @@ def _rule(rule_id: str, flow: str, messages: Sequence[str], key_exprs: Sequence[
     }
 
 
-def _rules(grant: Grant) -> list[dict]:
+def _rules(grant: Grant) -> list[dict[str, Any]]:
     """One grant as allow rules. A publisher must also see its subscribers' declarations
     (egress declare_subscriber), else it never matches and its client never sends."""
     u = grant.user
@@ -144,7 +145,7 @@ def _rules(grant: Grant) -> list[dict]:
     return rules
 
 
-def access_control(topology: Topology, run: str) -> dict:
+def access_control(topology: Topology, run: str) -> dict[str, Any]:
     """The `access_control` section of the router's Zenoh config: deny by default, one subject
     per user name, one policy per subject."""
     all_grants = grants(topology, run)
@@ -163,7 +164,7 @@ def access_control(topology: Topology, run: str) -> dict:
 
 def router_config(
     topology: Topology, run: str, credentials_file: str | Path, listen: Sequence[str]
-) -> dict:
+) -> dict[str, Any]:
     """A whole Zenoh router config (for `coop router`, or `zenohd -c`): the listen endpoints,
     no scouting, usrpwd authentication against `credentials_file`, the access control."""
     return {

@@ -29,8 +29,9 @@ numbers (the messages lost at loss 0.1 are a subset of those lost at 0.2).
 from __future__ import annotations
 
 import heapq
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Self
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -53,7 +54,7 @@ class UniformDelay(_Frozen):
     high: int = Field(ge=0, description="[steps], inclusive")
 
     @model_validator(mode="after")
-    def _ordered(self):
+    def _ordered(self) -> Self:
         if self.high < self.low:
             raise ValueError(f"high ({self.high}) must be >= low ({self.low})")
         return self
@@ -69,7 +70,7 @@ class GeometricDelay(_Frozen):
     max: int = Field(100, ge=0, description="cap on d [steps]")
 
     @model_validator(mode="after")
-    def _capped(self):
+    def _capped(self) -> Self:
         if self.max < self.base:
             raise ValueError(f"max ({self.max}) must be >= base ({self.base})")
         return self
@@ -100,7 +101,7 @@ class LinkConfig(_Frozen):
     burst: GilbertElliott | None = None
 
     @model_validator(mode="after")
-    def _one_loss_model(self):
+    def _one_loss_model(self) -> Self:
         if isinstance(self.delay_steps, int) and self.delay_steps < 0:
             raise ValueError("delay_steps must be >= 0")
         if self.burst is not None and self.loss > 0:
@@ -126,7 +127,7 @@ class LinkOverride(_Frozen):
     burst: GilbertElliott | None = None
 
     @model_validator(mode="after")
-    def _one_loss_model(self):
+    def _one_loss_model(self) -> Self:
         if isinstance(self.delay_steps, int) and self.delay_steps < 0:
             raise ValueError("delay_steps must be >= 0")
         if self.burst is not None and self.loss:
@@ -155,8 +156,8 @@ class ImpairmentConfig(_Frozen):
     command: LinkConfig = LinkConfig()
 
     @model_validator(mode="after")
-    def _unique_links(self):
-        seen = set()
+    def _unique_links(self) -> Self:
+        seen: set[tuple[int, int]] = set()
         for k, o in enumerate(self.links):
             if (o.sender, o.receiver) in seen:
                 raise ValueError(f"links[{k}]: link {o.sender}->{o.receiver} given twice")
@@ -278,10 +279,10 @@ class LinkStats:
         )
 
     @classmethod
-    def from_array(cls, a) -> LinkStats:
+    def from_array(cls, a: Iterable[float]) -> LinkStats:
         return cls(*(int(v) for v in a))
 
-    def report(self) -> dict:
+    def report(self) -> dict[str, float]:
         return {
             "delivered": self.delivered,
             "dropped": self.dropped,
@@ -382,6 +383,8 @@ class HeldLink:
             self._contiguous += 1
         self._decided = first
         at = self.impairment.fate(first)
+        if at is None:  # unreachable: a link's first message is always delivered
+            raise ValueError(f"the first message ({first}) of a link was lost")
         self.stats.delivered += 1
         heapq.heappush(self._in_flight, (at, first, self._arrived.pop(first)))
         return first

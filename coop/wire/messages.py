@@ -19,9 +19,9 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass, field, fields
+from dataclasses import Field, dataclass, field, fields
 from functools import cache
-from typing import ClassVar
+from typing import Any, ClassVar, Self
 
 import msgpack
 import numpy as np
@@ -68,13 +68,15 @@ def _wire_name(raw: object) -> str:
 
 
 @cache
-def _schema(cls: type) -> tuple[tuple[str, tuple[type, ...] | None], ...]:
+def _schema(cls: type[_Message]) -> tuple[tuple[str, tuple[type, ...] | None], ...]:
     """Each field of message class `cls` in order, with the wire types its value may have
     (None: a float64 array). dataclasses.fields() costs ~1.5 us, too much for every message."""
     if hasattr(cls, "__post_init__"):  # decode does not call __init__
         raise TypeError(f"{cls.__name__}: a message class cannot have __post_init__")
     schema = tuple(
-        (f.name, None if f.name in cls.ARRAYS else _SCALAR_TYPES[f.type]) for f in fields(cls)
+        # f.type is the annotation's text (from __future__ import annotations)
+        (f.name, None if f.name in cls.ARRAYS else _SCALAR_TYPES[str(f.type)])
+        for f in fields(cls)
     )
     if tuple(name for name, types in schema if types is None) != cls.ARRAYS:
         raise TypeError(f"{cls.__name__}: ARRAYS must list its array fields in field order")
@@ -82,18 +84,26 @@ def _schema(cls: type) -> tuple[tuple[str, tuple[type, ...] | None], ...]:
 
 
 class _Message:
+    """Base of the message classes, each a frozen dataclass with at least these fields."""
+
     TYPE: ClassVar[str]
     ARRAYS: ClassVar[tuple[str, ...]] = ()
+    # Declarations for the type checker only (no class attributes): the fields every message
+    # has, and what @dataclass sets on each subclass (dataclasses.fields takes a dataclass).
+    __dataclass_fields__: ClassVar[dict[str, Field[Any]]]
+    sender: int
+    step: int
 
     def encode(self) -> bytes:
         body = {"v": SCHEMA_VERSION, "type": self.TYPE}
-        for name, scalar_types in _schema(type(self)):
+        # the ignore: mypy does not see a class as Hashable, for functools.cache (mypy#11470)
+        for name, scalar_types in _schema(type(self)):  # type: ignore[arg-type]
             value = getattr(self, name)
             body[name] = value if scalar_types else _pack_array(value)
         return msgpack.packb(body, use_bin_type=True)
 
     @classmethod
-    def decode(cls, payload: bytes):
+    def decode(cls, payload: object) -> Self:
         """The message in `payload`; SchemaError (with its `reason`) if it is malformed."""
         if type(payload) is not bytes and type(payload) is not bytearray:
             raise SchemaError(f"payload is a {type(payload).__name__}, not bytes", "undecodable")
@@ -118,7 +128,7 @@ class _Message:
             raise SchemaError(f"message type {body.get('type')!r}, expected '{cls.TYPE}'", "type")
         values = {}
         arrays = []  # the raw bytes of the array fields, in ARRAYS order
-        for name, scalar_types in _schema(cls):
+        for name, scalar_types in _schema(cls):  # type: ignore[arg-type]  # mypy#11470
             raw = body.get(name, _MISSING)
             if scalar_types is None:
                 if type(raw) is not bytes or len(raw) % 8:
@@ -274,7 +284,7 @@ def check_sizes(msg: _Message, sizes: dict[str, int]) -> None:
             )
 
 
-def drop_counts(counter: Counter) -> np.ndarray:
+def drop_counts(counter: Counter[str]) -> np.ndarray:
     """A drop counter ({reason: count}) as counts in DROP_REASONS order (the Final's field)."""
     unknown = set(counter) - set(DROP_REASONS)
     if unknown:

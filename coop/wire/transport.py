@@ -25,7 +25,7 @@ class Transport(Protocol):
 
 
 class _DequeInbox:
-    def __init__(self):
+    def __init__(self) -> None:
         self._q: deque[bytes] = deque()
 
     def push(self, payload: bytes) -> None:
@@ -40,7 +40,7 @@ class _DequeInbox:
 class InMemoryTransport:
     """A process-local pub/sub bus with exact key matching and FIFO delivery."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self._subs: dict[str, list[_DequeInbox]] = defaultdict(list)
 
     def publish(self, key: str, payload: bytes) -> None:

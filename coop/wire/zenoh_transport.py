@@ -114,6 +114,50 @@ def agent_settings(
     return ZenohSettings(listen=(endpoint(port + agent_id),), connect=connect)
 
 
+def settings_from_options(
+    role_settings: ZenohSettings,
+    connect: Sequence[str] | None,
+    listen: Sequence[str] | None,
+    config_file: str | os.PathLike[str] | None,
+    mode: str | None = None,
+) -> ZenohSettings:
+    """The settings a process's options ask for (`--connect`, `--listen`, `--zenoh-config`,
+    `--zenoh-mode`): explicit endpoints or a config file replace `role_settings`, the process's
+    place in the embedded loopback layout (server_settings, agent_settings).
+
+    A process that only connects (`--connect ROUTER`, no `--listen`) is a Zenoh client: a
+    router does not forward between the peers attached to it (they are meant to reach each
+    other directly), so peers behind one router never hear each other, while the router
+    routes everything for its clients. COOP_ZENOH_USER / COOP_ZENOH_PASSWORD authenticate the
+    process to a router with access control (`coop router --acl-from`); the embedded layout
+    has no router and ignores them.
+
+    Raises:
+        ConfigError: `mode` not peer or client, or a mode other than the layout's without
+            endpoints or a config file.
+    """
+    if mode is not None and mode not in ("peer", "client"):
+        raise ConfigError(f"--zenoh-mode '{mode}' (valid: peer, client)")
+    if connect or listen or config_file:
+        if mode is None:
+            mode = "client" if connect and not listen else "peer"
+        user, password = credentials_from_env()
+        return ZenohSettings(
+            mode=mode,
+            connect=tuple(connect or ()),
+            listen=tuple(listen or ()),
+            config_file=os.fspath(config_file) if config_file else None,
+            user=user,
+            password=password,
+        )
+    if mode is not None and mode != role_settings.mode:
+        raise ConfigError(
+            "--zenoh-mode needs --connect, --listen or --zenoh-config (the "
+            "embedded loopback layout is peer-to-peer)"
+        )
+    return role_settings
+
+
 def probe_liveliness(connect: Sequence[str], key: str | None, timeout: float) -> tuple[bool, str]:
     """Open a short-lived client session to the router(s) at `connect` and report
     (healthy, why): healthy when a router answers and, if `key` is given, at least one
@@ -156,7 +200,7 @@ def probe_liveliness(connect: Sequence[str], key: str | None, timeout: float) ->
 class _Inbox:
     """What one subscription has received and the process has not drained yet."""
 
-    _queue: deque = field(default_factory=deque)
+    _queue: deque[bytes] = field(default_factory=deque)
 
     def drain(self) -> list[bytes]:
         out = []
@@ -177,7 +221,7 @@ class ZenohTransport:
         except Exception as exc:
             raise ConfigError(f"cannot open a Zenoh session: {str(exc).splitlines()[0]}") from None
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self._subscribers: list[zenoh.Subscriber] = []
+        self._subscribers: list[zenoh.Subscriber[None]] = []  # callback subscribers
         self._tokens: list[zenoh.LivelinessToken] = []
         self._wake = threading.Event()
 
@@ -209,7 +253,8 @@ class ZenohTransport:
 
     def matched(self, key: str) -> bool:
         """Whether the publisher on `key` currently reaches at least one subscriber."""
-        return bool(self.publisher(key).matching_status.matching)
+        # zenoh 1.10's stub says matching_status is a bool; it is a MatchingStatus (measured)
+        return bool(self.publisher(key).matching_status.matching)  # type: ignore[attr-defined]
 
     def wait(self, timeout: float) -> bool:
         """Block until a message arrived since the last call (or `timeout` [s] passed)."""

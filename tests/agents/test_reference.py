@@ -214,6 +214,7 @@ def test_zeta_reference_and_state_helpers():
 SCENARIO_BANDS = [("case1", 3.0, 5e-3), ("case2", 5.0, 2e-3)]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario,settle,band", SCENARIO_BANDS)
 def test_default_gains_track_the_scenario_references(scenario, settle, band):
     """With each scenario's gains (its k1, coop/scenario/scenarios.py) and its own sigma_d on ring4

@@ -195,8 +195,7 @@ def test_credentials_are_generated_once_owner_only_and_checked(tmp_path):
 def test_credentials_reach_the_zenoh_config_only_for_a_router(monkeypatch):
     """From COOP_ZENOH_USER / COOP_ZENOH_PASSWORD with --connect; never in the embedded peer
     layout, whose links Zenoh refuses when one side sends credentials nobody checks."""
-    from cli import _zenoh_settings
-    from coop.wire.zenoh_transport import agent_settings
+    from coop.wire.zenoh_transport import agent_settings, settings_from_options
 
     config = ZenohSettings(mode="client", user="agent1", password="pw").to_config()
     assert json.loads(config.get_json("transport/auth/usrpwd/user")) == "agent1"
@@ -204,14 +203,14 @@ def test_credentials_reach_the_zenoh_config_only_for_a_router(monkeypatch):
     monkeypatch.setenv("COOP_ZENOH_USER", "agent2")
     monkeypatch.setenv("COOP_ZENOH_PASSWORD", "pw2")
     embedded = agent_settings(2, (1, 3))
-    routed = _zenoh_settings(embedded, ["tcp/127.0.0.1:7447"], None, None)
+    routed = settings_from_options(embedded, ["tcp/127.0.0.1:7447"], None, None)
     assert (routed.mode, routed.user, routed.password) == ("client", "agent2", "pw2")
     config = routed.to_config()
     assert json.loads(config.get_json("transport/auth/usrpwd/password")) == "pw2"
-    assert _zenoh_settings(embedded, None, None, None).user is None
+    assert settings_from_options(embedded, None, None, None).user is None
     monkeypatch.delenv("COOP_ZENOH_PASSWORD")
     with pytest.raises(ConfigError, match="both a user and a password"):
-        _zenoh_settings(embedded, ["tcp/127.0.0.1:7447"], None, None).to_config()
+        settings_from_options(embedded, ["tcp/127.0.0.1:7447"], None, None).to_config()
 
 
 def test_cli_router_prints_the_acl_and_rejects_acl_options_without_a_topology(tmp_path):
@@ -348,7 +347,7 @@ def test_a_run_through_the_acl_router_is_bit_identical_to_the_inprocess_run(acl_
         return {**os.environ, "COOP_ZENOH_USER": user, "COOP_ZENOH_PASSWORD": creds[user]}
 
     server = subprocess.Popen(
-        [sys.executable, "-m", "cli", "server", *common, "--jsonl"],
+        [sys.executable, "-m", "cli", "server", *common, "--jsonl", "--no-record"],
         stdout=subprocess.PIPE,
         stderr=(tmp_path / "server.log").open("w"),
         stdin=subprocess.DEVNULL,

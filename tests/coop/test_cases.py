@@ -138,6 +138,7 @@ NOISY_BOUND = {
 }
 
 
+@pytest.mark.slow
 def test_same_seed_same_run_exactly():
     a = _run("case2", 0.3, noise=True, seed=3).summary
     b = build_scenario(

@@ -1,11 +1,16 @@
-"""The command line: one-line errors with exit codes, and the topology report."""
+"""The command line: one-line errors with exit codes, --debug, the recording flags, help that
+fits the terminal, an agent's path that never loads the physics, and the topology report."""
 
 import json
+import subprocess
+import sys
 
 import pytest
+import typer
 from typer.testing import CliRunner
 
 from cli import app
+from coop.core.errors import ConfigError
 from coop.scenario.scenarios import TOPOLOGY_DIR
 
 runner = CliRunner()
@@ -52,11 +57,12 @@ def test_topology_check_prints_spectrum_lambda_and_the_gain_report():
     assert result.exit_code == 0, result.output
     out = result.output
     assert "Laplacian spectrum: 0.0000 2.0000 2.0000 4.0000" in out
-    assert "lambda_L = 0.1864" in out
+    assert "lambda_L = 0.1864, alpha = 2.192" in out
     assert "condition (31) not met" in out  # the paper's gains do not meet it: warn, not refuse
 
 
-def test_simulate_json_has_the_documented_keys():
+def test_simulate_json_has_the_documented_keys(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # its run directory goes to tmp_path/runs/
     result = runner.invoke(app, ["simulate", "case2", "--seconds", "0.05", "--json"])
     assert result.exit_code == 0, result.output
     summary = json.loads(result.output)
@@ -87,6 +93,8 @@ def test_simulate_json_has_the_documented_keys():
     assert len(summary["internal_force_final"]) == 4
     assert all(len(row) == 6 for row in summary["internal_force_final"])
     assert summary["steps"] == 50
+    (run_dir,) = (tmp_path / "runs").glob("*-case2-simulate")
+    assert json.loads((run_dir / "summary.json").read_text())["state_hash"] == summary["state_hash"]
 
 
 def test_bench_lists_its_load_and_soak_commands_and_keeps_its_own_options():
@@ -97,8 +105,10 @@ def test_bench_lists_its_load_and_soak_commands_and_keeps_its_own_options():
 
 
 @pytest.mark.slow
-def test_bench_soak_json_reports_steps_memory_per_process_and_step_windows():
+def test_bench_soak_json_reports_steps_memory_per_process_and_step_windows(tmp_path, monkeypatch):
     from coop.run.launcher import free_port_block
+
+    monkeypatch.chdir(tmp_path)  # where a server making its own run directory would put it
 
     port = free_port_block(5, start=7800)  # away from the other distributed tests' 7650
     result = runner.invoke(
@@ -112,3 +122,74 @@ def test_bench_soak_json_reports_steps_memory_per_process_and_step_windows():
     assert set(out["memory"]) >= {"server", "agent 1", "agent 4"}  # sampled once a second
     for fig in out["memory"].values():
         assert fig["peak_rss_mb"] >= fig["rss_end_mb"] > 0
+    assert not (tmp_path / "runs").exists()  # the launcher's server records only when told to
+
+
+def test_debug_shows_the_error_itself_instead_of_the_line():
+    result = runner.invoke(app, ["--debug", "simulate", "case3"])
+    assert result.exit_code != 0
+    assert isinstance(result.exception, ConfigError)
+
+
+@pytest.mark.parametrize("command", ["simulate", "run", "server"])
+def test_recording_is_one_flag_pair_on_by_default(command):
+    params = {p.name: p for p in typer.main.get_command(app).commands[command].params}
+    record = params["record"]
+    assert (record.opts, record.secondary_opts, record.default) == (
+        ["--record"],
+        ["--no-record"],
+        True,
+    )
+    assert "out" in params
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--no-record", "--out", "x"], "--out and --no-record exclude each other"),
+        (["--record-dir", "x", "--out", "y"], "--record-dir excludes --out and --no-record"),
+        (["--record-dir", "x", "--no-record"], "--record-dir excludes --out and --no-record"),
+    ],
+)
+def test_server_recording_options_that_exclude_each_other(tmp_path, monkeypatch, args, message):
+    monkeypatch.chdir(tmp_path)
+    result = runner.invoke(app, ["server", "case2", "--seconds", "0.01", *args])
+    assert result.exit_code == 2, result.output
+    assert _err(result).strip() == f"error: {message}"
+    assert list(tmp_path.iterdir()) == []  # no run directory made
+
+
+@pytest.mark.parametrize(
+    "args", [[], ["run"], ["server"], ["bench"], ["bench", "load"], ["topology", "check"]]
+)
+def test_help_fits_the_terminal_and_keeps_the_units(args):
+    result = runner.invoke(app, [*args, "--help"], env={"COLUMNS": "80"})
+    assert result.exit_code == 0, result.output
+    lines = result.output.splitlines()
+    assert max(len(line) for line in lines) <= 80
+    if "Commands:" in lines:  # one line per command: its help is not broken across lines
+        listed = lines[lines.index("Commands:") + 1 :]
+        assert listed and all(line.startswith("  ") and line[2] != " " for line in listed)
+    if args in (["run"], ["server"]):
+        assert "simulated time [s]" in result.output  # not taken for markup
+
+
+def test_the_agent_command_never_loads_the_physics():
+    """`coop agent` (cli, its body and everything it builds, up to the Zenoh session) leaves
+    mujoco and physics_server unimported: an agent process never loads the physics."""
+    probe = """
+import sys
+import agents.process
+from agents.process import AgentOutcome
+agents.process.run_agent = lambda config, *a, **k: AgentOutcome(0, "finished")
+from typer.testing import CliRunner
+from cli import app
+result = CliRunner().invoke(app, ["agent", "--id", "2", "case2"])
+assert result.exit_code == 0, result.output
+print(sorted(m for m in sys.modules if m.split(".")[0] in ("mujoco", "physics_server")))
+"""
+    proc = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[]"

@@ -151,6 +151,7 @@ def test_physics_dt_equal_to_dt_is_the_default_run_bit_for_bit():
     assert explicit.summary["state_hash"] == plain["state_hash"]
 
 
+@pytest.mark.slow
 def test_half_the_physics_step_gives_a_different_finite_converging_run():
     base = {"seconds": 1.0, "noise": QUIET}
     one = run_inprocess(build_scenario(ScenarioOptions(**base))).summary

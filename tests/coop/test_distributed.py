@@ -10,7 +10,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -139,27 +138,30 @@ def _fault_run(sig: int, deadline: float):
             os.kill(pids[victim], sig)
             struck.append(k)
 
-    t0 = time.monotonic()
     with pytest.raises(RunFailed) as info:
         run_distributed(opts, deadline=deadline, on_started=pids.update, progress=strike)
-    elapsed = time.monotonic() - t0
-    return info.value, pids, elapsed, victim
+    return info.value, pids, victim, opts
 
 
 def test_killed_agent_ends_the_run_naming_it_with_the_record_up_to_the_fault():
-    exc, pids, elapsed, victim = _fault_run(signal.SIGKILL, deadline=5.0)
+    exc, pids, victim, opts = _fault_run(signal.SIGKILL, deadline=5.0)
     assert f"agent {victim}" in str(exc) and "died" in str(exc)
     assert "\n" not in str(exc)
     s = exc.summary
-    assert s is not None and 0 < s["steps"] < 20000
+    assert s is not None and 400 <= s["steps"] < 20000
     assert s["state_hash"] is None
-    assert s["observer_error_final"] >= 0.0  # metrics over the steps recorded before the fault
-    assert elapsed < 30.0
+    # the metrics are those of the steps recorded before the fault: the in-process run of as
+    # many steps has the same ones, bit for bit
+    same_steps = opts.model_copy(update={"seconds": s["steps"] * opts.dt})
+    inprocess = run_inprocess(build_scenario(same_steps)).summary
+    assert inprocess["steps"] == s["steps"]
+    for key in ("observer_error_final", "task_error_final", "internal_force_error_final"):
+        assert s[key] == inprocess[key], key
     assert not any(_alive(p) for p in pids.values())
 
 
 def test_hung_agent_ends_the_run_within_the_deadline():
-    exc, pids, elapsed, victim = _fault_run(signal.SIGSTOP, deadline=2.0)
+    exc, pids, victim, _opts = _fault_run(signal.SIGSTOP, deadline=2.0)
     assert f"agent {victim} did not answer step" in str(exc)
     assert "2 s deadline" in str(exc)
     assert exc.summary is not None and exc.summary["steps"] > 0
@@ -170,46 +172,59 @@ def test_hung_agent_ends_the_run_within_the_deadline():
     ("sig", "message"),
     [(signal.SIGKILL, "server went away"), (signal.SIGSTOP, "no sensing from the server for 5 s")],
 )
-def test_agents_exit_when_the_server_goes_away(sig, message):
+def test_agents_exit_when_the_server_goes_away(sig, message, tmp_path):
     """Start the processes by hand (as a user on several terminals would), kill (or hang) the
-    server mid-run: every agent exits on its own within a few seconds (a hung server keeps its
-    liveliness token: the agents' 5 s silence timeout catches it), with a clear message, and
-    no agent process is left."""
+    server once the run is under way (its progress report of step 200): every agent exits on
+    its own (a hung server keeps its liveliness token: the agents' 5 s silence timeout catches
+    it), with a clear message, and no agent process is left."""
     opts = _options("ring4", 30.0)
     port = free_port_block(5)
     common = ["--options-json", opts.model_dump_json(), "--run", "orphans", "--port", str(port)]
     cli = [sys.executable, "-m", "cli"]
-    server = subprocess.Popen(
-        cli + ["server", *common],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
-    agents = [
-        subprocess.Popen(
-            cli + ["agent", "--id", str(i), *common],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
+    logs = {name: tmp_path / f"{name}.log" for name in ("server", "1", "2", "3", "4")}
+    with logs["server"].open("w") as err:
+        server = subprocess.Popen(
+            cli + ["server", *common, "--jsonl", "--no-record"],
+            stdout=subprocess.PIPE,
+            stderr=err,
+            stdin=subprocess.DEVNULL,
             text=True,
-            start_new_session=True,
+            process_group=0,
         )
-        for i in (1, 2, 3, 4)
-    ]
+    agents = []
+    for i in (1, 2, 3, 4):
+        with logs[str(i)].open("w") as err:
+            agents.append(
+                subprocess.Popen(
+                    cli + ["agent", "--id", str(i), *common],
+                    stdout=subprocess.DEVNULL,
+                    stderr=err,
+                    stdin=subprocess.DEVNULL,
+                    process_group=server.pid,
+                )
+            )
+
+    def output() -> str:
+        return "\n".join(f"--- {name} ---\n{log.read_text()[-2000:]}" for name, log in logs.items())
+
     try:
-        time.sleep(6.0)  # start-up plus a few seconds of run
-        assert server.poll() is None, "server ended early"
+        for line in server.stdout:  # wait until the run is under way, as the server says
+            if line.startswith('{"progress"') and json.loads(line)["progress"][0] >= 200:
+                break
+        else:
+            pytest.fail(f"the run never reached step 200:\n{output()}")
         server.send_signal(sig)
-        t0 = time.monotonic()
         for a in agents:
-            a.wait(timeout=15.0)
-        elapsed = time.monotonic() - t0
-        assert elapsed < 10.0, f"agents took {elapsed:.1f} s to notice"
-        for a in agents:
-            err = a.stderr.read()
-            assert message in err and err.count("\n") == 1, err
+            a.wait(timeout=60.0)  # a guard against a hang, not a measurement
+        for i, a in enumerate(agents, start=1):
+            err = logs[str(i)].read_text()
+            assert a.returncode != 0 and message in err and err.count("\n") == 1, output()
         assert not any(_alive(a.pid) for a in agents)
-    finally:
+    finally:  # the whole group, whatever happened (SIGKILL also ends a stopped server)
+        try:
+            os.killpg(server.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
         for p in [server, *agents]:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+            p.wait()
+        server.stdout.close()

@@ -292,14 +292,14 @@ def test_compose_command_lines_run_through_a_router_on_loopback(tmp_path):
 def test_a_process_that_only_connects_is_a_zenoh_client():
     """A router does not forward between peers attached to it, so `--connect ROUTER` alone
     must make a client; with --listen too it stays a peer; the loopback layout is unchanged."""
-    import cli
-    from coop.wire.zenoh_transport import server_settings
+    from coop.wire.zenoh_transport import server_settings, settings_from_options
 
-    assert cli._zenoh_settings(server_settings(), ["tcp/r:7447"], None, None).mode == "client"
-    both = cli._zenoh_settings(server_settings(), ["tcp/r:7447"], ["tcp/0.0.0.0:7448"], None)
+    router = ["tcp/r:7447"]
+    assert settings_from_options(server_settings(), router, None, None).mode == "client"
+    both = settings_from_options(server_settings(), router, ["tcp/0.0.0.0:7448"], None)
     assert both.mode == "peer"
-    assert cli._zenoh_settings(server_settings(), ["tcp/r:7447"], None, None, "peer").mode == "peer"
-    assert cli._zenoh_settings(server_settings(7000), None, None, None) == server_settings(7000)
+    assert settings_from_options(server_settings(), router, None, None, "peer").mode == "peer"
+    assert settings_from_options(server_settings(7000), None, None, None) == server_settings(7000)
 
 
 def test_agent_options_come_from_the_environment():

@@ -85,6 +85,7 @@ def test_overrides_set_any_option_before_validation():
         parse_experiment(BASE, "exp.yaml", ["loss"])
 
 
+@pytest.mark.slow
 def test_an_experiment_runs_the_same_run_as_its_options():
     exp = parse_experiment(BASE, "exp.yaml")
     direct = ScenarioOptions(

@@ -172,6 +172,7 @@ def _opts(**kw) -> ScenarioOptions:
     )
 
 
+@pytest.mark.slow
 def test_zero_delay_and_zero_loss_reproduce_the_unimpaired_run_exactly():
     plain = run_inprocess(build_scenario(_opts())).summary
     zero = ImpairmentConfig.model_validate(
@@ -187,6 +188,7 @@ def test_zero_delay_and_zero_loss_reproduce_the_unimpaired_run_exactly():
     assert plain["sensing_age_max"] == 0 and plain["torque_reused"] == 0
 
 
+@pytest.mark.slow
 def test_impaired_runs_are_reproducible_and_report_their_links():
     imp = ImpairmentConfig.model_validate(
         {

@@ -69,6 +69,7 @@ def _expected_series(run) -> dict[str, list[list[tuple[str, np.ndarray]]]]:
     }
 
 
+@pytest.mark.slow
 def test_plot_draws_every_paper_figure_from_the_recorded_data(run_dir, tmp_path):
     run = load_run(run_dir)
     result = plot_run(run, tmp_path)
@@ -249,12 +250,11 @@ def test_a_distributed_run_records_the_same_steps_as_the_in_process_one(run_dir,
         assert np.array_equal(dist[name], a), name
 
 
+@pytest.mark.slow
 def test_an_impaired_run_records_ages_and_losses_and_draws_them(tmp_path):
     """With delays and losses on the estimate links, the record holds what each agent used
     (the sent step of each neighbour's estimate, the losses per step) and the ages figure
     shows it; the config written down rebuilds the same impairments."""
-    if "impairments" not in ScenarioOptions.model_fields:
-        pytest.skip("this tree has no communication impairments")
     from coop.results.record import RECORD_FILE, StepRecorder
     from coop.results.rundir import create_run_dir, resolved_options, write_summary
     from coop.run.inprocess import run_inprocess

@@ -9,7 +9,6 @@ Real processes on loopback (slow); each test checks that no child outlives it.
 import os
 import signal
 import subprocess
-import time
 
 import pytest
 
@@ -118,13 +117,12 @@ def test_a_killed_agent_restarted_with_rejoin_takes_its_robot_back_and_the_team_
 
 
 def test_realtime_mode_paces_the_steps_and_reports_latency_per_link():
-    """--realtime 0.25: 0.5 s simulated in ~2 s of wall time; every server <-> agent link has
-    its measured latency; late commands (if any) kept the previous torque and were counted."""
-    t0 = time.monotonic()
+    """--realtime 0.25: 0.5 s simulated in no less than 2 s of wall time (the server's own
+    clock, from the first step's end); every server <-> agent link has its measured latency;
+    late commands (if any) kept the previous torque and were counted."""
     summary = run_distributed(_options(0.5), server_args=["--realtime", "0.25"])
-    wall = time.monotonic() - t0
     assert summary["steps"] == 500 and summary["realtime"] == 0.25
-    assert summary["wall_s"] >= 0.5 / 0.25 * 0.98 and wall >= 2.0
+    assert summary["wall_s"] >= 0.5 / 0.25 * 0.98  # paced: no faster than its slots
     assert set(summary["command_latency"]) == {f"server<->{i}" for i in (1, 2, 3, 4)}
     for link in summary["command_latency"].values():
         assert 0 < link["p50_ms"] <= link["p99_ms"]
@@ -132,14 +130,36 @@ def test_realtime_mode_paces_the_steps_and_reports_latency_per_link():
     assert summary["torque_reused"] == summary["commands_late"]
 
 
-def test_realtime_mode_faster_than_the_team_counts_late_commands_and_finishes():
-    """At 1 kHz real time the 4 Python agents on 2 cores cannot keep up (~3 ms per lockstep
-    step): the run is paced (no faster than real time), late commands keep the previous torque
-    and are counted, and the run ends normally."""
-    summary = run_distributed(_options(0.3), server_args=["--realtime", "1"])
-    assert summary["steps"] == 300 and summary["state_hash"] is not None
-    assert summary["commands_late"] > 0 and summary["torque_reused"] == summary["commands_late"]
-    assert summary["wall_s"] >= 0.3 * 0.98
+def test_realtime_mode_counts_the_commands_of_a_stopped_agent_late_and_finishes():
+    """--realtime 0.05 (20 ms slots: the team keeps up, measured 0 late commands). Agent 3 is
+    stopped (SIGSTOP) once the server reports step 100 and continued (SIGCONT) once it reports
+    100 steps more: the paced server does not wait, it advances with the previous torques and
+    counts each missing command late (the whole team's: its neighbours wait for agent 3's
+    estimates); then the team catches up and the run ends normally. Measured: ~130 late
+    commands per agent. The stop (~2 s) is shorter than the 5 s deadline: late is not lost."""
+    pids: dict[int, int] = {}
+    stop: dict[str, int] = {}
+
+    def stop_then_continue_agent_3(k: int, _n: int) -> None:
+        if "at" not in stop and k >= 100:
+            os.kill(pids[3], signal.SIGSTOP)
+            stop["at"] = k
+        elif "at" in stop and "until" not in stop and k >= stop["at"] + 100:
+            os.kill(pids[3], signal.SIGCONT)
+            stop["until"] = k
+
+    summary = run_distributed(
+        _options(0.4),
+        on_started=pids.update,
+        progress=stop_then_continue_agent_3,
+        server_args=["--realtime", "0.05"],
+    )
+    assert stop["until"] >= stop["at"] + 100  # it was stopped, and continued, mid-run
+    assert summary["steps"] == 400 and summary["state_hash"] is not None
+    late = summary["commands_late_by_agent"]
+    assert late["3"] > 0 and all(n > 0 for n in late.values()), late
+    assert summary["commands_late"] == sum(late.values())
+    assert summary["torque_reused"] == summary["commands_late"]
 
 
 def test_a_hung_agent_is_lost_in_wall_clock_mode_too():

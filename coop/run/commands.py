@@ -1,0 +1,760 @@
+"""The body of every `coop` command: cli.py declares the options and calls one function here.
+
+Each function takes the command's options as plain values, prints what the command prints
+(coop.run.console) and returns its exit code; a project error (coop.core.errors) propagates,
+and cli.py turns it into one line and the error's exit code.
+
+The imports of the physics, the figures and the video are inside the functions that need
+them: `coop agent` runs `agent` below, and an agent process never loads mujoco
+(agents/__init__.py); `coop --help` stays quick.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, TypeGuard
+
+from coop.core.errors import ConfigError, CoopError
+from coop.run import console
+
+if TYPE_CHECKING:
+    from coop.results.record import StepRecorder
+    from coop.scenario.scenarios import ScenarioOptions
+
+ALPHA_SEED = 0  # seed of the configurations sampled for alpha: the same report every time
+LOAD_TOPOLOGY = "ring16.yaml"  # `coop bench load`'s default team (in topologies/)
+SOAK_TOPOLOGY = "ring4.yaml"  # `coop bench soak`'s: the demo's
+
+
+@dataclass(frozen=True)
+class ScenarioArgs:
+    """A run's options as the command line gives them; `options()` validates them."""
+
+    scenario: str | None
+    topology: Path | None = None
+    seconds: float | None = None
+    control: str | None = None
+    noise: bool = True
+    seed: int = 0
+    geometry_error: float = 0.0
+    options_json: str | None = None  # from the launcher: replaces all the others
+
+    def options(self) -> ScenarioOptions:
+        from coop.scenario.scenarios import options_from_args
+
+        return options_from_args(
+            self.scenario,
+            self.topology,
+            self.seconds,
+            self.control,
+            self.noise,
+            self.seed,
+            self.geometry_error,
+            self.options_json,
+        )
+
+
+# ---- run directories ----------------------------------------------------------------------------
+def _resolved(opts: ScenarioOptions) -> ScenarioOptions:
+    """The options with the defaults their scenario resolves written out: what the run dir
+    records, and what a distributed run hands its processes, so that both describe the run
+    `coop simulate` makes of `opts`."""
+    from coop.results.rundir import resolved_options
+    from coop.scenario.scenarios import build_scenario
+
+    return resolved_options(build_scenario(opts))
+
+
+def _create_run_dir(
+    out: Path | None, opts: ScenarioOptions, command: str, quiet: bool = False
+) -> Path:
+    """Create the run directory (config, topology copy, versions) at `out` or
+    runs/<UTC time>-<scenario>-<command>/, and say where it is (on stderr; not when `quiet`).
+    `opts` are resolved options (_resolved)."""
+    from coop.results.rundir import create_run_dir, default_run_dir
+
+    run_dir = create_run_dir(out or default_run_dir(opts.scenario, command), opts, command)
+    if not quiet:
+        console.echo(f"run directory: {run_dir}", err=True)
+    return run_dir
+
+
+def _open_run_dir(
+    out: Path | None, opts: ScenarioOptions, command: str, record: bool, quiet: bool = False
+) -> Path | None:
+    """The run directory of a command with --record/--no-record: created when `record`."""
+    if record:
+        return _create_run_dir(out, opts, command, quiet)
+    if out is not None:
+        raise ConfigError("--out and --no-record exclude each other")
+    return None
+
+
+@contextmanager
+def _recorder(run_dir: Path | None) -> Iterator[StepRecorder | None]:
+    """The per-step recorder writing into `run_dir` (None: no record); closed, with its
+    last chunk written, however the run ends."""
+    if run_dir is None:
+        yield None
+        return
+    from coop.results.record import RECORD_FILE, StepRecorder
+
+    with StepRecorder(run_dir / RECORD_FILE) as recorder:
+        yield recorder
+
+
+def _close_run_dir(run_dir: Path | None, summary: dict[str, Any] | None) -> None:
+    if run_dir is None or summary is None:
+        return
+    from coop.results.rundir import write_summary
+
+    write_summary(run_dir, summary)
+
+
+@contextmanager
+def _summary_on_fault(run_dir: Path | None, as_json: bool) -> Iterator[None]:
+    """A run that ends on a fault still leaves its summary (up to the fault, with `error`) in
+    the run directory, and on stdout with --json, before the error line."""
+    try:
+        yield
+    except CoopError as exc:
+        summary = getattr(exc, "summary", None)
+        _close_run_dir(run_dir, summary)
+        if as_json and summary is not None:
+            console.echo_json(summary)
+        raise
+
+
+def _run_distributed_recorded(
+    opts: ScenarioOptions,
+    deadline: float,
+    progress: console.Progress | None,
+    run_dir: Path | None,
+    as_json: bool,
+    server_args: tuple[str, ...] = (),
+) -> dict[str, Any]:
+    """run_distributed into `run_dir`; on a fault the run dir keeps the partial summary and
+    --json still prints it before the error."""
+    from coop.run.launcher import run_distributed
+
+    with _summary_on_fault(run_dir, as_json):
+        return run_distributed(
+            opts, deadline=deadline, progress=progress, record_dir=run_dir, server_args=server_args
+        )
+
+
+# ---- runs: simulate, run, demo ------------------------------------------------------------------
+def simulate(args: ScenarioArgs, *, as_json: bool, out: Path | None, record: bool) -> int:
+    """`coop simulate`: the scenario in this process, recorded into a run directory."""
+    from coop.results.rundir import resolved_options
+    from coop.run.inprocess import run_inprocess
+    from coop.scenario.scenarios import build_scenario
+
+    opts = args.options()
+    scenario = build_scenario(opts)
+    run_dir = _open_run_dir(out, resolved_options(scenario), "simulate", record, quiet=as_json)
+    with (
+        console.progress(f"{args.scenario} in-process", opts.steps, not as_json) as progress,
+        _recorder(run_dir) as recorder,
+        _summary_on_fault(run_dir, as_json),
+    ):
+        summary = run_inprocess(scenario, progress=progress, recorder=recorder).summary
+    _close_run_dir(run_dir, summary)
+    console.emit(summary, as_json)
+    return 0
+
+
+def run(
+    args: ScenarioArgs,
+    *,
+    as_json: bool,
+    deadline: float,
+    out: Path | None,
+    record: bool,
+    sets: Sequence[str] | None,
+    mode: str,
+    on_agent_loss: str,
+    hold_steps: int,
+    realtime: float,
+) -> int:
+    """`coop run`: the scenario distributed (server and one process per robot), or one point
+    of an experiment file (args.scenario ends in .yaml), in the given mode."""
+    if _is_experiment(args.scenario):
+        return _run_experiment(
+            Path(args.scenario),
+            _experiment_sets(sets, args.topology, args.seconds, args.control),
+            mode,
+            as_json=as_json,
+            deadline=deadline,
+            out=out,
+            record=record,
+        )
+    from physics_server.team import check_policy
+
+    opts = _resolved(args.options())
+    check_policy(on_agent_loss, hold_steps, realtime)  # before a run directory is made
+    run_dir = _open_run_dir(out, opts, "run", record, quiet=as_json)
+    server_args = (
+        "--on-agent-loss",
+        on_agent_loss,
+        "--hold-steps",
+        str(hold_steps),
+        "--realtime",
+        str(realtime),
+    )
+    with console.progress(f"{args.scenario} distributed", opts.steps, not as_json) as progress:
+        summary = _run_distributed_recorded(opts, deadline, progress, run_dir, as_json, server_args)
+    _close_run_dir(run_dir, summary)
+    console.emit(summary, as_json)
+    return 0
+
+
+def _is_experiment(arg: str | None) -> TypeGuard[str]:
+    return arg is not None and arg.endswith((".yaml", ".yml"))
+
+
+def _experiment_sets(
+    sets: Sequence[str] | None,
+    topology: Path | None,
+    seconds: float | None,
+    control: str | None,
+) -> list[str]:
+    """--set options, plus the scenario options given the usual way (they win)."""
+    out = list(sets or [])
+    if topology is not None:
+        out.append(f"topology={topology.resolve()}")
+    if seconds is not None:
+        out.append(f"seconds={seconds}")
+    if control is not None:
+        out.append(f"control={control}")
+    return out
+
+
+def _run_experiment(
+    path: Path,
+    sets: list[str],
+    mode: str,
+    *,
+    as_json: bool,
+    deadline: float,
+    out: Path | None,
+    record: bool,
+) -> int:
+    """`coop run EXPERIMENT.yaml`: one run of the experiment (its first seed, no sweep)."""
+    from coop.run.sweep import MODES, run_options
+    from coop.scenario.experiment import load_experiment
+
+    if mode not in MODES:
+        raise ConfigError(f"unknown mode '{mode}' (valid: {', '.join(MODES)})")
+    exp = load_experiment(path, sets)
+    if exp.sweep and not as_json:
+        console.echo(
+            f"note: {path} has a sweep; running its base point (coop sweep runs the grid)",
+            err=True,
+        )
+    opts = _resolved(exp.options())
+    run_dir = _open_run_dir(out, opts, "run", record, quiet=as_json)
+    with console.progress(f"{exp.name} {mode}", opts.steps, not as_json) as progress:
+        if mode == "inprocess":
+            with _recorder(run_dir) as recorder, _summary_on_fault(run_dir, as_json):
+                summary = run_options(opts, mode, progress=progress, recorder=recorder)
+        else:
+            summary = _run_distributed_recorded(opts, deadline, progress, run_dir, as_json)
+    summary = {"experiment": exp.name, **summary}
+    _close_run_dir(run_dir, summary)
+    console.emit(summary, as_json)
+    return 0
+
+
+def demo(out: Path | None) -> int:
+    """`coop demo`: `coop run case2` with the paper's settings, then its figures."""
+    from coop.results.plots import plot_run
+    from coop.results.rundir import load_run
+    from coop.run.launcher import RunFailed, run_distributed
+
+    opts = _resolved(ScenarioArgs("case2").options())
+    run_dir = _create_run_dir(out, opts, "demo")
+    with console.progress("case2 distributed (demo)", opts.steps, True) as progress:
+        try:
+            summary = run_distributed(opts, progress=progress, record_dir=run_dir)
+        except RunFailed as exc:
+            _close_run_dir(run_dir, exc.summary)
+            raise
+    _close_run_dir(run_dir, summary)
+    console.print_summary(summary)
+    result = plot_run(load_run(run_dir))
+    console.echo(
+        f"figures: {result.report} ({len(result.figures)} PNGs in "
+        f"{result.report.parent / 'figures'})"
+    )
+    return 0
+
+
+# ---- the processes of a distributed run: server, agent, router, health -------------------------
+def server(
+    args: ScenarioArgs,
+    *,
+    run_name: str,
+    port: int,
+    deadline: float,
+    connect: Sequence[str] | None,
+    listen: Sequence[str] | None,
+    zenoh_config: Path | None,
+    zenoh_mode: str | None,
+    on_agent_loss: str,
+    hold_steps: int,
+    realtime: float,
+    as_json: bool,
+    jsonl: bool,
+    record: bool,
+    record_dir: Path | None,
+    out: Path | None,
+) -> int:
+    """`coop server`: the physics server of a distributed run. With `record`, its own run
+    directory (at `out` or under runs/); with `record_dir` (the launcher's), only the record,
+    into that existing directory. `jsonl`: progress and result as JSON lines (the launcher's)."""
+    from coop.results.rundir import resolved_options
+    from coop.scenario.scenarios import build_scenario
+    from coop.wire.zenoh_transport import server_settings, settings_from_options
+    from physics_server.process import run_server
+
+    opts = args.options()
+    settings = settings_from_options(
+        server_settings(port), connect, listen, zenoh_config, zenoh_mode
+    )
+    if record_dir is not None and (out is not None or not record):
+        raise ConfigError("--record-dir excludes --out and --no-record")
+    scenario = build_scenario(opts)
+    run_dir = None  # the directory this process makes, and writes the summary into
+    if record_dir is None:
+        quiet = as_json or jsonl
+        run_dir = record_dir = _open_run_dir(
+            out, resolved_options(scenario), "server", record, quiet
+        )
+
+    def progress(k: int, n: int) -> None:
+        console.echo_json({"progress": [k, n]})
+
+    try:
+        with _recorder(record_dir) as recorder:
+            result = run_server(
+                scenario,
+                settings,
+                run_name,
+                deadline=deadline,
+                progress=progress if jsonl else None,
+                recorder=recorder,
+                on_agent_loss=on_agent_loss,
+                hold_steps=hold_steps,
+                realtime=realtime,
+            )
+    except CoopError as exc:
+        if jsonl:
+            console.echo_json({"summary": None, "error": str(exc)})
+        raise
+    _close_run_dir(run_dir, result.summary)
+    if jsonl:
+        console.echo_json({"summary": result.summary, "error": result.error})
+    else:
+        console.emit(result.summary, as_json)
+    if result.error is None:
+        return 0
+    if not jsonl:
+        console.echo(f"error: {result.error}", err=True)
+    return 1
+
+
+def agent(
+    args: ScenarioArgs,
+    *,
+    agent_id: int,
+    run_name: str,
+    port: int,
+    server_timeout: float,
+    connect: Sequence[str] | None,
+    listen: Sequence[str] | None,
+    zenoh_config: Path | None,
+    zenoh_mode: str | None,
+    rejoin: bool,
+    fail_at_step: int | None,
+) -> int:
+    """`coop agent`: robot `agent_id`'s controller process until the server ends the run.
+    Imports agents, coop.scenario and coop.wire only: never the physics."""
+    from agents.process import run_agent
+    from coop.scenario.scenarios import agent_config, build_scenario
+    from coop.scenario.topology import load_topology
+    from coop.wire.zenoh_transport import agent_settings, settings_from_options
+
+    opts = args.options()
+    topo = load_topology(opts.topology)
+    if agent_id not in topo.ids:
+        raise ConfigError(
+            f"agent id {agent_id} is not in topology '{topo.name}' "
+            f"(ids: {', '.join(map(str, topo.ids))})"
+        )
+    settings = settings_from_options(
+        agent_settings(agent_id, topo.neighbours(agent_id), port),
+        connect,
+        listen,
+        zenoh_config,
+        zenoh_mode,
+    )
+    scenario = build_scenario(opts)
+    outcome = run_agent(
+        agent_config(scenario, agent_id),
+        settings,
+        run_name,
+        scenario.impairments,
+        opts.seed,
+        server_timeout=server_timeout,
+        rejoin=rejoin,
+        fail_at_step=fail_at_step,
+    )
+    console.echo(f"agent {agent_id}: {outcome.reason} after {outcome.steps} steps", err=True)
+    return 0 if outcome.reason == "finished" else 1
+
+
+def router(
+    *,
+    listen: Sequence[str] | None,
+    acl_from: Path | None,
+    run_name: str,
+    credentials: Path | None,
+    write_acl: Path | None,
+    print_acl: bool,
+) -> int:
+    """`coop router`: a Zenoh router, with access control from a topology (`acl_from`), until
+    Ctrl-C."""
+    import time
+
+    from coop.wire.zenoh_transport import ROUTER_LISTEN, ZenohSettings, ZenohTransport
+
+    endpoints = tuple(listen or [ROUTER_LISTEN])
+    extra: tuple[tuple[str, str], ...] = ()
+    if acl_from is None:
+        if credentials is not None or write_acl is not None or print_acl:
+            raise ConfigError("--credentials, --write-acl and --print-acl need --acl-from")
+    else:
+        from coop.scenario.topology import load_topology
+        from coop.wire import acl
+
+        topo = load_topology(acl_from)
+        credentials = credentials or Path(f"coop-{run_name}-credentials.txt")
+        config = acl.router_config(topo, run_name, credentials, endpoints)
+        if print_acl:
+            console.echo(json.dumps(config, indent=2))
+            return 0
+        _, created = acl.ensure_credentials(credentials, topo)
+        if write_acl is not None:
+            write_acl.write_text(json.dumps(config, indent=2) + "\n")
+        extra = acl.router_entries(topo, run_name, credentials)
+        console.echo(
+            f"access control: run '{run_name}', topology '{topo.name}', users "
+            f"{', '.join(acl.users(topo))}; passwords "
+            f"{'written to' if created else 'from'} {credentials}",
+            err=True,
+        )
+    settings = ZenohSettings(mode="router", listen=endpoints, extra=extra)
+    transport = ZenohTransport(settings)
+    console.echo(f"router listening on {', '.join(settings.listen)}", err=True)
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        transport.close()
+    return 0
+
+
+def health(
+    *,
+    connect: Sequence[str] | None,
+    agent_id: int | None,
+    key: str | None,
+    run_name: str,
+    timeout: float,
+) -> int:
+    """`coop health`: 0 if a router answers (and the liveliness token is alive), else 1."""
+    from coop.wire.keys import liveliness_key
+    from coop.wire.zenoh_transport import DEFAULT_ROUTER, probe_liveliness
+
+    if key is None and agent_id is not None:
+        key = liveliness_key(run_name, agent_id)
+    endpoints = tuple(connect or (DEFAULT_ROUTER,))
+    ok, detail = probe_liveliness(endpoints, key, timeout)
+    console.echo(("healthy: " if ok else "unhealthy: ") + detail, err=not ok)
+    return 0 if ok else 1
+
+
+# ---- experiments and results: sweep, plot, export, render, replay -------------------------------
+def sweep(
+    experiment: Path,
+    *,
+    jobs: int,
+    mode: str,
+    sets: Sequence[str] | None,
+    out: Path | None,
+    as_json: bool,
+) -> int:
+    """`coop sweep`: an experiment's grid x seeds, `jobs` at a time, resumable from its journal;
+    the results table, summaries and heatmaps."""
+    from datetime import UTC, datetime
+
+    from coop.run.sweep import run_sweep, write_sweep
+    from coop.scenario.experiment import load_experiment
+
+    exp = load_experiment(experiment, sets or [])
+    n = len(exp.points())
+    out = out or Path("sweeps") / f"{exp.name}-{datetime.now(UTC):%Y%m%dT%H%M%SZ}"
+    if not as_json:
+        console.echo(
+            f"{exp.name}: {n} runs ({' x '.join(f'{len(v)} {a}' for a, v in exp.sweep)}"
+            f"{' x ' if exp.sweep else ''}{len(exp.seeds)} seeds), {jobs} jobs, "
+            f"{mode}",
+            err=True,
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    journal = out / "journal.jsonl"
+    with console.progress(f"{exp.name} sweep", n, True) as progress:
+        result = run_sweep(exp, mode, jobs, progress=progress, journal=journal)
+    paths = write_sweep(result, out, tuple(sets or ()))
+    failed = [r for r in result.rows if r["error"]]
+    if as_json:
+        console.echo_json(
+            {
+                "out": str(out),
+                "runs": len(result.rows),
+                "failed": len(failed),
+                "files": {k: str(v) for k, v in paths.items()},
+            }
+        )
+    else:
+        for path in paths.values():
+            console.echo(str(path))
+        if failed:
+            console.echo(
+                f"{len(failed)} of {len(result.rows)} runs failed (column 'error')", err=True
+            )
+    return 0
+
+
+def plot(run_dir: Path, *, out: Path | None, dpi: int) -> int:
+    """`coop plot`: the paper's figures of a run and their index report.md."""
+    from coop.results.plots import plot_run
+    from coop.results.rundir import load_run
+
+    result = plot_run(load_run(run_dir), out, dpi=dpi)
+    for path in result.figures.values():
+        console.echo(str(path))
+    for text in result.skipped:
+        console.echo(f"skipped: {text}", err=True)
+    console.echo(f"report: {result.report}")
+    return 0
+
+
+def export(run_dir: Path, *, csv: bool, out: Path | None) -> int:
+    """`coop export`: a run's record as CSV files."""
+    from coop.results.export import export_csv
+    from coop.results.rundir import load_run
+
+    if not csv:
+        raise ConfigError("choose an export format (valid: --csv)")
+    paths = export_csv(load_run(run_dir), out)
+    console.echo(f"{len(paths)} CSV files in {paths[0].parent if paths else out}")
+    return 0
+
+
+def render(
+    run_dir: Path,
+    *,
+    fps: float,
+    video_format: str,
+    width: int | None,
+    height: int | None,
+    out: Path | None,
+) -> int:
+    """`coop render`: a video and four snapshots of a run's recorded motion."""
+    from coop.results.render import select_gl_backend
+
+    select_gl_backend()  # before MuJoCo is imported
+    from coop.results.render import render_run
+    from coop.results.rundir import load_run
+
+    result = render_run(
+        load_run(run_dir), out, fps=fps, width=width, height=height, fmt=video_format
+    )
+    console.echo(
+        f"video: {result.video} ({result.frames} frames at {result.fps:g} fps, "
+        f"MUJOCO_GL={result.gl})"
+    )
+    console.echo(f"snapshots ({result.snapshot_note}):")
+    for path in result.snapshots:
+        console.echo(f"  {path}")
+    return 0
+
+
+def replay(run_dir: Path, *, as_json: bool) -> int:
+    """`coop replay`: re-run a run directory's configuration; 0 if its state hash matches the
+    recorded one, else 1 (naming the first differing step and field)."""
+    from coop.results.rundir import load_run
+    from coop.run.replay import replay_run
+
+    recorded = load_run(run_dir)
+    total = recorded.options.steps if recorded.options is not None else 0
+    with console.progress("replay", total, not as_json) as progress:
+        result = replay_run(recorded, progress=progress)
+    if as_json:
+        console.echo_json(
+            {
+                "match": result.match,
+                "basis": result.basis,
+                "recorded_hash": result.recorded_hash,
+                "replayed_hash": result.replayed_hash,
+                "compared_steps": result.compared_steps,
+                "first_difference": result.first_difference,
+                "version_changes": result.version_changes,
+            }
+        )
+    else:
+        verdict = "match" if result.match else "MISMATCH"
+        console.echo(
+            f"{verdict} ({result.basis}): recorded {result.recorded_hash}, replayed "
+            f"{result.replayed_hash}"
+        )
+        if result.first_difference is None:
+            console.echo(f"the {result.compared_steps} recorded steps are identical")
+        else:
+            k, name = result.first_difference
+            console.echo(f"the records first differ at step {k}, field '{name}'")
+        for pkg, (before, now) in result.version_changes.items():
+            console.echo(f"note: {pkg} was {before} when recorded, is {now} now", err=True)
+    return 0 if result.match else 1
+
+
+# ---- topology check -----------------------------------------------------------------------------
+def topology_check(path: Path) -> int:
+    """`coop topology check`: validate a topology file; its Laplacian spectrum, lambda_L and
+    the gain report (alpha sampled over the team's robot types)."""
+    import numpy as np
+
+    from agents.gains import friction_diagonal, gain_report, jacobian_bound
+    from coop.core.config import Gains
+    from coop.scenario.topology import load_topology, spectrum
+
+    topo = load_topology(path)
+    robots = [a.robot for a in topo.agents]
+    alpha = jacobian_bound(robots, np.random.default_rng(ALPHA_SEED))
+    report = gain_report(Gains(), topo.laplacian(), alpha, friction_diagonal(robots))
+    console.echo(
+        f"{topo.name}: {topo.n} agents, {len(topo.edges)} edges, leaders "
+        f"{[a.id for a in topo.agents if a.leader]}"
+    )
+    console.echo(
+        "Laplacian spectrum: "
+        + " ".join(f"{abs(v):.4f}" if abs(v) < 1e-12 else f"{v:.4f}" for v in spectrum(topo))
+    )
+    console.echo(f"lambda_L = {report.lambda_L:.4f}, alpha = {alpha:.3f}")
+    for line in report.warnings() or ["all gain conditions met"]:
+        console.echo(line)
+    return 0
+
+
+# ---- benchmarks ---------------------------------------------------------------------------------
+def bench(agents: int, seconds: float, *, as_json: bool) -> int:
+    """`coop bench`: case 2 in-process and distributed, their speeds and step times."""
+    from coop.run.bench import bench as run_bench
+
+    result = run_bench(agents, seconds)
+    if as_json:
+        console.echo_json(result)
+    else:
+        console.print_figures(f"case 2, ring of {agents}, {seconds:g} s simulated", result)
+    return 0
+
+
+def bench_load(
+    topology: Path | None, seconds: float, *, window: float, port: int | None, as_json: bool
+) -> int:
+    """`coop bench load`: one watched distributed run of a large team (default ring16)."""
+    return _bench_watched(topology, LOAD_TOPOLOGY, seconds, window, port, as_json)
+
+
+def bench_soak(
+    topology: Path | None, seconds: float, *, window: float, port: int | None, as_json: bool
+) -> int:
+    """`coop bench soak`: the demo's run (default ring4) watched for a long time."""
+    return _bench_watched(topology, SOAK_TOPOLOGY, seconds, window, port, as_json)
+
+
+def _bench_watched(
+    topology: Path | None,
+    default_topology: str,
+    seconds: float,
+    window: float,
+    port: int | None,
+    as_json: bool,
+) -> int:
+    """One case-2 run watched (coop.run.bench.load); exit code 1 on a lost step."""
+    from coop.run.bench import load
+    from coop.scenario.scenarios import TOPOLOGY_DIR
+
+    topology = topology or TOPOLOGY_DIR / default_topology
+    result = load(ScenarioArgs("case2", topology, seconds).options(), port=port, window=window)
+    if as_json:
+        console.echo_json(result)
+    else:
+        _print_load(result, seconds, window)
+    if result["error"] or result["lost_steps"]:
+        console.echo(
+            f"error: {result['error'] or 'lost steps'}: {result['steps']} of "
+            f"{result['steps_expected']} steps",
+            err=True,
+        )
+        if result["logs"]:
+            console.echo(result["logs"], err=True)
+        return 1
+    return 0
+
+
+_MEMORY_COLUMNS = {  # header: key of a process's memory figures (coop.run.bench.memory_figures)
+    "peak RSS": "peak_rss_mb",
+    "at 10 %": "rss_early_mb",
+    "end": "rss_end_mb",
+    "growth": "growth_mb",
+    "growth %": "growth_pct",
+    "slope": "slope_mb_per_min",
+    "series slope": "expected_mb_per_min",
+}
+
+
+def _print_load(result: dict[str, Any], seconds: float, window: float) -> None:
+    """`bench load` / `soak` figures: the run's, the step-time windows, memory per process."""
+    from rich.console import Console
+    from rich.table import Table
+
+    console.print_figures(
+        f"case 2 distributed, {result['topology']}, {seconds:g} s simulated",
+        result,
+        skip=("memory", "step_us_window_medians", "logs"),
+    )
+    console.echo(
+        f"step time median per {window:g} s window (us): "
+        + " ".join(f"{v:.0f}" for v in result["step_us_window_medians"])
+    )
+    memory = Table(
+        title=f"memory (MB; {result['memory_samples']} samples, about 1 a "
+        "second; slopes over the second half, MB/min)"
+    )
+    memory.add_column("process")
+    for header in _MEMORY_COLUMNS:
+        memory.add_column(header, justify="right")
+    for name, fig in result["memory"].items():
+        memory.add_row(
+            name, *("-" if fig[c] is None else f"{fig[c]:.3g}" for c in _MEMORY_COLUMNS.values())
+        )
+    Console().print(memory)

@@ -1,0 +1,97 @@
+"""What the commands print: lines on stdout or stderr, a run's summary (a table, or one JSON
+object with --json), tables of figures, and a progress bar on a terminal.
+
+Rich is imported when a table or a bar is drawn, not before.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
+from typing import Any
+
+Progress = Callable[[int, int], None]  # (steps done, steps in all)
+
+# Summary keys the table leaves out: the title names the first four, the rest are per-robot.
+_UNTABLED = (
+    "scenario",
+    "control",
+    "n_agents",
+    "topology",
+    "internal_force_final",
+    "internal_force_carry_mean",
+)
+
+
+def echo(text: str = "", err: bool = False) -> None:
+    """One line on stdout (stderr with `err`), flushed."""
+    print(text, file=sys.stderr if err else sys.stdout, flush=True)
+
+
+def echo_json(value: object) -> None:
+    """One JSON object on one line of stdout."""
+    echo(json.dumps(value))
+
+
+def _figure(value: object) -> str:
+    return f"{value:.4g}" if isinstance(value, float) else str(value)
+
+
+def print_summary(summary: Mapping[str, Any]) -> None:
+    """A run's summary as a table: its scalar figures, titled by scenario, control and team."""
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(
+        title=f"{summary['scenario']} ({summary['control']}, "
+        f"{summary['n_agents']} agents, {summary['topology']})"
+    )
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for key, value in summary.items():
+        if key in _UNTABLED or isinstance(value, dict):
+            continue
+        table.add_row(key, "-" if value is None else _figure(value))
+    Console().print(table)
+
+
+def emit(summary: Mapping[str, Any], as_json: bool) -> None:
+    """A run's summary: one JSON object with `as_json`, else the table."""
+    if as_json:
+        echo_json(summary)
+    else:
+        print_summary(summary)
+
+
+def print_figures(title: str, figures: Mapping[str, object], skip: tuple[str, ...] = ()) -> None:
+    """A two-column table (figure, value) of `figures` but the keys in `skip`."""
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title)
+    table.add_column("figure")
+    table.add_column("value", justify="right")
+    for key, value in figures.items():
+        if key not in skip:
+            table.add_row(key, _figure(value))
+    Console().print(table)
+
+
+@contextmanager
+def progress(label: str, total: int, enabled: bool) -> Iterator[Progress | None]:
+    """A transient progress bar on stderr when `enabled` and stderr is a terminal; yields its
+    update function (steps done, steps in all), or None when there is no bar."""
+    if not enabled or not sys.stderr.isatty():
+        yield None
+        return
+    from rich.progress import Progress as Bar
+
+    with Bar(transient=True) as bar:
+        task = bar.add_task(label, total=total)
+
+        def update(k: int, n: int) -> None:
+            bar.update(task, completed=k)
+
+        yield update
