@@ -90,6 +90,14 @@ SeedOpt = Annotated[int, typer.Option("--seed", help="seed of noise and paramete
 GeomOpt = Annotated[
     float, typer.Option("--geometry-error", help="case1: planned box size error along x [m]")
 ]
+GainsOpt = Annotated[
+    str,
+    typer.Option(
+        "--gains",
+        help="default: the paper's gains with K_pi = 1 I (they converge on these robots); "
+        "paper: exactly the printed values (K_pi = 150 I)",
+    ),
+]
 JsonOpt = Annotated[bool, typer.Option("--json", help="print one JSON object")]
 DeadlineOpt = Annotated[
     float, typer.Option("--deadline", help="wall-clock deadline per lockstep step [s]")
@@ -196,6 +204,7 @@ def simulate(
     noise: NoiseOpt = True,
     seed: SeedOpt = 0,
     geometry_error: GeomOpt = 0.0,
+    gains: GainsOpt = "default",
     as_json: JsonOpt = False,
     out: OutOpt = None,
     record: RecordOpt = True,
@@ -207,7 +216,9 @@ def simulate(
     _call(
         ctx,
         commands.simulate,
-        ScenarioArgs(scenario, topology, seconds, control, noise, seed, geometry_error),
+        ScenarioArgs(
+            scenario, topology, seconds, control, noise, seed, geometry_error, gains=gains
+        ),
         as_json=as_json,
         out=out,
         record=record,
@@ -224,6 +235,7 @@ def run(
     noise: NoiseOpt = True,
     seed: SeedOpt = 0,
     geometry_error: GeomOpt = 0.0,
+    gains: GainsOpt = "default",
     as_json: JsonOpt = False,
     deadline: DeadlineOpt = 5.0,
     out: OutOpt = None,
@@ -244,7 +256,9 @@ def run(
     _call(
         ctx,
         commands.run,
-        ScenarioArgs(scenario, topology, seconds, control, noise, seed, geometry_error),
+        ScenarioArgs(
+            scenario, topology, seconds, control, noise, seed, geometry_error, gains=gains
+        ),
         as_json=as_json,
         deadline=deadline,
         out=out,
@@ -277,6 +291,7 @@ def server(
     noise: NoiseOpt = True,
     seed: SeedOpt = 0,
     geometry_error: GeomOpt = 0.0,
+    gains: GainsOpt = "default",
     run_name: RunOpt = "coop",
     port: PortOpt = 7650,
     deadline: DeadlineOpt = 5.0,
@@ -309,7 +324,7 @@ def server(
         ctx,
         commands.server,
         ScenarioArgs(
-            scenario, topology, seconds, control, noise, seed, geometry_error, options_json
+            scenario, topology, seconds, control, noise, seed, geometry_error, options_json, gains
         ),
         run_name=run_name,
         port=port,
@@ -342,6 +357,7 @@ def agent(
     noise: NoiseOpt = True,
     seed: SeedOpt = 0,
     geometry_error: GeomOpt = 0.0,
+    gains: GainsOpt = "default",
     run_name: RunOpt = "coop",
     port: PortOpt = 7650,
     server_timeout: Annotated[
@@ -375,7 +391,7 @@ def agent(
         ctx,
         commands.agent,
         ScenarioArgs(
-            scenario, topology, seconds, control, noise, seed, geometry_error, options_json
+            scenario, topology, seconds, control, noise, seed, geometry_error, options_json, gains
         ),
         agent_id=agent_id,
         run_name=run_name,

@@ -52,7 +52,7 @@ from agents.reference import (
     reference_step,
     zeta_reference,
 )
-from agents.regressor import SlotineLiRegressor, parameter_vector
+from agents.regressor import SlotineLiRegressor, identifiable_basis, parameter_vector
 from agents.tasks import pseudo_inverse
 from coop.core.config import Gains
 from coop.core.errors import ConfigError, NumericalFault
@@ -60,6 +60,7 @@ from coop.core.robots import get_robot_type
 from coop.core.types import BasePose, ControlMode
 
 POSE = 6  # p: size of x_i
+IDENTIFIABLE_SEED = 0  # the states sampled for the identifiable directions (telemetry only)
 
 Reference = Callable[[float], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
@@ -110,6 +111,11 @@ class Telemetry:
     kappa: float
     pi_error: float  # ||pi_hat - pi|| / ||pi||
     s_norm: float  # ||q_sigma_dot - q_dot||
+    # ||Y_g(q) (pi_hat - pi)|| [N m, N]: the gravity torque the adaptation still gets wrong
+    gravity_mismatch: float = 0.0
+    # ||B^T (pi_hat - pi)|| / ||B^T pi||, B a basis of the identifiable directions
+    # (agents.regressor.identifiable_basis): the part of pi_error the adaptation can work off
+    pi_error_identifiable: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -148,6 +154,14 @@ class Agent:
         self._k_sigma_J_sigma = g.k_sigma * self.J_sigma
         self.pi_true = parameter_vector(self.model, rt.damping)
         self._pi_true_norm = float(np.linalg.norm(self.pi_true))
+        # Telemetry of the adaptation (not used by the control law); the basis is the robot
+        # type's, the same in every run.
+        self._identifiable_T = identifiable_basis(
+            self.regressor, np.random.default_rng(IDENTIFIABLE_SEED)
+        ).T.copy()
+        self._pi_true_identifiable_norm = float(
+            np.linalg.norm(self._identifiable_T.dot(self.pi_true))
+        )
         rng = np.random.default_rng([cfg.seed, cfg.agent_id])
         signs = rng.choice([-1.0, 1.0], size=self.pi_true.size)
         self.pi_hat = self.pi_true * (1.0 + cfg.param_error * signs)
@@ -295,6 +309,8 @@ class Agent:
         tau = slotine_li_torque(Y, self.pi_hat, s, g.k_q, delta_tau)
 
         pi_deviation = self.pi_hat - self.pi_true
+        gravity_error = self.regressor.gravity(q).dot(pi_deviation)
+        seen = self._identifiable_T.dot(pi_deviation)
         telemetry = Telemetry(
             x_hat=self.x_hat,
             zeta_hat=ref.zeta_hat,
@@ -303,6 +319,9 @@ class Agent:
             kappa=float(kappa_i),
             pi_error=math.sqrt(float(pi_deviation.dot(pi_deviation))) / self._pi_true_norm,
             s_norm=math.sqrt(float(s.dot(s))),
+            gravity_mismatch=math.sqrt(float(gravity_error.dot(gravity_error))),
+            pi_error_identifiable=math.sqrt(float(seen.dot(seen)))
+            / self._pi_true_identifiable_norm,
         )
 
         # Integrate the estimators for t_k+1 (new arrays: the telemetry holds the old ones).
@@ -323,7 +342,14 @@ class Agent:
         )
         # NaN or inf anywhere (or a value above ~1e154, whose square overflows: the norms in
         # the telemetry overflow there too, and a message cannot carry them)
-        if not math.isfinite(screen.dot(screen) + kappa_i + telemetry.s_norm + telemetry.pi_error):
+        scalars = (
+            kappa_i
+            + telemetry.s_norm
+            + telemetry.pi_error
+            + telemetry.gravity_mismatch
+            + telemetry.pi_error_identifiable
+        )
+        if not math.isfinite(screen.dot(screen) + scalars):
             self._raise_if_not_finite(
                 k,
                 q,
@@ -341,6 +367,8 @@ class Agent:
                     "zeta_hat_dot": self.ref.zeta_hat_dot,
                     "pi_hat": self.pi_hat,
                     "pi_error": telemetry.pi_error,
+                    "gravity_mismatch": telemetry.gravity_mismatch,
+                    "pi_error_identifiable": telemetry.pi_error_identifiable,
                 },
             )
         return tau, estimate, telemetry

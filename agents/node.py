@@ -224,6 +224,8 @@ class AgentNode:
                 kappa=tel.kappa,
                 pi_error=tel.pi_error,
                 s_norm=tel.s_norm,
+                gravity_mismatch=tel.gravity_mismatch,
+                pi_error_identifiable=tel.pi_error_identifiable,
                 estimate_step=used,
                 estimate_dropped=dropped,
             )

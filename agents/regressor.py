@@ -42,6 +42,8 @@ FloatArray = NDArray[np.float64]
 
 INERTIAL_PARAMETERS_PER_BODY = 10  # m, m c (3), rotational inertia (6): toDynamicParameters
 _SUM_SCALE = 1.0 / (2.0 * math.sqrt(2.0))  # (v + w) / (2 sqrt 2): see the module docstring
+IDENTIFIABLE_SAMPLES = 60  # random states whose regressor rows span the identifiable subspace
+IDENTIFIABLE_REL_TOL = 1e-8  # singular values below this share of the largest: not seen
 
 
 def parameter_vector(model: pin.Model, viscous: FloatArray) -> FloatArray:
@@ -109,3 +111,40 @@ class SlotineLiRegressor:
         flat[self._friction_col :: step] = w
         flat[self._armature_col :: step] = a
         return Y
+
+    def gravity(self, q: FloatArray) -> FloatArray:
+        """Y_g(q): the regressor at rest, Y_g(q) pi = g(q) [N, N m] ((nv, n_params), new)."""
+        zeros = np.zeros(self.nv)
+        Y = np.zeros((self.nv, self.n_params))
+        Y[:, : self.n_inertial] = pin.computeJointTorqueRegressor(
+            self.model, self.data, q, zeros, zeros
+        )
+        return Y
+
+
+def identifiable_basis(
+    regressor: SlotineLiRegressor,
+    rng: np.random.Generator,
+    samples: int = IDENTIFIABLE_SAMPLES,
+    rel_tol: float = IDENTIFIABLE_REL_TOL,
+) -> FloatArray:
+    """An orthonormal basis (n_params, r) of the parameter directions the regressor can see.
+
+    Y(q, v, w, a) pi depends on pi only through its projection on the row space of Y over all
+    states; the other directions (e.g. a body's inertia about a fixed axis, the base's
+    orientation-free parts) are never corrected by the adaptive law (25) and cannot be: an error
+    there is invisible in the torques. The row space is sampled with `samples` random states
+    (q uniform within the joint limits, clipped to +-pi, v, w, a standard normal) and kept where
+    the singular values exceed rel_tol times the largest (the UR5 on its base: r = 52 of 96).
+    """
+    model = regressor.model
+    lo = np.maximum(model.lowerPositionLimit, -np.pi)
+    hi = np.minimum(model.upperPositionLimit, np.pi)
+    rows = []
+    for _ in range(samples):
+        q = rng.uniform(lo, hi)
+        v, w, a = rng.standard_normal((3, regressor.nv))
+        rows.append(regressor(q, v, w, a))
+    _, sv, vt = np.linalg.svd(np.vstack(rows), full_matrices=False)
+    rank = int(np.sum(sv > rel_tol * sv[0]))
+    return np.ascontiguousarray(vt[:rank].T)

@@ -13,6 +13,8 @@ seconds: 20
 control: interaction
 noise: true
 seeds: [0, 1, 2]
+# the gains of the measured sweep in README / docs/robustness_case2 (the printed ones)
+gains: {k_pi: 150.0}
 impairments:
   default: {delay_steps: 0, loss: 0.0}
 sweep:

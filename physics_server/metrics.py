@@ -7,8 +7,11 @@ the agents' telemetry, and the run summary (`--json`).
 - internal-force tracking error max_i ||h_int_i - h_int_d_i|| (Fig. 10), estimation error
   max_i ||h_int_hat_i - h_int_i|| (Fig. 9), with h_int_i = h_i - mean_j h_j (eq. 34) of the
   noise-free wrenches at the box centre.
-"final" is the maximum over the last second of simulated time; a settle time is the time after
-which an error stays below its threshold (None if it never does).
+- gravity mismatch max_i ||Y_g(q_i) (pi_hat_i - pi_i)|| [N m, N]: the gravity torque the
+  adaptation still gets wrong (the agents' telemetry); pi_error, its identifiable part.
+"final" is the maximum over the last second of simulated time and "rms" the root mean square
+over the same second (under noise the maximum is ~3.5 sigma: both are reported); a settle time
+is the time after which an error stays below its threshold (None if it never does).
 """
 
 from __future__ import annotations
@@ -85,6 +88,8 @@ class MetricsRecorder:
         self.h_int_hat = np.zeros((steps, n, 6))
         self.kappa = np.zeros((steps, n))
         self.pi_error = np.zeros((steps, n))
+        self.pi_error_identifiable = np.zeros((steps, n))
+        self.gravity_mismatch = np.zeros((steps, n))
         self.tau_norm = np.zeros((steps, n))
         self.saturated = 0
         self.count = 0
@@ -118,16 +123,25 @@ class MetricsRecorder:
         self.h_int_hat[k] = [c.h_int_hat for c in commands]
         self.kappa[k] = [c.kappa for c in commands]
         self.pi_error[k] = [c.pi_error for c in commands]
+        self.pi_error_identifiable[k] = [c.pi_error_identifiable for c in commands]
+        self.gravity_mismatch[k] = [c.gravity_mismatch for c in commands]
         self.tau_norm[k] = [_norm(c.tau) for c in commands]  # robots may differ in nv
         h = np.array([shift_wrench(w, p, box_pos) for w, p in wrench_list])
         self.h_int_true[k] = true_internal_wrenches(h)
         self.count = k + 1
 
     # ---- summary -------------------------------------------------------------------------
-    def _final(self, series: np.ndarray) -> float:
+    def _window(self, series: np.ndarray) -> np.ndarray:
         n = self.count
         window = max(1, int(round(FINAL_WINDOW / self.scenario.options.dt)))
-        return float(np.max(series[max(0, n - window) : n]))
+        return series[max(0, n - window) : n]
+
+    def _final(self, series: np.ndarray) -> float:
+        return float(np.max(self._window(series)))
+
+    def _rms(self, series: np.ndarray) -> float:
+        w = self._window(series)
+        return math.sqrt(float(w.dot(w)) / w.size)
 
     def _settle(self, series: np.ndarray, threshold: float) -> float | None:
         s = series[: self.count]
@@ -146,18 +160,34 @@ class MetricsRecorder:
         track = np.linalg.norm(self.h_int_true[:n] - sc.h_int_d[None], axis=2).max(axis=1)
         est = np.linalg.norm(self.h_int_hat[:n] - self.h_int_true[:n], axis=2).max(axis=1)
         force_norm = np.linalg.norm(self.h_int_true[:n, :, :3], axis=2)
-        out: dict[str, Any] = {
-            "observer_error_final": self._final(self.observer_error),
-            "reference_error_final": self._final(self.reference_error),
-            "task_error_final": self._final(self.task_error),
-            "task_rate_error_final": self._final(self.task_rate_error),
-            "internal_force_error_final": self._final(track),
-            "internal_force_estimation_error_final": self._final(est) if interaction else None,
+        kappa = self.kappa[:n].max(axis=1)
+        gravity = self.gravity_mismatch[:n].max(axis=1)
+        out: dict[str, Any] = {}
+        errors = {
+            "observer_error": self.observer_error[:n],
+            "reference_error": self.reference_error[:n],
+            "task_error": self.task_error[:n],
+            "task_rate_error": self.task_rate_error[:n],
+            "internal_force_error": track,
+            "internal_force_estimation_error": est if interaction else None,
+        }
+        for name, series in errors.items():
+            empty = series is None or not n
+            out[f"{name}_final"] = None if empty else self._final(series)
+            out[f"{name}_rms"] = None if empty else self._rms(series)
+        out |= {
             "internal_force_peak": float(force_norm.max()) if n else 0.0,
             "internal_force_final": self.h_int_true[n - 1].tolist() if n else None,
             "kappa_peak": float(self.kappa[:n].max()) if n else 0.0,
-            "kappa_final": self._final(self.kappa[:n].max(axis=1)) if n else 0.0,
+            "kappa_final": self._final(kappa) if n else 0.0,
+            "kappa_rms": self._rms(kappa) if n else 0.0,
             "pi_error_max": float(self.pi_error[:n].max()) if n else 0.0,
+            "pi_error_identifiable_final": (
+                self._final(self.pi_error_identifiable[:n].max(axis=1)) if n else None
+            ),
+            "gravity_mismatch_initial": float(gravity[0]) if n else None,
+            "gravity_mismatch_peak": float(gravity.max()) if n else None,
+            "gravity_mismatch_final": self._final(gravity) if n else None,
             "observer_settle_s": self._settle(self.observer_error, SETTLE_THRESHOLD_POSE),
             "task_settle_s": self._settle(self.task_error, SETTLE_THRESHOLD_POSE),
             "force_settle_s": self._settle(track, SETTLE_THRESHOLD_FORCE),

@@ -37,11 +37,18 @@ class _Frozen(BaseModel):
 
 
 class Gains(_Frozen):
-    """Controller gains. Defaults: the paper's Section VII, except k1, k2 (not given there)."""
+    """Controller gains. Defaults: the paper's Section VII, except k1, k2 (not given there) and
+    k_pi: the paper's K_pi = 150 I adapts with time constants of 10.8-368 s on the UR5 (near
+    rest the gravity mismatch g~ = Y_g pi~ decays as g~' ~ -Y_g Y_g^T g~ / (k_pi (k_q + F)),
+    eig(Y_g Y_g^T) = 1109, 101, 96, 33 at the nominal posture), so the runs of 20-25 s never
+    settle; K_pi = 1 I gives 0.07-2.45 s (docs/NOTES.md). PAPER_GAINS are the printed values.
+    """
 
     k_o: float = Field(10.0, gt=0, description="observer gain, eq. (17) [1/s]")
     k_sigma: float = Field(4.0, gt=0, description="task gain, eqs. (14), (18) [1/s]")
-    k_pi: float = Field(150.0, gt=0, description="K_pi = k_pi I, adaptation gain inverse, (25)")
+    k_pi: float = Field(
+        1.0, gt=0, description="K_pi = k_pi I, adaptation gain inverse, (25); the paper: 150"
+    )
     k_q: float = Field(80.0, gt=0, description="velocity-error feedback, eq. (24) [N m s/rad]")
     k_n: float = Field(5.0, ge=0, description="null-space joint-limit gain, eq. (50) [1/s]")
     k_f: float = Field(0.01, gt=0, description="internal-force integral gain, eq. (41)")
@@ -61,6 +68,10 @@ class Gains(_Frozen):
     boundary_layer: float = Field(
         0.0, ge=0, description="optional boundary layer replacing sign() (0 = the paper's law)"
     )
+
+
+PAPER_K_PI = 150.0  # K_pi = 150 I, Section VII
+GAIN_SETS = {"default": {}, "paper": {"k_pi": PAPER_K_PI}}  # `--gains NAME`: Gains fields set
 
 
 class NoiseConfig(_Frozen):

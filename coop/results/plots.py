@@ -35,6 +35,7 @@ LEGEND_INSIDE_MAX = 4  # panels with more lines get their legend to the right
 FIT_FROM = 1.0  # [s] internal-force axes fit the data from here on (after the grasp transient)
 TRANSIENT_RATIO = 3.0  # ... when the data before it reach this many times further
 LOG_DECADES = 7  # log axes show at most this many decades below their top
+RMS_WINDOW = 1.0  # [s] the moving RMS of the internal-force error drawn as a band about h_int_d
 
 
 @dataclass(frozen=True)
@@ -156,6 +157,18 @@ def figure_specs(run: Run) -> list[FigureSpec]:
                 Series(f"f_{ax} desired", t, np.full(t.shape, desired[a, c]), dashed=True, colour=c)
                 for c, ax in enumerate(FORCE_AXES)
             ]
+            for c, ax in enumerate(FORCE_AXES):  # desired +- the moving RMS of the error
+                band = moving_rms(h_true[:, a, c] - desired[a, c], RMS_WINDOW, run.dt)
+                series += [
+                    Series(
+                        f"f_{ax} desired {sign} RMS",
+                        t,
+                        desired[a, c] + s * band,
+                        dashed=True,
+                        colour=c,
+                    )
+                    for sign, s in (("+", 1.0), ("-", -1.0))
+                ]
         force_panels.append(
             Panel("internal force [N]", tuple(series), title=f"robot {i}", fit_from=FIT_FROM)
         )
@@ -187,6 +200,27 @@ def figure_specs(run: Run) -> list[FigureSpec]:
             panels=(Panel("||h_int,i - h_int,i^d|| [N, N m]", per_robot(track), log=True),),
         )
     )
+    if "gravity_mismatch" in run.arrays:
+        specs.append(
+            FigureSpec(
+                name="adaptation",
+                title="Adaptation: gravity mismatch and parameter error",
+                paper="not in the paper",
+                panels=(
+                    Panel(
+                        "||Y_g(q)(pi_hat - pi)|| [N m]",
+                        per_robot(run["gravity_mismatch"]),
+                        title="gravity torque still wrong",
+                        log=True,
+                    ),
+                    Panel(
+                        "relative error [-]",
+                        per_robot(run["pi_error_identifiable"]),
+                        title="||pi_hat - pi|| on the identifiable directions / ||pi||",
+                    ),
+                ),
+            )
+        )
     kappa = run["kappa"]
     if run.header.control == "interaction":  # kinematic control has no kappa (it stays 0)
         specs.append(
@@ -226,6 +260,16 @@ def figure_specs(run: Run) -> list[FigureSpec]:
             )
         )
     return specs
+
+
+def moving_rms(values: np.ndarray, window: float, dt: float) -> np.ndarray:
+    """The root mean square of `values` over the last `window` seconds at each step (over
+    what there is at the start)."""
+    n = max(1, int(round(window / dt)))
+    csum = np.concatenate(([0.0], np.cumsum(np.asarray(values, float) ** 2)))
+    k = np.arange(1, len(values) + 1)
+    lo = np.maximum(0, k - n)
+    return np.sqrt((csum[k] - csum[lo]) / (k - lo))
 
 
 def draw(
@@ -351,14 +395,20 @@ _KEY_NUMBERS = (
     ("task_error_final", "||sigma_tilde||, max over the last second [m, rad]"),
     ("task_rate_error_final", "||sigma_tilde_dot||, max over the last second [m/s, rad/s]"),
     ("internal_force_error_final", "max_i ||h_int,i - h_int,i^d||, last second [N, N m]"),
+    ("internal_force_error_rms", "... its RMS over the last second [N, N m]"),
     (
         "internal_force_estimation_error_final",
         "max_i ||h_int_hat,i - h_int,i||, last second [N, N m]",
     ),
+    ("internal_force_estimation_error_rms", "... its RMS over the last second [N, N m]"),
     ("internal_force_peak", "peak internal force [N]"),
     ("internal_force_carry_max", "peak internal force while carrying [N]"),
     ("kappa_peak", "peak kappa_i [-]"),
+    ("kappa_final", "max kappa_i over the last second [-]"),
+    ("gravity_mismatch_initial", "max_i ||Y_g(q_i)(pi_hat_i - pi_i)|| at t = 0 [N m]"),
+    ("gravity_mismatch_final", "... max over the last second [N m]"),
     ("pi_error_max", "max ||pi_hat - pi|| / ||pi|| [-]"),
+    ("pi_error_identifiable_final", "... on the identifiable directions, last second [-]"),
     ("observer_settle_s", "observer error < 1e-3 from [s]"),
     ("task_settle_s", "task error < 1e-3 from [s]"),
     ("force_settle_s", "internal-force error < 0.1 N from [s]"),

@@ -19,8 +19,9 @@ Fields per step (N agents in topology order, n_i joints of robot i):
 - k, t [s]; q/<id>, q_dot/<id> (true, noise-free) [m, rad], [m/s, rad/s] and tau/<id>
   (commanded) [N, N m] per robot;
 - per agent (N, ...): x_hat (N p), zeta_hat (m), pi_error (||pi_hat - pi|| / ||pi||),
-  h_int_hat (6) [N, N m], u_f (6), kappa, s_norm; h_int_true (N, 6) [N, N m] the true internal
-  wrenches (eq. 34);
+  h_int_hat (6) [N, N m], u_f (6), kappa, s_norm, gravity_mismatch (||Y_g(q)(pi_hat - pi)||
+  [N m, N]), pi_error_identifiable; h_int_true (N, 6) [N, N m] the true internal wrenches
+  (eq. 34);
 - the paper's error norms as physics_server.metrics computes them: observer_error, task_error,
   task_rate_error, reference_error;
 - box_pos (3) [m], box_quat (4) wxyz of the box COM;
@@ -67,7 +68,13 @@ FSYNC_INTERVAL = 1.0  # [s] wall time between fsyncs at most (a flush alone surv
 
 # Team-shaped fields taken from each agent's Command of the step: (name, Command attribute).
 _AGENT_VECTORS = ("x_hat", "zeta_hat", "h_int_hat", "u_f")
-_AGENT_SCALARS = ("pi_error", "kappa", "s_norm")
+_AGENT_SCALARS = (
+    "pi_error",
+    "kappa",
+    "s_norm",
+    "gravity_mismatch",
+    "pi_error_identifiable",
+)
 _ERRORS = ("observer_error", "task_error", "task_rate_error", "reference_error")
 PER_ROBOT = ("q", "q_dot", "tau")
 _LINKS = ("link_sent", "link_used", "link_dropped")
@@ -303,6 +310,8 @@ class StepRecorder:
             *[c.pi_error for c in commands],
             *[c.kappa for c in commands],
             *[c.s_norm for c in commands],
+            *[c.gravity_mismatch for c in commands],
+            *[c.pi_error_identifiable for c in commands],
             metrics.observer_error[k],
             metrics.task_error[k],
             metrics.task_rate_error[k],

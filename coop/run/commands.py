@@ -42,6 +42,7 @@ class ScenarioArgs:
     seed: int = 0
     geometry_error: float = 0.0
     options_json: str | None = None  # from the launcher: replaces all the others
+    gains: str = "default"  # a gain set of coop.core.config.GAIN_SETS
 
     def options(self) -> ScenarioOptions:
         from coop.scenario.scenarios import options_from_args
@@ -55,6 +56,7 @@ class ScenarioArgs:
             self.seed,
             self.geometry_error,
             self.options_json,
+            self.gains,
         )
 
 

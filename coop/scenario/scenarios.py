@@ -40,7 +40,7 @@ from pydantic import Field, field_validator, model_validator
 
 from agents import tasks
 from agents.controller import AgentConfig
-from coop.core.config import Gains, NoiseConfig, _Frozen, validated
+from coop.core.config import GAIN_SETS, Gains, NoiseConfig, _Frozen, validated
 from coop.core.errors import ConfigError
 from coop.core.rotations import euler_zyx_from_matrix, unwrap_near
 from coop.core.types import ControlMode
@@ -209,10 +209,12 @@ def options_from_args(
     seed: int = 0,
     geometry_error: float = 0.0,
     options_json: str | None = None,
+    gains: str = "default",
 ) -> ScenarioOptions:
     """The options of a command line (`coop simulate`, `run`, `server`, `agent`), validated;
-    None leaves an option at its default. `options_json` (what the launcher hands its
-    processes: ScenarioOptions as JSON) replaces all the others.
+    None leaves an option at its default. `gains` names a gain set (coop.core.config.GAIN_SETS:
+    "default", or "paper": exactly the printed values). `options_json` (what the launcher
+    hands its processes: ScenarioOptions as JSON) replaces all the others.
 
     Raises:
         ConfigError: an unknown scenario, or a field out of range (named), or bad JSON.
@@ -227,19 +229,23 @@ def options_from_args(
         return validated(ScenarioOptions, data, "options")
     if scenario not in SCENARIOS:
         raise ConfigError(f"unknown scenario '{scenario}' (valid: {', '.join(SCENARIOS)})")
-    data = {
+    if gains not in GAIN_SETS:
+        raise ConfigError(f"--gains '{gains}' (valid: {', '.join(GAIN_SETS)})")
+    fields: dict[str, Any] = {
         "scenario": scenario,
         "noise": NoiseConfig(enabled=noise).model_dump(),
         "seed": seed,
         "geometry_error": geometry_error,
     }
     if topology is not None:
-        data["topology"] = str(topology.resolve())
+        fields["topology"] = str(topology.resolve())
     if seconds is not None:
-        data["seconds"] = seconds
+        fields["seconds"] = seconds
     if control is not None:
-        data["control"] = control
-    return validated(ScenarioOptions, data, "options")
+        fields["control"] = control
+    if GAIN_SETS[gains]:
+        fields["gains"] = dict(GAIN_SETS[gains])
+    return validated(ScenarioOptions, fields, "options")
 
 
 @dataclass(frozen=True)

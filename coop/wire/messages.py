@@ -29,7 +29,7 @@ import numpy as np
 from coop.core.errors import SchemaError
 
 # 2: Command.estimate_step/_dropped, Final.link_stats (impairments); 3: Final.dropped
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 SERVER_ID = 0
 # Generous: the largest message of a 16-robot team (a Final: state, link stats) is ~5 KB.
 MAX_PAYLOAD = 64 * 1024  # [bytes]
@@ -224,6 +224,8 @@ class Command(_Message):
     kappa: float
     pi_error: float
     s_norm: float
+    gravity_mismatch: float  # ||Y_g(q) (pi_hat - pi)|| [N m, N]
+    pi_error_identifiable: float  # the identifiable part of pi_error [-]
     # Per neighbour (the agent's neighbour order): the sent step of the estimate used at step k
     # (k - 1 without impairments) and how many of its estimates were lost up to k
     # (coop.wire.impairments)

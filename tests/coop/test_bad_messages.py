@@ -303,6 +303,8 @@ def test_the_largest_messages_of_a_16_robot_team_fit_with_room_to_spare():
         kappa=0.0,
         pi_error=0.0,
         s_norm=0.0,
+        gravity_mismatch=0.0,
+        pi_error_identifiable=0.0,
         estimate_step=np.zeros(15),
         estimate_dropped=np.zeros(15),
     )

@@ -75,13 +75,20 @@ def test_case2_kappa_rises_in_the_transient_and_decays():
 
 
 @pytest.mark.slow
-def test_adaptive_parameters_stay_bounded():
-    for scenario, seconds in (("case2", 20.0), ("case1", 25.0)):
-        m = _run(scenario, seconds).metrics
-        pi_error = m.pi_error[: m.count]
-        assert np.all(np.isfinite(pi_error))
-        # ||pi_hat - pi|| / ||pi|| starts at 0.15 and never runs away.
-        assert pi_error.max() < 0.5, (scenario, pi_error.max())
+def test_the_adaptation_works_off_the_gravity_mismatch():
+    """With K_pi = 1 I the gravity torque the adaptation gets wrong, ||Y_g(q)(pi_hat - pi)||,
+    falls at least 10x over case 2 (noise off) on every robot; ||pi_hat - pi|| / ||pi|| does
+    not show it (it stays near its 0.15: the heavy base bodies and the unidentifiable
+    directions dominate it). Nor does its part on the identifiable directions (0.137 -> 0.137
+    on robot 1): case 2's motion excites few of them, and the law corrects only what the
+    motion shows (no persistent excitation), the gravity torque first."""
+    s = _run("case2", 20.0).summary
+    m = _run("case2", 20.0).metrics
+    g = m.gravity_mismatch[: m.count]
+    last = g[-1000:].max(axis=0)  # per robot, the last second
+    assert np.all(last < g[0] / 10), (g[0], last)
+    assert s["gravity_mismatch_final"] < s["gravity_mismatch_initial"] / 10, s
+    assert 0.0 < s["pi_error_identifiable_final"] < 0.5, s["pi_error_identifiable_final"]
 
 
 @pytest.mark.slow

@@ -29,6 +29,7 @@ PAPER_FIGURES = (
     "internal_force_estimation_error",
     "internal_force_tracking_error",
     "kappa",
+    "adaptation",  # not in the paper: the gravity mismatch the adaptation works off
 )
 
 
@@ -54,6 +55,16 @@ def _expected_series(run) -> dict[str, list[list[tuple[str, np.ndarray]]]]:
     for a in range(len(ids)):
         panel = [(f"f_{ax}", h[:, a, c]) for c, ax in enumerate("xyz")]
         panel += [(f"f_{ax} desired", np.full(run.n, d[a, c])) for c, ax in enumerate("xyz")]
+        window = int(round(1.0 / run.dt))
+        for c, ax in enumerate("xyz"):  # the 1 s moving RMS of the error about the desired
+            e2 = (h[:, a, c] - d[a, c]) ** 2
+            rms = np.array(
+                [np.sqrt(e2[max(0, k - window + 1) : k + 1].mean()) for k in range(run.n)]
+            )
+            panel += [
+                (f"f_{ax} desired + RMS", d[a, c] + rms),
+                (f"f_{ax} desired - RMS", d[a, c] - rms),
+            ]
         forces.append(panel)
     return {
         "errors": [
@@ -66,7 +77,29 @@ def _expected_series(run) -> dict[str, list[list[tuple[str, np.ndarray]]]]:
         "internal_force_estimation_error": [[(f"robot {i}", est[:, a]) for a, i in enumerate(ids)]],
         "internal_force_tracking_error": [[(f"robot {i}", track[:, a]) for a, i in enumerate(ids)]],
         "kappa": [[(f"robot {i}", run["kappa"][:, a]) for a, i in enumerate(ids)]],
+        "adaptation": [
+            [(f"robot {i}", run["gravity_mismatch"][:, a]) for a, i in enumerate(ids)],
+            [(f"robot {i}", run["pi_error_identifiable"][:, a]) for a, i in enumerate(ids)],
+        ],
     }
+
+
+def test_the_summary_rms_is_the_rms_of_the_recorded_errors_over_the_last_second(run_dir):
+    run = load_run(run_dir)
+    last = slice(max(0, run.n - int(round(1.0 / run.dt))), run.n)
+    h, d = run["h_int_true"], run.header.h_int_d
+    track = np.linalg.norm(h - d[None], axis=2).max(axis=1)
+    for key, series in (
+        ("internal_force_error", track),
+        ("observer_error", run["observer_error"]),
+        ("task_error", run["task_error"]),
+    ):
+        rms = np.sqrt(np.mean(series[last] ** 2))
+        assert run.summary[f"{key}_rms"] == pytest.approx(rms, rel=1e-12), key
+        assert run.summary[f"{key}_final"] == pytest.approx(series[last].max(), rel=1e-12), key
+    g = run["gravity_mismatch"].max(axis=1)
+    assert run.summary["gravity_mismatch_initial"] == pytest.approx(g[0], rel=1e-12)
+    assert run.summary["gravity_mismatch_final"] == pytest.approx(g[last].max(), rel=1e-12)
 
 
 @pytest.mark.slow
@@ -89,7 +122,10 @@ def test_plot_draws_every_paper_figure_from_the_recorded_data(run_dir, tmp_path)
             ):
                 assert want_label is None or label == want_label, (name, label)
                 assert np.array_equal(x, run.t), (name, label)
-                assert np.array_equal(y, want_y), (name, label)
+                if label is not None and "RMS" in label:  # computed here by a loop, not a cumsum
+                    np.testing.assert_allclose(y, want_y, rtol=1e-9, atol=1e-9)
+                else:
+                    assert np.array_equal(y, want_y), (name, label)
     report = (tmp_path / REPORT_FILE).read_text()
     for name in PAPER_FIGURES:
         assert f"](figures/{name}.png)" in report
