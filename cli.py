@@ -98,6 +98,14 @@ GainsOpt = Annotated[
         "paper: exactly the printed values (K_pi = 150 I)",
     ),
 ]
+EstimatorOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--estimator",
+        help="each robot's estimate of its own joint state from its noisy sensing: kalman "
+        "(default; agents/estimator.py) | lowpass | none (the raw sensing)",
+    ),
+]
 JsonOpt = Annotated[bool, typer.Option("--json", help="print one JSON object")]
 DeadlineOpt = Annotated[
     float, typer.Option("--deadline", help="wall-clock deadline per lockstep step [s]")
@@ -205,6 +213,7 @@ def simulate(
     seed: SeedOpt = 0,
     geometry_error: GeomOpt = 0.0,
     gains: GainsOpt = "default",
+    estimator: EstimatorOpt = None,
     as_json: JsonOpt = False,
     out: OutOpt = None,
     record: RecordOpt = True,
@@ -217,7 +226,15 @@ def simulate(
         ctx,
         commands.simulate,
         ScenarioArgs(
-            scenario, topology, seconds, control, noise, seed, geometry_error, gains=gains
+            scenario,
+            topology,
+            seconds,
+            control,
+            noise,
+            seed,
+            geometry_error,
+            gains=gains,
+            estimator=estimator,
         ),
         as_json=as_json,
         out=out,
@@ -236,6 +253,7 @@ def run(
     seed: SeedOpt = 0,
     geometry_error: GeomOpt = 0.0,
     gains: GainsOpt = "default",
+    estimator: EstimatorOpt = None,
     as_json: JsonOpt = False,
     deadline: DeadlineOpt = 5.0,
     out: OutOpt = None,
@@ -257,7 +275,15 @@ def run(
         ctx,
         commands.run,
         ScenarioArgs(
-            scenario, topology, seconds, control, noise, seed, geometry_error, gains=gains
+            scenario,
+            topology,
+            seconds,
+            control,
+            noise,
+            seed,
+            geometry_error,
+            gains=gains,
+            estimator=estimator,
         ),
         as_json=as_json,
         deadline=deadline,
@@ -292,6 +318,7 @@ def server(
     seed: SeedOpt = 0,
     geometry_error: GeomOpt = 0.0,
     gains: GainsOpt = "default",
+    estimator: EstimatorOpt = None,
     run_name: RunOpt = "coop",
     port: PortOpt = 7650,
     deadline: DeadlineOpt = 5.0,
@@ -324,7 +351,16 @@ def server(
         ctx,
         commands.server,
         ScenarioArgs(
-            scenario, topology, seconds, control, noise, seed, geometry_error, options_json, gains
+            scenario,
+            topology,
+            seconds,
+            control,
+            noise,
+            seed,
+            geometry_error,
+            options_json,
+            gains,
+            estimator,
         ),
         run_name=run_name,
         port=port,
@@ -358,6 +394,7 @@ def agent(
     seed: SeedOpt = 0,
     geometry_error: GeomOpt = 0.0,
     gains: GainsOpt = "default",
+    estimator: EstimatorOpt = None,
     run_name: RunOpt = "coop",
     port: PortOpt = 7650,
     server_timeout: Annotated[
@@ -391,7 +428,16 @@ def agent(
         ctx,
         commands.agent,
         ScenarioArgs(
-            scenario, topology, seconds, control, noise, seed, geometry_error, options_json, gains
+            scenario,
+            topology,
+            seconds,
+            control,
+            noise,
+            seed,
+            geometry_error,
+            options_json,
+            gains,
+            estimator,
         ),
         agent_id=agent_id,
         run_name=run_name,

@@ -41,6 +41,7 @@ from agents.adaptive import (
     reference_joint_velocity,
     slotine_li_torque,
 )
+from agents.estimator import JointStateEstimate, JointStateEstimator, PriorDynamics
 from agents.kinematics import EndEffectorKinematics, EndEffectorState, shift_wrench
 from agents.linalg import right_pinv, right_pinv_dot
 from agents.model import add_offset_frame, build_model, tool_frame_id
@@ -54,7 +55,7 @@ from agents.reference import (
 )
 from agents.regressor import SlotineLiRegressor, identifiable_basis, parameter_vector
 from agents.tasks import pseudo_inverse
-from coop.core.config import Gains
+from coop.core.config import EstimatorConfig, Gains
 from coop.core.errors import ConfigError, NumericalFault
 from coop.core.robots import get_robot_type
 from coop.core.types import BasePose, ControlMode
@@ -91,6 +92,7 @@ class AgentConfig:
     param_error: float = 0.15  # pi_hat(0) = pi (1 +- param_error), signs drawn from `seed`
     prior_error: float = 0.05  # sd of the error of the prior on the others' x_j [m, rad]
     seed: int = 0
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)  # own joint state
 
     def __post_init__(self) -> None:
         if self.control not in ("kinematic", "interaction"):
@@ -165,6 +167,16 @@ class Agent:
         rng = np.random.default_rng([cfg.seed, cfg.agent_id])
         signs = rng.choice([-1.0, 1.0], size=self.pi_true.size)
         self.pi_hat = self.pi_true * (1.0 + cfg.param_error * signs)
+        # The robot's own joint state from its sensing (agents/estimator.py). Its model is the
+        # controller's prior pi_hat(0), not the plant's parameters.
+        dynamics = None
+        if cfg.estimator.kind == "kalman" and cfg.estimator.dynamics:
+            dynamics = PriorDynamics(self.model, self.pi_hat, tool_frame_id(self.model))
+        self.state_estimator = JointStateEstimator(
+            cfg.estimator, cfg.dt, self.model.nv, dynamics, cfg.q_start
+        )
+        self.joint_estimate: JointStateEstimate | None = None
+        self.tau_prev: np.ndarray | None = None  # the torque of the last step [N, N m]
 
         # Priors. Robot i knows its own start pose; of the others it knows only the plan of the
         # work-cell, wrong by `prior_error` (so x_tilde*(0) != 0, as in the paper); the task
@@ -208,7 +220,8 @@ class Agent:
 
         Args:
             k: step index (t = k dt).
-            q, q_dot: sensed joint positions and velocities [m, rad, m/s, rad/s].
+            q, q_dot: sensed joint positions and velocities [m, rad, m/s, rad/s]; the
+                controller uses its estimate of them (cfg.estimator, agents/estimator.py).
             wrench_tool: sensed wrench the tool exerts on the object, world frame [f; m] about
                 the tool point [N, N m].
             neighbours: the neighbours' estimates published at step k-1, in `cfg.neighbours`
@@ -220,6 +233,10 @@ class Agent:
         cfg, g = self.cfg, self.cfg.gains
         dt = cfg.dt
         ref = self.ref
+        q_sensed, q_dot_sensed = q, q_dot
+        joint = self.state_estimator.step(self.joint_estimate, q, q_dot, wrench_tool, self.tau_prev)
+        self.joint_estimate = joint
+        q, q_dot = joint.q, joint.q_dot
         ee = self.kin.update(q, q_dot)
 
         # Layer 0: the task reference.
@@ -307,6 +324,7 @@ class Agent:
             kappa_i = 0.0
             delta_tau = ee.J_geo.T.dot(h_geo)
         tau = slotine_li_torque(Y, self.pi_hat, s, g.k_q, delta_tau)
+        self.tau_prev = tau
 
         pi_deviation = self.pi_hat - self.pi_true
         gravity_error = self.regressor.gravity(q).dot(pi_deviation)
@@ -338,6 +356,7 @@ class Agent:
                 h_int_hat,
                 self.force_integral.u_f,
                 self.pi_hat,
+                joint.d,
             )
         )
         # NaN or inf anywhere (or a value above ~1e154, whose square overflows: the norms in
@@ -352,11 +371,14 @@ class Agent:
         if not math.isfinite(screen.dot(screen) + scalars):
             self._raise_if_not_finite(
                 k,
-                q,
-                q_dot,
+                q_sensed,
+                q_dot_sensed,
                 wrench_tool,
                 neighbours,
                 {
+                    "q (estimate)": q,
+                    "q_dot (estimate)": q_dot,
+                    "joint disturbance (estimate)": joint.d,
                     "h_int_hat": h_int_hat,
                     "u_f": self.force_integral.u_f,
                     "kappa": kappa_i,
@@ -404,7 +426,8 @@ class Agent:
         """Re-initialise the estimators of a controller that joins a running team (a restarted
         process has lost its own) from its neighbours' newest estimates: x_hat and the task
         reference estimate are the neighbours' mean, with its own x_i as sensed; pi_hat keeps
-        its prior, and the momentum observer and the force integral start afresh."""
+        its prior, and the momentum observer, the force integral and the joint-state estimate
+        start afresh (the latter from this step's reading)."""
         if not neighbours:
             raise ValueError(f"agent {self.cfg.agent_id}: cannot rejoin without neighbours")
         x_hat = np.mean([e.x_hat for e in neighbours], axis=0)
@@ -417,6 +440,8 @@ class Agent:
         )
         self.momentum_observer = None
         self.force_integral = interaction.ForceIntegralState(u_f=np.zeros(POSE))
+        self.joint_estimate = None
+        self.tau_prev = None
 
     def _neighbour_sums(
         self, neighbours: Sequence[EstimateOut]
@@ -449,4 +474,9 @@ class Agent:
         if self.momentum_observer is not None:
             mo = self.momentum_observer
             parts += [mo.integral, mo.theta, mo.momentum0]
+        if self.cfg.estimator.kind != "none":  # the raw sensing keeps no state of its own
+            if self.joint_estimate is not None:
+                parts.append(self.joint_estimate.as_array())
+            if self.tau_prev is not None:
+                parts.append(self.tau_prev)
         return b"".join(np.ascontiguousarray(p, dtype=np.float64).tobytes() for p in parts)

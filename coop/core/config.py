@@ -7,7 +7,7 @@ import re
 import types
 import typing
 from collections.abc import Mapping
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -81,6 +81,51 @@ class NoiseConfig(_Frozen):
     q_sd: float = Field(0.02, ge=0, description="joint positions [m or rad]")
     qd_sd: float = Field(0.02, ge=0, description="joint velocities [m/s or rad/s]")
     wrench_sd: float = Field(0.2, ge=0, description="force/torque readings [N, N m]")
+
+
+class EstimatorConfig(_Frozen):
+    """Each robot's estimate of its own joint state from its noisy sensing (agents/estimator.py,
+    which states the bandwidth, phase lag and ramp error these defaults give, and how they were
+    chosen). The paper states no estimator. Defaults: a Kalman filter per joint on [q, q_dot, d]
+    predicting with the commanded torque and the sensed wrench through the robot's prior model;
+    reading noise the paper's (Section VII); the process noise measured on case 2. Units: [m]
+    and [N] for the prismatic base joints where [rad] and [N m] are written."""
+
+    kind: Literal["kalman", "lowpass", "none"] = Field(
+        "kalman", description="kalman | lowpass (first-order on q_dot) | none (raw sensing)"
+    )
+    dynamics: bool = Field(
+        True,
+        description="kalman: predict with the commanded torque and the sensed wrench through "
+        "the prior model (False: a constant-acceleration model)",
+    )
+    q_sd: float = Field(0.02, gt=0, description="kalman: sd of a q reading [m or rad]")
+    q_dot_sd: float = Field(0.02, gt=0, description="kalman: sd of a q_dot reading [m/s, rad/s]")
+    wrench_sd: float = Field(
+        0.2,
+        ge=0,
+        description="kalman with dynamics: sd of a wrench reading [N, N m]; through J^T and "
+        "the prior M^-1 it is white acceleration noise in the prediction",
+    )
+    accel_psd: float = Field(
+        1e-5,
+        ge=0,
+        description="kalman: white acceleration noise the prediction misses besides the "
+        "wrench's [(rad/s^2)^2 s]",
+    )
+    jerk_psd: float = Field(
+        0.01,
+        gt=0,
+        description="kalman: intensity of the disturbance's random walk (the model error's "
+        "drift); with accel_psd it sets the bandwidth [(rad/s^3)^2 s]",
+    )
+    d0_sd: float = Field(
+        10.0,
+        gt=0,
+        description="kalman: sd of the disturbance before any reading, ~ the prior's gravity "
+        "error over the joint inertia [rad/s^2]",
+    )
+    lowpass_cutoff: float = Field(60.0, gt=0, description="lowpass: cutoff [rad/s]")
 
 
 _Model = TypeVar("_Model", bound=BaseModel)

@@ -43,6 +43,7 @@ class ScenarioArgs:
     geometry_error: float = 0.0
     options_json: str | None = None  # from the launcher: replaces all the others
     gains: str = "default"  # a gain set of coop.core.config.GAIN_SETS
+    estimator: str | None = None  # EstimatorConfig.kind; None: the default
 
     def options(self) -> ScenarioOptions:
         from coop.scenario.scenarios import options_from_args
@@ -57,6 +58,7 @@ class ScenarioArgs:
             self.geometry_error,
             self.options_json,
             self.gains,
+            self.estimator,
         )
 
 

@@ -40,7 +40,7 @@ from pydantic import Field, field_validator, model_validator
 
 from agents import tasks
 from agents.controller import AgentConfig
-from coop.core.config import GAIN_SETS, Gains, NoiseConfig, _Frozen, validated
+from coop.core.config import GAIN_SETS, EstimatorConfig, Gains, NoiseConfig, _Frozen, validated
 from coop.core.errors import ConfigError
 from coop.core.rotations import euler_zyx_from_matrix, unwrap_near
 from coop.core.types import ControlMode
@@ -135,6 +135,11 @@ class ScenarioOptions(_Frozen):
         "h_int_d_magnitude squeeze, zeros in case1",
     )
     gains: Gains = Gains()
+    estimator: EstimatorConfig = Field(
+        EstimatorConfig(),
+        description="each robot's estimate of its own joint state from its noisy sensing "
+        "(agents/estimator.py); the server always sends the raw sensing",
+    )
     impairments: ImpairmentConfig | None = Field(
         None,
         description="per-link delay and loss (coop.wire.impairments); None: the topology "
@@ -210,11 +215,14 @@ def options_from_args(
     geometry_error: float = 0.0,
     options_json: str | None = None,
     gains: str = "default",
+    estimator: str | None = None,
 ) -> ScenarioOptions:
     """The options of a command line (`coop simulate`, `run`, `server`, `agent`), validated;
     None leaves an option at its default. `gains` names a gain set (coop.core.config.GAIN_SETS:
-    "default", or "paper": exactly the printed values). `options_json` (what the launcher
-    hands its processes: ScenarioOptions as JSON) replaces all the others.
+    "default", or "paper": exactly the printed values); `estimator` the kind of each robot's
+    joint-state estimate (coop.core.config.EstimatorConfig; None: its default).
+    `options_json` (what the launcher hands its processes: ScenarioOptions as JSON) replaces
+    all the others.
 
     Raises:
         ConfigError: an unknown scenario, or a field out of range (named), or bad JSON.
@@ -245,6 +253,8 @@ def options_from_args(
         fields["control"] = control
     if GAIN_SETS[gains]:
         fields["gains"] = dict(GAIN_SETS[gains])
+    if estimator is not None:
+        fields["estimator"] = {"kind": estimator}
     return validated(ScenarioOptions, fields, "options")
 
 
@@ -345,6 +355,7 @@ def agent_config(scenario: Scenario, agent_id: int) -> AgentConfig:
         h_int_d=scenario.h_int_d[k],
         param_error=opts.param_error,
         seed=opts.seed,
+        estimator=opts.estimator,
     )
 
 
