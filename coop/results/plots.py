@@ -33,6 +33,7 @@ FIGURE_DIR = "figures"
 DPI = 80
 LEGEND_INSIDE_MAX = 4  # panels with more lines get their legend to the right
 FIT_FROM = 1.0  # [s] internal-force axes fit the data from here on (after the grasp transient)
+STEADY_FRACTION = 0.25  # ... or from this share of the run on, if later (the steady state)
 TRANSIENT_RATIO = 3.0  # ... when the data before it reach this many times further
 LOG_DECADES = 7  # log axes show at most this many decades below their top
 RMS_WINDOW = 1.0  # [s] the moving RMS of the internal-force error drawn as a band about h_int_d
@@ -146,6 +147,7 @@ def figure_specs(run: Run) -> list[FigureSpec]:
     )
 
     desired = run.header.h_int_d
+    fit_from = max(FIT_FROM, round(STEADY_FRACTION * float(t[-1]), 1)) if t.size else FIT_FROM
     show_desired = bool(np.any(desired[:, :3] != 0))
     force_panels = []
     for a, i in enumerate(ids):
@@ -170,7 +172,7 @@ def figure_specs(run: Run) -> list[FigureSpec]:
                     for sign, s in (("+", 1.0), ("-", -1.0))
                 ]
         force_panels.append(
-            Panel("internal force [N]", tuple(series), title=f"robot {i}", fit_from=FIT_FROM)
+            Panel("internal force [N]", tuple(series), title=f"robot {i}", fit_from=fit_from)
         )
     specs.append(
         FigureSpec(
