@@ -119,7 +119,12 @@ def test_a_reduced_robustness_sweep_runs_to_completion(tmp_path):
     ]
     for key, _, _ in HEATMAPS:
         assert (tmp_path / f"heatmap_{key}.png").stat().st_size > 1000
-    plain = ScenarioOptions(scenario="case2", topology=str(TOPOLOGY_DIR / "ring4.yaml"), seconds=1)
+    plain = ScenarioOptions(
+        scenario="case2",
+        topology=str(TOPOLOGY_DIR / "ring4.yaml"),
+        seconds=1,
+        gains=exp.options().gains,  # the experiment's (the printed ones)
+    )
     assert rows[0]["state_hash"] == run_inprocess(build_scenario(plain)).summary["state_hash"]
     assert int(rows[1]["messages_dropped"]) > 0 and float(rows[2]["estimate_age_mean"]) > 20
     assert len({r["state_hash"] for r in rows}) == 4
