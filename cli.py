@@ -106,6 +106,14 @@ EstimatorOpt = Annotated[
         "(default; agents/estimator.py) | lowpass | none (the raw sensing)",
     ),
 ]
+BackendOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--backend",
+        help="the controller step: numba (default, compiled; $COOP_BACKEND overrides it) | "
+        "numpy (the readable reference)",
+    ),
+]
 JsonOpt = Annotated[bool, typer.Option("--json", help="print one JSON object")]
 DeadlineOpt = Annotated[
     float, typer.Option("--deadline", help="wall-clock deadline per lockstep step [s]")
@@ -214,6 +222,7 @@ def simulate(
     geometry_error: GeomOpt = 0.0,
     gains: GainsOpt = "default",
     estimator: EstimatorOpt = None,
+    backend: BackendOpt = None,
     as_json: JsonOpt = False,
     out: OutOpt = None,
     record: RecordOpt = True,
@@ -235,6 +244,7 @@ def simulate(
             geometry_error,
             gains=gains,
             estimator=estimator,
+            backend=backend,
         ),
         as_json=as_json,
         out=out,
@@ -254,6 +264,7 @@ def run(
     geometry_error: GeomOpt = 0.0,
     gains: GainsOpt = "default",
     estimator: EstimatorOpt = None,
+    backend: BackendOpt = None,
     as_json: JsonOpt = False,
     deadline: DeadlineOpt = 5.0,
     out: OutOpt = None,
@@ -284,6 +295,7 @@ def run(
             geometry_error,
             gains=gains,
             estimator=estimator,
+            backend=backend,
         ),
         as_json=as_json,
         deadline=deadline,
@@ -319,6 +331,7 @@ def server(
     geometry_error: GeomOpt = 0.0,
     gains: GainsOpt = "default",
     estimator: EstimatorOpt = None,
+    backend: BackendOpt = None,
     run_name: RunOpt = "coop",
     port: PortOpt = 7650,
     deadline: DeadlineOpt = 5.0,
@@ -361,6 +374,7 @@ def server(
             options_json,
             gains,
             estimator,
+            backend,
         ),
         run_name=run_name,
         port=port,
@@ -395,6 +409,7 @@ def agent(
     geometry_error: GeomOpt = 0.0,
     gains: GainsOpt = "default",
     estimator: EstimatorOpt = None,
+    backend: BackendOpt = None,
     run_name: RunOpt = "coop",
     port: PortOpt = 7650,
     server_timeout: Annotated[
@@ -438,6 +453,7 @@ def agent(
             options_json,
             gains,
             estimator,
+            backend,
         ),
         agent_id=agent_id,
         run_name=run_name,

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
-from agents import interaction
+from agents import compiled, interaction
 from agents.adaptive import (
     adapt_parameters,
     reference_joint_acceleration,
@@ -55,6 +55,7 @@ from agents.reference import (
 )
 from agents.regressor import SlotineLiRegressor, identifiable_basis, parameter_vector
 from agents.tasks import pseudo_inverse
+from agents.trajectory import PiecewiseReference
 from coop.core.config import EstimatorConfig, Gains
 from coop.core.errors import ConfigError, NumericalFault
 from coop.core.robots import get_robot_type
@@ -93,12 +94,20 @@ class AgentConfig:
     prior_error: float = 0.05  # sd of the error of the prior on the others' x_j [m, rad]
     seed: int = 0
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)  # own joint state
+    # "numpy": this module's step, the readable reference; "numba": the same equations compiled
+    # (agents.compiled), with a fall back to numpy and one warning where numba cannot load
+    backend: str = "numpy"
 
     def __post_init__(self) -> None:
         if self.control not in ("kinematic", "interaction"):
             raise ConfigError(
                 f"agent {self.agent_id}: unknown control mode '{self.control}' "
                 "(valid: kinematic, interaction)"
+            )
+        if self.backend not in compiled.BACKENDS:
+            raise ConfigError(
+                f"agent {self.agent_id}: unknown backend '{self.backend}' "
+                f"(valid: {', '.join(compiled.BACKENDS)})"
             )
 
 
@@ -201,6 +210,9 @@ class Agent:
         self.w_gravity = interaction.gravity_wrench(cfg.object_mass, np.asarray(cfg.gravity))
         self.object_inertia = np.diag(cfg.object_inertia)
         self._no_neighbours = (np.zeros(self.x_hat.size), np.zeros(m), np.zeros(m))
+        self.backend = compiled.resolve_backend(cfg.backend)
+        if self.backend == "numba":
+            self._compiled = _CompiledStep(self)
 
     def estimate(self) -> EstimateOut:
         """The estimates this robot would publish now (before its first step: the priors)."""
@@ -230,6 +242,8 @@ class Agent:
         Returns:
             (tau, estimate for step k+1, telemetry).
         """
+        if self.backend == "numba":
+            return self._compiled.step(k, q, q_dot, wrench_tool, neighbours)
         cfg, g = self.cfg, self.cfg.gains
         dt = cfg.dt
         ref = self.ref
@@ -370,28 +384,7 @@ class Agent:
         )
         if not math.isfinite(screen.dot(screen) + scalars):
             self._raise_if_not_finite(
-                k,
-                q_sensed,
-                q_dot_sensed,
-                wrench_tool,
-                neighbours,
-                {
-                    "q (estimate)": q,
-                    "q_dot (estimate)": q_dot,
-                    "joint disturbance (estimate)": joint.d,
-                    "h_int_hat": h_int_hat,
-                    "u_f": self.force_integral.u_f,
-                    "kappa": kappa_i,
-                    "tau": tau,
-                    "s_norm": telemetry.s_norm,
-                    "x_hat": self.x_hat,
-                    "zeta_hat": self.ref.zeta_hat,
-                    "zeta_hat_dot": self.ref.zeta_hat_dot,
-                    "pi_hat": self.pi_hat,
-                    "pi_error": telemetry.pi_error,
-                    "gravity_mismatch": telemetry.gravity_mismatch,
-                    "pi_error_identifiable": telemetry.pi_error_identifiable,
-                },
+                k, q_sensed, q_dot_sensed, wrench_tool, neighbours, tau, telemetry
             )
         return tau, estimate, telemetry
 
@@ -402,11 +395,36 @@ class Agent:
         q_dot: np.ndarray,
         wrench_tool: np.ndarray,
         neighbours: Sequence[EstimateOut],
-        outputs: dict[str, np.ndarray | float],
+        tau: np.ndarray | None,
+        telemetry: Telemetry | None,
     ) -> None:
-        """NumericalFault naming the first non-finite quantity of step k, inputs first; nothing
+        """NumericalFault naming the first non-finite quantity of step k, inputs first, then
+        this step's outputs (the new state; tau and telemetry where there are some); nothing
         if all are finite (the screen's dot product overflowed on huge but finite values)."""
-        named: list[tuple[str, np.ndarray | float]] = [
+        joint = self.joint_estimate
+        outputs: dict[str, np.ndarray | float | None] = {}
+        if joint is not None:
+            outputs |= {
+                "q (estimate)": joint.q,
+                "q_dot (estimate)": joint.q_dot,
+                "joint disturbance (estimate)": joint.d,
+            }
+        if telemetry is not None:
+            outputs |= {"h_int_hat": telemetry.h_int_hat, "u_f": self.force_integral.u_f}
+            outputs |= {"kappa": telemetry.kappa, "tau": tau, "s_norm": telemetry.s_norm}
+        outputs |= {
+            "x_hat": self.x_hat,
+            "zeta_hat": self.ref.zeta_hat,
+            "zeta_hat_dot": self.ref.zeta_hat_dot,
+            "pi_hat": self.pi_hat,
+        }
+        if telemetry is not None:
+            outputs |= {
+                "pi_error": telemetry.pi_error,
+                "gravity_mismatch": telemetry.gravity_mismatch,
+                "pi_error_identifiable": telemetry.pi_error_identifiable,
+            }
+        named: list[tuple[str, np.ndarray | float | None]] = [
             ("q (sensed)", q),
             ("q_dot (sensed)", q_dot),
             ("wrench (sensed)", wrench_tool),
@@ -419,7 +437,7 @@ class Agent:
             ]
         named += list(outputs.items())
         for name, value in named:
-            if not np.all(np.isfinite(value)):
+            if value is not None and not np.all(np.isfinite(value)):
                 raise NumericalFault(f"robot {self.cfg.agent_id}: non-finite {name} at step {k}")
 
     def rejoin(self, q: np.ndarray, q_dot: np.ndarray, neighbours: Sequence[EstimateOut]) -> None:
@@ -480,3 +498,234 @@ class Agent:
             if self.tau_prev is not None:
                 parts.append(self.tau_prev)
         return b"".join(np.ascontiguousarray(p, dtype=np.float64).tobytes() for p in parts)
+
+
+def _writable(a: np.ndarray) -> np.ndarray:
+    return a if a.flags.writeable else a.copy()
+
+
+class _CompiledStep:
+    """Agent.step with the numba kernels of agents.compiled (backend "numba"): the same
+    equations in the same order as the numpy step above, the Pinocchio calls in between. It
+    reads and replaces the agent's own state (x_hat, ref, pi_hat, the estimators), so
+    estimate(), rejoin() and state_bytes() serve both backends."""
+
+    def __init__(self, agent: Agent):
+        cfg, g = agent.cfg, agent.cfg.gains
+        self.agent = agent
+        kernels = compiled.kernels()
+        self._piecewise_zeta = kernels["piecewise_zeta"]
+        self._prior_torque = kernels["prior_torque"]
+        self._kalman_correct = kernels["kalman_correct"]
+        self._control = kernels["control"]
+        self._finish = kernels["finish"]
+        params = np.zeros(compiled.P_SIZE)
+        params[compiled.P_K1] = g.k1
+        params[compiled.P_K2] = g.k2
+        params[compiled.P_BOUNDARY] = g.boundary_layer
+        params[compiled.P_K_O] = g.k_o
+        params[compiled.P_K_SIGMA] = g.k_sigma
+        params[compiled.P_K_N] = g.k_n
+        params[compiled.P_K_F] = g.k_f
+        params[compiled.P_EPS] = g.eps
+        params[compiled.P_K_MOMENTUM] = g.k_momentum
+        params[compiled.P_DT] = cfg.dt
+        params[compiled.P_MASS] = cfg.object_mass
+        params[compiled.P_N_AGENTS] = cfg.n_agents
+        params[compiled.P_INDEX] = cfg.index
+        params[compiled.P_INTERACTING] = cfg.control == "interaction"
+        params[compiled.P_LEADER] = cfg.reference is not None
+        self._params = params
+        self._interacting = cfg.control == "interaction"
+        self._tool_frame = tool_frame_id(agent.model)
+        self._reference = (
+            cfg.reference.arrays() if isinstance(cfg.reference, PiecewiseReference) else None
+        )
+        m = agent.J_sigma.shape[0]
+        nv = agent.model.nv
+        self._zeros_2m = np.zeros(2 * m)
+        self._zeros_nv = np.zeros(nv)
+        self._sizes = (nv, agent.x_hat.size, m)
+        self._layout = compiled.control_layout(*self._sizes)
+        self._empty = np.zeros(0)
+        self._h_int_d = np.asarray(cfg.h_int_d, dtype=float)
+        self._adaptation_rate = cfg.dt / g.k_pi
+        # The momentum observer's state as the kernel keeps it, [integral, theta, momentum0],
+        # and the MomentumObserverState of views into it that the agent holds.
+        self._momentum_flat = self._empty
+        self._momentum_state: interaction.MomentumObserverState | None = None
+
+    def _neighbour_sums(
+        self, neighbours: Sequence[EstimateOut]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Agent._neighbour_sums as new (writable) arrays."""
+        if not neighbours:
+            return self.agent._no_neighbours
+        first, *others = neighbours
+        x_hat_sum = first.x_hat.copy()
+        zeta_hat_sum = first.zeta_hat.copy()
+        zeta_hat_dot_sum = first.zeta_hat_dot.copy()
+        for e in others:
+            x_hat_sum += e.x_hat
+            zeta_hat_sum += e.zeta_hat
+            zeta_hat_dot_sum += e.zeta_hat_dot
+        return x_hat_sum, zeta_hat_sum, zeta_hat_dot_sum
+
+    def _joint_state(
+        self, q: np.ndarray, q_dot: np.ndarray, wrench_tool: np.ndarray
+    ) -> JointStateEstimate:
+        """The Kalman step of JointStateEstimator.step (the other kinds: that method)."""
+        agent = self.agent
+        estimator, prev = agent.state_estimator, agent.joint_estimate
+        if estimator.cfg.kind != "kalman" or prev is None:
+            return estimator.step(prev, q, q_dot, wrench_tool, agent.tau_prev)
+        dynamics = estimator.dynamics
+        a_model = self._zeros_nv
+        if isinstance(dynamics, PriorDynamics) and agent.tau_prev is not None:
+            # The tool Jacobian at the previous estimate: the kinematics of the previous step
+            # are still in the controller's Data (PriorDynamics computes it afresh).
+            J_tool = pin.getFrameJacobian(
+                agent.model, agent.kin.data, self._tool_frame, pin.LOCAL_WORLD_ALIGNED
+            )
+            tau_net = self._prior_torque(
+                agent.tau_prev, dynamics.effort, dynamics.friction, prev.q_dot, J_tool, wrench_tool
+            )
+            a_model = pin.aba(dynamics.model, dynamics.data, prev.q, prev.q_dot, tau_net)
+        elif dynamics is not None and agent.tau_prev is not None:
+            a_model = dynamics(prev.q, prev.q_dot, agent.tau_prev, wrench_tool)
+        gains = estimator.gains
+        L = gains[min(prev.n - 1, len(gains) - 1)]
+        x = self._kalman_correct(prev.q, prev.q_dot, prev.d, a_model, estimator.dt, L, q, q_dot)
+        nv = q.size
+        return JointStateEstimate(x[:nv], x[nv : 2 * nv], x[2 * nv :], prev.n + 1)
+
+    def step(
+        self,
+        k: int,
+        q: np.ndarray,
+        q_dot: np.ndarray,
+        wrench_tool: np.ndarray,
+        neighbours: Sequence[EstimateOut],
+    ) -> tuple[np.ndarray, EstimateOut, Telemetry]:
+        agent = self.agent
+        cfg, g = agent.cfg, agent.cfg.gains
+        dt = cfg.dt
+        ref = agent.ref
+        # The kernels are compiled for writable arrays only (agents.compiled.kernels): copies of
+        # read-only inputs (decoded messages are read-only views of their payload).
+        q, q_dot, wrench_tool = _writable(q), _writable(q_dot), _writable(wrench_tool)
+        joint = self._joint_state(q, q_dot, wrench_tool)
+        agent.joint_estimate = joint
+
+        model, data, frame = agent.model, agent.kin.data, agent.kin.frame_id
+        pin.computeJointJacobiansTimeVariation(model, data, joint.q, joint.q_dot)
+        T_world_frame = pin.updateFramePlacement(model, data, frame).homogeneous
+        J_geo = pin.getFrameJacobian(model, data, frame, pin.LOCAL_WORLD_ALIGNED)
+        J_geo_dot = pin.getFrameJacobianTimeVariation(model, data, frame, pin.LOCAL_WORLD_ALIGNED)
+
+        x_hat_sum, zeta_hat_sum, zeta_hat_dot_sum = self._neighbour_sums(neighbours)
+        zeta_ref = self._zeros_2m
+        if self._reference is not None:
+            zeta_ref = self._piecewise_zeta(k * dt, g.k_sigma, *self._reference)
+        elif cfg.reference is not None:
+            zeta_ref = np.concatenate(zeta_reference(*cfg.reference(k * dt), g.k_sigma))
+        self._params[compiled.P_N_NEIGHBOURS] = len(neighbours)
+        momentum = agent.momentum_observer
+        if momentum is None:
+            momentum_flat = self._empty
+        elif momentum is self._momentum_state:
+            momentum_flat = self._momentum_flat
+        else:
+            momentum_flat = np.concatenate((momentum.integral, momentum.theta, momentum.momentum0))
+        limits = agent.limits
+        out, kappa_i, pinv_ok, screen = self._control(
+            self._params,
+            joint.q,
+            joint.q_dot,
+            T_world_frame,
+            J_geo,
+            J_geo_dot,
+            agent.kin._phi_prev,
+            agent.x_hat,
+            x_hat_sum,
+            ref.zeta_hat,
+            ref.zeta_hat_dot,
+            zeta_hat_sum,
+            zeta_hat_dot_sum,
+            zeta_ref,
+            agent.J_sigma,
+            agent.J_sigma_pinv,
+            agent._task_rows,
+            agent._p_frame_tool,
+            wrench_tool,
+            agent.object_inertia,
+            agent.w_gravity,
+            momentum_flat,
+            self._h_int_d,
+            agent.force_integral.u_f,
+            limits.q_mid,
+            limits.weight,
+        )
+        o_phi, _, _, o_qsdd, o_v1, o_v2, _, o_x, o_z, o_zd, o_mo, o_h, o_uf, _ = self._layout
+        nv, n_state, m = self._sizes
+        agent.kin._phi_prev = out[o_phi : o_phi + 3]
+        if not pinv_ok:
+            agent._raise_if_not_finite(k, q, q_dot, wrench_tool, neighbours, None, None)
+            raise np.linalg.LinAlgError("J J^T is not positive definite: J is rank deficient")
+        if self._interacting:
+            self._momentum_flat = momentum_next = out[o_mo : o_mo + 18]
+            self._momentum_state = interaction.MomentumObserverState(
+                momentum_next[:6], momentum_next[6:12], momentum_next[12:]
+            )
+            agent.momentum_observer = self._momentum_state
+
+        regressor_data = agent.regressor.data
+        q_sigma_ddot = out[o_qsdd : o_qsdd + nv]
+        regressor_1 = pin.computeJointTorqueRegressor(
+            model, regressor_data, joint.q, out[o_v1 : o_v1 + nv], q_sigma_ddot
+        )
+        regressor_2 = pin.computeJointTorqueRegressor(
+            model, regressor_data, joint.q, out[o_v2 : o_v2 + nv], q_sigma_ddot
+        )
+        regressor_gravity = pin.computeJointTorqueRegressor(
+            model, regressor_data, joint.q, self._zeros_nv, self._zeros_nv
+        )
+        tau_pi, deviation_sq, gravity_sq, seen_sq, s_sq = self._finish(
+            regressor_1,
+            regressor_2,
+            regressor_gravity,
+            agent.pi_hat,
+            agent.pi_true,
+            agent._identifiable_T,
+            out,
+            n_state,
+            m,
+            g.k_q,
+            self._adaptation_rate,
+        )
+        tau = tau_pi[:nv]
+        agent.tau_prev = tau
+        if self._interacting:
+            agent.force_integral = interaction.ForceIntegralState(u_f=out[o_uf : o_uf + 6])
+        telemetry = Telemetry(
+            x_hat=agent.x_hat,
+            zeta_hat=ref.zeta_hat,
+            h_int_hat=out[o_h : o_h + 6] if self._interacting else np.zeros(POSE),
+            u_f=agent.force_integral.u_f,
+            kappa=kappa_i,
+            pi_error=math.sqrt(deviation_sq) / agent._pi_true_norm,
+            s_norm=math.sqrt(s_sq),
+            gravity_mismatch=math.sqrt(gravity_sq),
+            pi_error_identifiable=math.sqrt(seen_sq) / agent._pi_true_identifiable_norm,
+        )
+        agent.pi_hat = tau_pi[nv:]
+        agent.x_hat = out[o_x : o_x + n_state]
+        agent.ref = ReferenceState(out[o_z : o_z + m], out[o_zd : o_zd + m])
+        estimate = EstimateOut(agent.x_hat, agent.ref.zeta_hat, agent.ref.zeta_hat_dot)
+        # The numpy step's screen: the squares `control` summed, tau and pi_hat, the joint
+        # estimate's disturbance and the telemetry's squares
+        screen += float(tau_pi.dot(tau_pi)) + float(joint.d.dot(joint.d))
+        screen += deviation_sq + gravity_sq + seen_sq
+        if not math.isfinite(screen):
+            agent._raise_if_not_finite(k, q, q_dot, wrench_tool, neighbours, tau, telemetry)
+        return tau, estimate, telemetry

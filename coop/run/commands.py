@@ -44,6 +44,7 @@ class ScenarioArgs:
     options_json: str | None = None  # from the launcher: replaces all the others
     gains: str = "default"  # a gain set of coop.core.config.GAIN_SETS
     estimator: str | None = None  # EstimatorConfig.kind; None: the default
+    backend: str | None = None  # "numpy" | "numba"; None: $COOP_BACKEND, else numba
 
     def options(self) -> ScenarioOptions:
         from coop.scenario.scenarios import options_from_args
@@ -59,6 +60,7 @@ class ScenarioArgs:
             self.options_json,
             self.gains,
             self.estimator,
+            self.backend,
         )
 
 

@@ -22,6 +22,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from agents import compiled
 from coop.core.errors import CoopError
 from coop.scenario.scenarios import ScenarioOptions
 from coop.scenario.topology import load_topology
@@ -100,6 +101,10 @@ def run_distributed(
     faults); on_children({"server": pid, "agent <id>": pid, ...}) then too (`coop bench load`
     samples their memory)."""
     topology = load_topology(options.topology)
+    if options.backend == "numba":
+        # Compile the kernels (or load them from numba's cache) once, here, so that N agents
+        # started at once do not each compile them; a backend that cannot load runs numpy.
+        options = options.model_copy(update={"backend": compiled.resolve_backend("numba")})
     port = port if port is not None else free_port_block(max(topology.ids) + 1)
     run = run or f"run{os.getpid()}x{secrets.token_hex(3)}"
     logdir = Path(tempfile.mkdtemp(prefix="coop-run-"))

@@ -39,7 +39,9 @@ import numpy as np
 from pydantic import Field, field_validator, model_validator
 
 from agents import tasks
+from agents.compiled import default_backend, import_numba, resolve_backend
 from agents.controller import AgentConfig
+from agents.trajectory import PiecewiseReference, Segment
 from coop.core.config import GAIN_SETS, EstimatorConfig, Gains, NoiseConfig, _Frozen, validated
 from coop.core.errors import ConfigError
 from coop.core.rotations import euler_zyx_from_matrix, unwrap_near
@@ -53,54 +55,6 @@ SCENARIOS = ("case1", "case2")
 CONTROL_MODES = ("kinematic", "interaction")
 PERIOD_TOL = 1e-9  # [-] relative distance of dt / physics_dt and seconds / dt from an integer
 Wrench = tuple[float, float, float, float, float, float]  # [f; m] [N, N m]
-
-
-def smoothstep7(tau: float) -> tuple[float, float, float]:
-    """s(tau) = 35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7 on [0, 1] and its first two
-    derivatives with respect to tau; s, s', s'', s''' vanish at tau = 0 and 1 (except s(1) = 1)."""
-    if tau <= 0.0:
-        return 0.0, 0.0, 0.0
-    if tau >= 1.0:
-        return 1.0, 0.0, 0.0
-    t2 = tau * tau
-    t3 = t2 * tau
-    s = t3 * tau * (35.0 - 84.0 * tau + 70.0 * t2 - 20.0 * t3)
-    ds = t3 * (140.0 - 420.0 * tau + 420.0 * t2 - 140.0 * t3)
-    dds = t2 * (420.0 - 1680.0 * tau + 2100.0 * t2 - 840.0 * t3)
-    return s, ds, dds
-
-
-@dataclass(frozen=True)
-class Segment:
-    """sigma_d moves by `delta` between t0 and t0 + duration [s]."""
-
-    t0: float
-    duration: float
-    delta: np.ndarray
-
-
-@dataclass(frozen=True)
-class PiecewiseReference:
-    """sigma_d(t) = sigma0 + sum_k delta_k s((t - t0_k) / T_k)."""
-
-    sigma0: np.ndarray
-    segments: tuple[Segment, ...] = ()
-
-    @property
-    def m(self) -> int:
-        return self.sigma0.size
-
-    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(sigma_d, sigma_d_dot, sigma_d_ddot) at time t [s]."""
-        sigma = self.sigma0.copy()
-        sigma_dot = np.zeros_like(sigma)
-        sigma_ddot = np.zeros_like(sigma)
-        for seg in self.segments:
-            s, ds, dds = smoothstep7((t - seg.t0) / seg.duration)
-            sigma += seg.delta * s
-            sigma_dot += seg.delta * (ds / seg.duration)
-            sigma_ddot += seg.delta * (dds / seg.duration**2)
-        return sigma, sigma_dot, sigma_ddot
 
 
 class ScenarioOptions(_Frozen):
@@ -139,6 +93,12 @@ class ScenarioOptions(_Frozen):
         EstimatorConfig(),
         description="each robot's estimate of its own joint state from its noisy sensing "
         "(agents/estimator.py); the server always sends the raw sensing",
+    )
+    backend: Literal["numpy", "numba"] = Field(
+        default_factory=default_backend,
+        description="the controller step's implementation (agents/compiled.py): numba, "
+        "compiled (default; $COOP_BACKEND overrides it), or numpy, the readable reference; "
+        "the two agree to rounding, each is deterministic",
     )
     impairments: ImpairmentConfig | None = Field(
         None,
@@ -216,11 +176,13 @@ def options_from_args(
     options_json: str | None = None,
     gains: str = "default",
     estimator: str | None = None,
+    backend: str | None = None,
 ) -> ScenarioOptions:
     """The options of a command line (`coop simulate`, `run`, `server`, `agent`), validated;
     None leaves an option at its default. `gains` names a gain set (coop.core.config.GAIN_SETS:
     "default", or "paper": exactly the printed values); `estimator` the kind of each robot's
-    joint-state estimate (coop.core.config.EstimatorConfig; None: its default).
+    joint-state estimate (coop.core.config.EstimatorConfig; None: its default); `backend` the
+    controller step's implementation (None: $COOP_BACKEND, else numba).
     `options_json` (what the launcher hands its processes: ScenarioOptions as JSON) replaces
     all the others.
 
@@ -255,6 +217,8 @@ def options_from_args(
         fields["gains"] = dict(GAIN_SETS[gains])
     if estimator is not None:
         fields["estimator"] = {"kind": estimator}
+    if backend is not None:
+        fields["backend"] = backend
     return validated(ScenarioOptions, fields, "options")
 
 
@@ -311,7 +275,11 @@ def _resolved_gains(options: ScenarioOptions) -> Gains:
 
 
 def build_scenario(options: ScenarioOptions) -> Scenario:
-    """Build the scenario `options` describes (topology file read here)."""
+    """Build the scenario `options` describes (topology file read here). A numba backend
+    where numba cannot be imported becomes numpy, with one warning, so that the run's config
+    and summary name the backend that runs."""
+    if options.backend == "numba" and import_numba() is None:
+        options = options.model_copy(update={"backend": resolve_backend("numba")})
     topology = load_topology(options.topology)
     box = BoxGeometry()
     robots = [(a.id, a.robot, a.base) for a in topology.agents]
@@ -356,6 +324,7 @@ def agent_config(scenario: Scenario, agent_id: int) -> AgentConfig:
         param_error=opts.param_error,
         seed=opts.seed,
         estimator=opts.estimator,
+        backend=opts.backend,
     )
 
 

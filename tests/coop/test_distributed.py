@@ -40,13 +40,18 @@ def _options(topology: str = "ring4", seconds: float = 2.0, **kw) -> ScenarioOpt
     )
 
 
-@pytest.mark.parametrize("topology", ["ring4", "mixed4"])
-def test_distributed_run_is_bit_identical_to_the_inprocess_run(topology):
-    opts = _options(topology, 2.0)
+@pytest.mark.parametrize(
+    ("topology", "backend"), [("ring4", "numba"), ("ring4", "numpy"), ("mixed4", "numba")]
+)
+def test_distributed_run_is_bit_identical_to_the_inprocess_run(topology, backend):
+    """Per backend: each is deterministic, so its distributed and in-process runs agree bit for
+    bit (the two backends agree to rounding only: tests/agents/test_compiled.py)."""
+    opts = _options(topology, 2.0, backend=backend)
     pids = {}
     distributed = run_distributed(opts, on_started=pids.update)
     inprocess = run_inprocess(build_scenario(opts)).summary
     assert distributed["steps"] == inprocess["steps"] == 2000
+    assert distributed["backend"] == inprocess["backend"] == backend
     assert distributed["state_hash"] == inprocess["state_hash"]
     for key in ("observer_error_final", "task_error_final", "internal_force_error_final"):
         assert distributed[key] == inprocess[key], key

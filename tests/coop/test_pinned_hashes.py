@@ -7,9 +7,9 @@ was not meant to alter the runs must leave them as they are.
 
 The runs are `coop simulate` in this process: the same options the command line builds, the
 same in-process loop. They are the hashes of the architecture change (issue 11), kept since:
-the paper's printed gains and the raw sensing (`--gains paper --estimator none`; the defaults
-became K_pi = 1 I and a joint-state estimate later) give them bit for bit: what came since left
-those runs as they were.
+the paper's printed gains, the raw sensing and the numpy step (`--gains paper --estimator none
+--backend numpy`; the defaults became K_pi = 1 I, a joint-state estimate and the compiled step
+later) give them bit for bit: what came since left those runs as they were.
 """
 
 import pytest
@@ -33,6 +33,7 @@ def _cli_options(
         "seconds": seconds,
         "gains": dict(GAIN_SETS["paper"]),  # --gains paper --estimator none
         "estimator": {"kind": "none"},  # --estimator none
+        "backend": "numpy",  # --backend numpy: the reference step (numba agrees to rounding)
     }
     if topology is not None:
         data["topology"] = str((TOPOLOGY_DIR / topology).resolve())
@@ -43,23 +44,24 @@ def _cli_options(
     ("command", "options", "state_hash"),
     [
         (
-            "coop simulate case1 --no-noise --seconds 3 --gains paper --estimator none",
+            "coop simulate case1 --no-noise --seconds 3 --gains paper --estimator none "
+            "--backend numpy",
             _cli_options("case1", 3.0, noise=False),
             "2188b892d90c36f91164df2847d66edca36403cf4af9c6c73c27019bbb8ca83e",
         ),
         (
-            "coop simulate case2 --seconds 3 --gains paper --estimator none",
+            "coop simulate case2 --seconds 3 --gains paper --estimator none --backend numpy",
             _cli_options("case2", 3.0),
             "4d3758d5b100c82b3743cd1b89f3b1e3ecef934a96900c9ddb505125f5a6be2e",
         ),
         (
-            "coop simulate case2 --seconds 3 --gains paper --estimator none "
+            "coop simulate case2 --seconds 3 --gains paper --estimator none --backend numpy "
             "--topology topologies/mixed4.yaml",
             _cli_options("case2", 3.0, topology="mixed4.yaml"),
             "c86903a439b779bb1df7a211605fdb4e6ea90ad4793e2c324759a1d5431491e2",
         ),
         (
-            "coop simulate case2 --seconds 3 --gains paper --estimator none "
+            "coop simulate case2 --seconds 3 --gains paper --estimator none --backend numpy "
             "--topology topologies/ring8.yaml",
             _cli_options("case2", 3.0, topology="ring8.yaml"),
             "364c005071954ca82e9b1f9924cc79b765f4b58f7bf566443d3e402508bdf52a",

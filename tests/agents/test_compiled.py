@@ -1,0 +1,179 @@
+"""The compiled controller step (agents/compiled.py, backend "numba") against the numpy step,
+the readable reference: step by step on inputs recorded from real runs, both from the same
+state, the outputs and the new state agree to 1e-12 (relative to max(1, |value|)); UR5 and
+Panda, kinematic and interaction mode, leader and follower.
+
+Why from the same state at every step: replayed open loop (the recorded sensing does not answer
+the torque), the controller's own loop through the Kalman prediction amplifies any difference
+~2x per step, so the two backends' rounding (BLAS against loops, ~1e-16) reaches 1e-12 after
+~15 free-running steps and O(1) after ~50. Each step is compared, not the drift.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+from agents import compiled
+from agents.controller import Agent
+from coop.core.errors import NumericalFault
+from coop.run.inprocess import run_inprocess
+from coop.scenario.scenarios import ScenarioOptions, agent_config, build_scenario
+
+pytestmark = pytest.mark.skipif(not compiled.available()[0], reason=compiled.available()[1])
+
+TOL = 1e-12
+STEPS = 400  # 0.4 s: the start transient, the estimator's time-varying gains, the first moves
+# State the step reads and replaces (Agent's attributes, in both backends)
+STATE = ("x_hat", "ref", "pi_hat", "joint_estimate", "tau_prev", "momentum_observer")
+
+
+def _record(scenario_name: str, estimator: str = "kalman") -> tuple[object, dict]:
+    """Every agent's step inputs of a numpy in-process run of mixed4 (UR5 1 leads, Panda 2)."""
+    options = ScenarioOptions(
+        scenario=scenario_name,
+        topology="topologies/mixed4.yaml",
+        seconds=STEPS * 1e-3,
+        backend="numpy",
+        estimator={"kind": estimator},
+    )
+    scenario = build_scenario(options)
+    inputs: dict[int, list] = {}
+    step = Agent.step
+
+    def recording(self, k, q, q_dot, wrench, neighbours):  # type: ignore[no-untyped-def]
+        inputs.setdefault(self.cfg.agent_id, []).append(
+            (k, q.copy(), q_dot.copy(), wrench.copy(), [dataclasses.replace(e) for e in neighbours])
+        )
+        return step(self, k, q, q_dot, wrench, neighbours)
+
+    Agent.step = recording  # type: ignore[method-assign]
+    try:
+        run_inprocess(scenario)
+    finally:
+        Agent.step = step  # type: ignore[method-assign]
+    return scenario, inputs
+
+
+@pytest.fixture(scope="module")
+def case2():
+    return _record("case2")
+
+
+@pytest.fixture(scope="module")
+def case1():
+    return _record("case1")
+
+
+def _relative(a: object, b: object) -> float:
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    assert a.shape == b.shape
+    return float(np.max(np.abs(a - b), initial=0.0) / max(1.0, np.max(np.abs(a), initial=0.0)))
+
+
+def _sync(src: Agent, dst: Agent) -> None:
+    """dst takes src's state (the estimators, the previous torque, the Euler-angle branch)."""
+    for name in STATE:
+        setattr(dst, name, copy.deepcopy(getattr(src, name)))
+    dst.force_integral = copy.deepcopy(src.force_integral)
+    dst.kin._phi_prev = src.kin._phi_prev.copy()
+
+
+def _compare(scenario, inputs, agent_id: int) -> tuple[float, str]:
+    cfg = agent_config(scenario, agent_id)
+    ref = Agent(dataclasses.replace(cfg, backend="numpy"))
+    fast = Agent(dataclasses.replace(cfg, backend="numba"))
+    assert (ref.backend, fast.backend) == ("numpy", "numba")
+    worst, where = 0.0, ""
+    for k, q, q_dot, wrench, neighbours in inputs[agent_id]:
+        _sync(ref, fast)
+        tau_a, est_a, tel_a = ref.step(k, q, q_dot, wrench, neighbours)
+        tau_b, est_b, tel_b = fast.step(k, q, q_dot, wrench, neighbours)
+        pairs = {
+            "tau": (tau_a, tau_b),
+            **{f: (getattr(est_a, f), getattr(est_b, f)) for f in ("x_hat", "zeta_hat")},
+            "zeta_hat_dot": (est_a.zeta_hat_dot, est_b.zeta_hat_dot),
+            **{
+                f.name: (getattr(tel_a, f.name), getattr(tel_b, f.name))
+                for f in dataclasses.fields(tel_a)
+            },
+            "pi_hat": (ref.pi_hat, fast.pi_hat),
+            "joint estimate": (ref.joint_estimate.as_array(), fast.joint_estimate.as_array()),
+            "u_f": (ref.force_integral.u_f, fast.force_integral.u_f),
+            "phi": (ref.kin._phi_prev, fast.kin._phi_prev),
+        }
+        if ref.momentum_observer is not None:
+            mo_a, mo_b = ref.momentum_observer, fast.momentum_observer
+            pairs["momentum observer"] = (
+                np.concatenate((mo_a.integral, mo_a.theta, mo_a.momentum0)),
+                np.concatenate((mo_b.integral, mo_b.theta, mo_b.momentum0)),
+            )
+        assert len(ref.state_bytes()) == len(fast.state_bytes())
+        for name, (a, b) in pairs.items():
+            r = _relative(a, b)
+            if r > worst:
+                worst, where = r, f"{name} at step {k}"
+    return worst, where
+
+
+@pytest.mark.parametrize("agent_id", [1, 2], ids=["ur5-leader", "panda-follower"])
+def test_backends_agree_step_by_step_in_interaction_mode(case2, agent_id):
+    worst, where = _compare(*case2, agent_id)
+    assert worst <= TOL, f"largest relative difference {worst:.2e} ({where})"
+
+
+@pytest.mark.parametrize("agent_id", [1, 2], ids=["ur5-leader", "panda-follower"])
+def test_backends_agree_step_by_step_in_kinematic_mode(case1, agent_id):
+    worst, where = _compare(*case1, agent_id)
+    assert worst <= TOL, f"largest relative difference {worst:.2e} ({where})"
+
+
+@pytest.mark.parametrize("estimator", ["none", "lowpass"])
+def test_backends_agree_with_the_other_estimators(estimator):
+    scenario, inputs = _record("case2", estimator)
+    inputs = {i: v[:100] for i, v in inputs.items()}
+    worst, where = _compare(scenario, inputs, 3)
+    assert worst <= TOL, f"largest relative difference {worst:.2e} ({where})"
+
+
+def test_the_compiled_step_names_a_non_finite_input_as_the_numpy_step_does(case2):
+    scenario, inputs = case2
+    cfg = agent_config(scenario, 2)
+    k, q, q_dot, wrench, neighbours = inputs[2][50]
+    messages = []
+    for backend in ("numpy", "numba"):
+        agent = Agent(dataclasses.replace(cfg, backend=backend))
+        for step in inputs[2][:50]:
+            agent.step(*step)
+        bad = q_dot.copy()
+        bad[3] = math.nan
+        with pytest.raises(NumericalFault) as err:
+            agent.step(k, q, bad, wrench, neighbours)
+        messages.append(str(err.value))
+    assert messages[0] == messages[1] == "robot 2: non-finite q_dot (sensed) at step 50"
+
+
+def test_a_backend_that_cannot_load_falls_back_to_numpy_with_one_warning(monkeypatch):
+    monkeypatch.setattr(compiled, "available", lambda: (False, "numba cannot be imported (test)"))
+    monkeypatch.setattr(compiled, "_fallback_warned", False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert compiled.resolve_backend("numba") == "numpy"
+        assert compiled.resolve_backend("numba") == "numpy"
+        assert compiled.resolve_backend("numpy") == "numpy"
+    assert [str(w.message) for w in caught] == [
+        "numba cannot be imported (test): the numpy backend runs instead"
+    ]
+
+
+def test_an_unknown_backend_is_refused_with_its_name(case2):
+    scenario, _ = case2
+    from coop.core.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="unknown backend 'fortran'"):
+        dataclasses.replace(agent_config(scenario, 1), backend="fortran")
