@@ -32,6 +32,7 @@ def base_summary(scenario: Scenario, steps: int, wall_s: float) -> dict[str, Any
         "seed": opts.seed,
         "noise": opts.noise.enabled,
         "geometry_error": opts.geometry_error,
+        "backend": opts.backend,
         "wall_s": wall_s,
         "steps_per_s": steps / wall_s if wall_s > 0 else None,
     }
