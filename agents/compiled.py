@@ -525,8 +525,9 @@ def finish(  # type: ignore[no-untyped-def]
     (adaptation_rate = dt / k_pi; agents.adaptive) without forming Y: its inertial block is
     2 R_1 - R_2 (agents.regressor), its friction and armature blocks diag(q_sigma_dot) and
     diag(q_sigma_ddot); s, q_sigma_dot, q_sigma_ddot and delta_tau are read from `control`'s
-    output. Returns ([tau; pi_hat at t_k+1], ||pi_hat - pi||^2, ||Y_g (pi_hat - pi)||^2,
-    ||B^T (pi_hat - pi)||^2, ||s||^2), the last three for the telemetry."""
+    output. Returns ([tau; pi_hat at t_k+1], the sum of its squares (the screen), ||pi_hat -
+    pi||^2, ||Y_g (pi_hat - pi)||^2, ||B^T (pi_hat - pi)||^2, ||s||^2), the last four for the
+    telemetry."""
     nv, n_inertial = regressor_1.shape
     n_params = pi_hat.shape[0]
     layout = control_layout(nv, n_state, m)
@@ -560,13 +561,16 @@ def finish(  # type: ignore[no-untyped-def]
     for c in range(n_params):
         out[nv + c] = pi_hat[c] + adaptation_rate * Y_T_s[c]
         deviation_sq += deviation[c] * deviation[c]
+    out_sq = 0.0
+    for c in range(out.shape[0]):
+        out_sq += out[c] * out[c]
     seen_sq = 0.0
     for r in range(identifiable_T.shape[0]):
         acc = 0.0
         for c in range(n_params):
             acc += identifiable_T[r, c] * deviation[c]
         seen_sq += acc * acc
-    return out, deviation_sq, gravity_sq, seen_sq, s_sq
+    return out, out_sq, deviation_sq, gravity_sq, seen_sq, s_sq
 
 
 KERNELS = ("piecewise_zeta", "prior_torque", "kalman_correct", "control", "finish")

@@ -27,6 +27,7 @@ them.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -111,6 +112,15 @@ class AgentConfig:
             )
 
 
+@functools.lru_cache(maxsize=32)
+def _identifiable_T(robot: str, base: BasePose) -> np.ndarray:
+    """B^T (r, n_params) of agents.regressor.identifiable_basis for a robot type on its base:
+    the same in every run (seeded), computed once per process (an SVD of 480 x 96: ~0.2-0.8 s).
+    Shared: never written."""
+    regressor = SlotineLiRegressor(build_model(get_robot_type(robot), base))
+    return identifiable_basis(regressor, np.random.default_rng(IDENTIFIABLE_SEED)).T.copy()
+
+
 @dataclass(frozen=True)
 class Telemetry:
     """What robot i reports each step besides its torque (for records and metrics)."""
@@ -167,9 +177,7 @@ class Agent:
         self._pi_true_norm = float(np.linalg.norm(self.pi_true))
         # Telemetry of the adaptation (not used by the control law); the basis is the robot
         # type's, the same in every run.
-        self._identifiable_T = identifiable_basis(
-            self.regressor, np.random.default_rng(IDENTIFIABLE_SEED)
-        ).T.copy()
+        self._identifiable_T = _identifiable_T(cfg.robot, cfg.base)
         self._pi_true_identifiable_norm = float(
             np.linalg.norm(self._identifiable_T.dot(self.pi_true))
         )
@@ -561,10 +569,13 @@ class _CompiledStep:
         """Agent._neighbour_sums as new (writable) arrays."""
         if not neighbours:
             return self.agent._no_neighbours
-        first, *others = neighbours
-        x_hat_sum = first.x_hat.copy()
-        zeta_hat_sum = first.zeta_hat.copy()
-        zeta_hat_dot_sum = first.zeta_hat_dot.copy()
+        if len(neighbours) == 1:
+            (e,) = neighbours
+            return e.x_hat.copy(), e.zeta_hat.copy(), e.zeta_hat_dot.copy()
+        first, second, *others = neighbours
+        x_hat_sum = first.x_hat + second.x_hat
+        zeta_hat_sum = first.zeta_hat + second.zeta_hat
+        zeta_hat_dot_sum = first.zeta_hat_dot + second.zeta_hat_dot
         for e in others:
             x_hat_sum += e.x_hat
             zeta_hat_sum += e.zeta_hat
@@ -690,7 +701,7 @@ class _CompiledStep:
         regressor_gravity = pin.computeJointTorqueRegressor(
             model, regressor_data, joint.q, self._zeros_nv, self._zeros_nv
         )
-        tau_pi, deviation_sq, gravity_sq, seen_sq, s_sq = self._finish(
+        tau_pi, tau_pi_sq, deviation_sq, gravity_sq, seen_sq, s_sq = self._finish(
             regressor_1,
             regressor_2,
             regressor_gravity,
@@ -722,10 +733,10 @@ class _CompiledStep:
         agent.x_hat = out[o_x : o_x + n_state]
         agent.ref = ReferenceState(out[o_z : o_z + m], out[o_zd : o_zd + m])
         estimate = EstimateOut(agent.x_hat, agent.ref.zeta_hat, agent.ref.zeta_hat_dot)
-        # The numpy step's screen: the squares `control` summed, tau and pi_hat, the joint
-        # estimate's disturbance and the telemetry's squares
-        screen += float(tau_pi.dot(tau_pi)) + float(joint.d.dot(joint.d))
-        screen += deviation_sq + gravity_sq + seen_sq
+        # The numpy step's screen: the squares `control` and `finish` summed and the
+        # telemetry's. The joint estimate is in it through s = q_sigma_dot - q_dot and the
+        # kinematics of q; its disturbance d is finite while q_dot is (d_k = d_k-1 + L e_k).
+        screen += tau_pi_sq + deviation_sq + gravity_sq + seen_sq
         if not math.isfinite(screen):
             agent._raise_if_not_finite(k, q, q_dot, wrench_tool, neighbours, tau, telemetry)
         return tau, estimate, telemetry

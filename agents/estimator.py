@@ -77,6 +77,7 @@ Pure math: numpy and pinocchio, no IO.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -215,13 +216,38 @@ def kalman_gains(
     for _ in range(max_steps):
         P_prior = A @ P @ A_T + Q
         S = P_prior[:, :2, :2] + R
-        L = P_prior[:, :, :2] @ np.linalg.inv(S)
+        L = P_prior[:, :, :2] @ _inverse_2x2(S)
         if np.all(np.abs(L - steady) <= scale):
             break
         gains.append(L)
         P = P_prior - L @ P_prior[:, :2, :]
     gains.append(steady)
     return np.array(gains)
+
+
+@functools.lru_cache(maxsize=64)
+def _gain_schedule(cfg: EstimatorConfig, dt: float, accel_psd: tuple[float, ...]) -> FloatArray:
+    """kalman_gains of a JointStateEstimator: a function of its configuration alone, computed
+    once per process for each (the robots of a sweep's runs share them). Shared: never written.
+    """
+    A, _ = joint_model(dt)
+    Q = np.array([process_noise(dt, a, cfg.jerk_psd) for a in accel_psd])
+    R = np.diag([cfg.q_sd**2, cfg.q_dot_sd**2])
+    P0 = np.diag([cfg.q_sd**2, cfg.q_dot_sd**2, cfg.d0_sd**2])
+    return kalman_gains(A, Q, R, P0)
+
+
+def _inverse_2x2(S: FloatArray) -> FloatArray:
+    """(..., 2, 2) inverses in closed form: np.linalg.inv's per-call overhead (~90 us here)
+    made most of the ~2900-step gain schedule's cost (1.4 s per robot)."""
+    a, b, c, d = S[..., 0, 0], S[..., 0, 1], S[..., 1, 0], S[..., 1, 1]
+    det = a * d - b * c
+    inverse = np.empty_like(S)
+    inverse[..., 0, 0] = d / det
+    inverse[..., 0, 1] = -b / det
+    inverse[..., 1, 0] = -c / det
+    inverse[..., 1, 1] = a / det
+    return inverse
 
 
 def velocity_response(L: FloatArray, A: FloatArray, omega: float, dt: float) -> complex:
@@ -370,10 +396,7 @@ class JointStateEstimator:
             sd = self.dynamics.wrench_noise_acceleration(np.asarray(q_nominal), cfg.wrench_sd)
             self.accel_psd = self.accel_psd + sd**2 * dt  # per-period white: variance * dt
         if cfg.kind == "kalman":
-            Q = np.array([process_noise(dt, a, cfg.jerk_psd) for a in self.accel_psd])
-            R = np.diag([cfg.q_sd**2, cfg.q_dot_sd**2])
-            P0 = np.diag([cfg.q_sd**2, cfg.q_dot_sd**2, cfg.d0_sd**2])
-            self.gains = kalman_gains(self.A, Q, R, P0)
+            self.gains = _gain_schedule(cfg, dt, tuple(self.accel_psd.tolist()))
         else:
             self.gains = np.zeros((1, nv, 3, 2))
 

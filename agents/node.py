@@ -176,13 +176,14 @@ class AgentNode:
             sensing = self._sensing_queue[0]
             k = sensing.step
             rejoining = self._joining
-            if not rejoining and self.id in sensing.held:
+            held = sensing.held.size > 0 and self.id in sensing.held
+            if not rejoining and held:
                 raise AgentHeldOut(
                     f"agent {self.id}: the server holds this robot at step {k} "
                     "(it was lost); restart it with --rejoin"
                 )
             if rejoining:
-                if self.id in sensing.held:  # the server does not count this robot yet
+                if held:  # the server does not count this robot yet
                     self._sensing_queue.popleft()
                     continue
                 if not self._joined_links:

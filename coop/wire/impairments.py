@@ -225,6 +225,9 @@ class LinkImpairment:
         self._delay_rng = delay_rng
         self._next = first + 1
         self._bad = False  # Gilbert-Elliott state
+        # An ideal link's every message is usable at once: no draw decides it (its generators
+        # serve nothing else), so the per-message path skips them.
+        self.ideal = config.is_ideal
 
     def fate(self, s: int) -> int | None:
         """The step from which message s may be used, or None if it is lost."""
@@ -233,6 +236,8 @@ class LinkImpairment:
         if s != self._next:
             raise ValueError(f"fate({s}) out of order (expected {self._next})")
         self._next += 1
+        if self.ideal:
+            return s + self.latency
         cfg = self.config
         u = self._loss_rng.random()
         if cfg.burst is not None:
@@ -326,6 +331,8 @@ class HeldLink:
         ready(k)."""
         if not self.ready(k):
             raise ValueError(f"step {k}: messages up to {k - self.latency} have not all arrived")
+        if self.impairment.ideal and not self._in_flight:
+            return self._use_ideal(k)
         for s in range(self._decided + 1, k - self.latency + 1):
             message = self._arrived.pop(s)
             at = self.impairment.fate(s)
@@ -349,6 +356,28 @@ class HeldLink:
         self.stats.uses += 1
         self.stats.age_sum += age
         self.stats.age_max = max(self.stats.age_max, age)
+        return self.held_step, self.held
+
+    def _use_ideal(self, k: int) -> tuple[int, Any]:
+        """use(k) of an ideal link (every message usable on arrival: the in-flight heap of the
+        general path would hold each for no step), with the same statistics."""
+        last = k - self.latency
+        for s in range(self._decided + 1, last + 1):
+            self.impairment.fate(s)  # keeps its order check
+            message = self._arrived.pop(s)
+            if message is _NOT_SENT:
+                continue
+            self.stats.delivered += 1
+            self.held_step, self.held = s, message  # s rises past every held step
+        self._decided = max(self._decided, last)
+        if self.held_step is None:  # unreachable: the first message is always delivered
+            raise ValueError(f"step {k}: no message to hold")
+        age = k - self.held_step
+        stats = self.stats
+        stats.uses += 1
+        stats.age_sum += age
+        if age > stats.age_max:
+            stats.age_max = age
         return self.held_step, self.held
 
     def received(self) -> bool:
