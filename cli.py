@@ -106,6 +106,14 @@ EstimatorOpt = Annotated[
         "(default; agents/estimator.py) | lowpass | none (the raw sensing)",
     ),
 ]
+ZenohProfileOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--zenoh-profile",
+        help="tuned (default: shared memory off, the lowlatency transport, a lock-free "
+        "receive) | default (Zenoh's own configuration); coop/wire/zenoh_transport.py",
+    ),
+]
 BackendOpt = Annotated[
     str | None,
     typer.Option(
@@ -339,6 +347,7 @@ def server(
     listen: ListenOpt = None,
     zenoh_config: ZenohConfigOpt = None,
     zenoh_mode: ZenohModeOpt = None,
+    zenoh_profile: ZenohProfileOpt = None,
     on_agent_loss: AgentLossOpt = "abort",
     hold_steps: HoldStepsOpt = 1000,
     realtime: RealtimeOpt = 0.0,
@@ -383,6 +392,7 @@ def server(
         listen=listen,
         zenoh_config=zenoh_config,
         zenoh_mode=zenoh_mode,
+        zenoh_profile=zenoh_profile,
         on_agent_loss=on_agent_loss,
         hold_steps=hold_steps,
         realtime=realtime,
@@ -419,6 +429,7 @@ def agent(
     listen: ListenOpt = None,
     zenoh_config: ZenohConfigOpt = None,
     zenoh_mode: ZenohModeOpt = None,
+    zenoh_profile: ZenohProfileOpt = None,
     rejoin: Annotated[
         bool,
         typer.Option(
@@ -463,6 +474,7 @@ def agent(
         listen=listen,
         zenoh_config=zenoh_config,
         zenoh_mode=zenoh_mode,
+        zenoh_profile=zenoh_profile,
         rejoin=rejoin,
         fail_at_step=fail_at_step,
     )
@@ -605,12 +617,25 @@ def export(
     ctx: typer.Context,
     run_dir: RunDirArg,
     csv: Annotated[bool, typer.Option("--csv", help="one CSV file per recorded field")] = False,
+    mcap: Annotated[
+        bool,
+        typer.Option(
+            "--mcap",
+            help="an MCAP file for Foxglove and PlotJuggler: one channel per recorded series, "
+            "per-robot pose and wrench channels (JSON, Foxglove schemas)",
+        ),
+    ] = False,
     out: Annotated[
-        Path | None, typer.Option("--out", help="output directory (default <run>/csv)")
+        Path | None,
+        typer.Option(
+            "--out",
+            help="output directory (default: <run>/csv for --csv; the run directory for --mcap's "
+            "record.mcap); with --mcap alone, a path ending in .mcap names the file",
+        ),
     ] = None,
 ) -> None:
     """Write a run's record in formats other tools read."""
-    _call(ctx, commands.export, run_dir, csv=csv, out=out)
+    _call(ctx, commands.export, run_dir, csv=csv, mcap=mcap, out=out)
 
 
 @app.command()
@@ -685,15 +710,39 @@ def bench(
     ctx: typer.Context,
     agents: Annotated[int, typer.Option("--agents", min=2, help="robots in a ring")] = 4,
     seconds: Annotated[float, typer.Option("--seconds", help="simulated time [s]")] = 2.0,
+    backend: Annotated[
+        list[str] | None,
+        typer.Option("--backend", help="a backend to measure (repeatable; default: both)"),
+    ] = None,
+    zenoh_profile: Annotated[
+        str | None,
+        typer.Option(
+            "--zenoh-profile", help="the distributed runs' Zenoh profile (default: tuned)"
+        ),
+    ] = None,
+    floor_seconds: Annotated[
+        float, typer.Option("--floor-seconds", min=0.5, help="wall time of each floor run [s]")
+    ] = 3.0,
     as_json: JsonOpt = False,
 ) -> None:
-    """Speed: case 2 in-process and distributed.
+    """Speed: case 2 in-process and distributed, per backend, and the Zenoh floor.
 
-    Without a command: case 2 in-process and distributed in one invocation: steps/s of
-    each, their ratio, per-agent control-step and lockstep step times [us]. `load` and `soak`
-    watch one long distributed run for lost steps, memory growth and step-time drift."""
+    Without a command: case 2 in-process and distributed in one invocation, for each backend
+    (numpy, numba): steps/s of each, their ratio, the real-time factor, the agents'
+    control-step time (median, p99) and the server's step [us]; then the Zenoh floor (the same
+    message exchange with no compute) for each Zenoh profile. `load` and `soak` watch one long
+    distributed run for lost steps, memory growth and step-time drift."""
     if ctx.invoked_subcommand is None:
-        _call(ctx, commands.bench, agents, seconds, as_json=as_json)
+        _call(
+            ctx,
+            commands.bench,
+            agents,
+            seconds,
+            backends=tuple(backend or ("numpy", "numba")),
+            zenoh_profile=zenoh_profile,
+            floor_seconds=floor_seconds,
+            as_json=as_json,
+        )
 
 
 @bench_app.command("load")

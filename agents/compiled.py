@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 import warnings
 from collections.abc import Callable
 from types import ModuleType
@@ -597,18 +598,26 @@ def kernels() -> dict[str, Callable[..., Any]]:
     controller passes only writable C-order float64 arrays and floats (agents.controller copies
     the read-only views of decoded messages), so each kernel has one specialisation, which is
     compiled (or loaded from numba's cache) here, once per process."""
-    if not _compiled:
-        numba = import_numba()
-        if numba is None:
-            raise RuntimeError(_import_error)
-        module = globals()
-        jit = numba.njit(cache=True, nogil=True)
-        for name in HELPERS:
-            module[name] = jit(module[name])
-        compiled = {name: jit(module[name]) for name in KERNELS}
-        _warm(compiled)
-        _compiled.update(compiled)
+    with _compile_lock:  # threads of one process (run_distributed in threads) compile once
+        if not _compiled:
+            _compile()
     return _compiled
+
+
+_compile_lock = threading.Lock()
+
+
+def _compile() -> None:
+    numba = import_numba()
+    if numba is None:
+        raise RuntimeError(_import_error)
+    module = globals()
+    jit = numba.njit(cache=True, nogil=True)
+    for name in HELPERS:
+        module[name] = jit(module[name])
+    compiled = {name: jit(module[name]) for name in KERNELS}
+    _warm(compiled)
+    _compiled.update(compiled)
 
 
 def _warm(k: dict[str, Callable[..., Any]]) -> None:

@@ -10,7 +10,11 @@
 # COOP_RUN (default compose) names the run, COOP_SECONDS (default 20) its simulated time.
 # The server records into the `runs` volume (runs/<UTC time>-case2-server/). The robustness
 # sweep is the `sweep` profile: docker compose -f docker/compose.yaml --profile sweep run --rm
-# sweep. tests/coop/test_docker.py validates this file and runs these command lines on loopback.
+# sweep. With podman-compose 1.0.3, which ignores `profiles`, `name:` and depends_on's
+# conditions: podman-compose -p coop -f docker/compose.yaml up -d router server agent1 agent2
+# agent3 agent4 (README, "With podman"). tests/coop/test_docker.py runs this demo under podman
+# (COOP_SECONDS=2: the in-process state_hash, every healthcheck, nothing left after down) and
+# validates this file against the compose spec.
 name: coop
 
 x-coop: &coop

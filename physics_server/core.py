@@ -5,6 +5,13 @@ the Zenoh server process both drive this class.
 Clocks: one control period dt is `options.substeps` = dt / physics_dt MuJoCo steps with the
 step-k torques held (a zero-order hold, as a real torque interface); one step by default.
 
+Sensing and torques are array operations over the team (physics_server.workcell.TeamIndex):
+one gather of the true state, one draw of the step's noise added to all readings at once (the
+same numbers, in the same order, as robot by robot: n values for q, n for q_dot and 6 for the
+wrench per robot in topology order), one clip of every torque. The true state of step k is
+read once, when the sensing of step k is made, and kept for the metrics (`truth`) until the
+physics advances.
+
 Faults (coop.core.errors): a torque beyond its actuator's effort limit is clipped to it and counted
 (`saturations`, the summary's `torque_saturations` [joint steps]); a non-finite torque, or a
 MuJoCo state (qpos, qvel, tool wrench sensors) that turns non-finite, stops the run with a
@@ -15,7 +22,8 @@ PhysicsError. The checks cost a few us per step against ~90 us of MuJoCo per sub
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -23,14 +31,39 @@ from coop.core.config import NoiseConfig
 from coop.core.errors import ConfigError, NumericalFault, PhysicsError
 from coop.core.rotations import quat_from_matrix
 from coop.wire.messages import SERVER_ID, Sensing
-from physics_server.workcell import BoxSpec, CellConfig, CellRobot, WeldSpec, WorkCell
+from physics_server.workcell import (
+    BoxSpec,
+    CellConfig,
+    CellRobot,
+    TeamIndex,
+    TeamReading,
+    WeldSpec,
+    WorkCell,
+)
 
 if TYPE_CHECKING:  # annotations only: the scenario is built by the caller
     from coop.scenario.scenarios import Scenario
 
-# The true state of a step (PhysicsCore.truth): per robot in topology order q, q_dot and
-# (wrench [f; m] at the tool point [N, N m], tool position [m]); the box position [m].
-Truth = tuple[list[np.ndarray], list[np.ndarray], list[tuple[np.ndarray, np.ndarray]], np.ndarray]
+
+class Truth(NamedTuple):
+    """The true (noise-free) state of a step (PhysicsCore.truth), robots in topology order:
+    `reading` the team's joint states, tool wrenches and tool positions (TeamReading: q, q_dot
+    stacked, wrench (N, 6) [N, N m], tool_pos (N, 3) [m]), the box COM position [m], and each
+    robot's joints in the stacked vectors."""
+
+    reading: TeamReading
+    box_pos: np.ndarray
+    joints: tuple[slice, ...]
+
+    @property
+    def qs(self) -> list[np.ndarray]:
+        """Each robot's q [m, rad]."""
+        return [self.reading.q[j] for j in self.joints]
+
+    @property
+    def q_dots(self) -> list[np.ndarray]:
+        """Each robot's q_dot [m/s, rad/s]."""
+        return [self.reading.q_dot[j] for j in self.joints]
 
 
 def cell_config(scenario: Scenario) -> CellConfig:
@@ -88,39 +121,88 @@ class PhysicsCore:
         self._events = list(scenario.events)
         self._substeps = opts.substeps
         self.saturations = {i: 0 for i in self.ids}  # joints clipped to their effort, summed
+        self.team: TeamIndex = self.cell.team(self.ids)
+        # One step's readings as one vector [q (stacked); q_dot (stacked); wrench (N x 6)], and
+        # where each draw of the step's noise goes in it: noisy_sensing draws, robot by robot in
+        # topology order, n values for q, n for q_dot and 6 for the wrench.
+        nq = int(self.team.offsets[-1])
+        order = []  # the reading each draw goes to, in draw order
+        for robot, j in enumerate(self.team.joints):
+            order += [
+                np.arange(j.start, j.stop),
+                np.arange(nq + j.start, nq + j.stop),
+                np.arange(2 * nq + 6 * robot, 2 * nq + 6 * robot + 6),
+            ]
+        self._draws = 2 * nq + 6 * len(self.ids)
+        self._noise_at = np.argsort(np.concatenate(order))  # the draw each reading gets
+        noise = opts.noise
+        self._noise_sd = np.concatenate(  # [rad or m, rad/s or m/s, N or N m] per reading
+            [
+                np.full(nq, noise.q_sd, dtype=float),
+                np.full(nq, noise.qd_sd, dtype=float),
+                np.full(6 * len(self.ids), noise.wrench_sd, dtype=float),
+            ]
+        )
+        self._reading_slices = [
+            (j, slice(nq + j.start, nq + j.stop), slice(2 * nq + 6 * r, 2 * nq + 6 * r + 6))
+            for r, j in enumerate(self.team.joints)
+        ]
+        self._truth: Truth | None = None  # the true state of the current step, once read
 
     def sense(self, k: int) -> dict[int, Sensing]:
-        """Every robot's own sensing at step k."""
-        out = {}
-        for i in self.ids:
-            r = self.cell.noisy_sensing(i, self.rng, self.noise)
-            out[i] = Sensing(sender=SERVER_ID, step=k, q=r.q, q_dot=r.q_dot, wrench=r.wrench_tool)
-        return out
+        """Every robot's own sensing at step k: `truth` plus zero-mean Gaussian noise of the
+        configured sd (drawn whenever noise is enabled, also for a zero sd; nothing when
+        disabled), as WorkCell.noisy_sensing robot by robot, bit for bit: the same draws,
+        each added to its reading (one vector of all readings)."""
+        true = self.truth().reading
+        readings = np.concatenate([true.q, true.q_dot, true.wrench.ravel()])
+        if self.noise.enabled:
+            e = self.rng.standard_normal(self._draws)
+            readings = readings + self._noise_sd * e[self._noise_at]
+        return {
+            i: Sensing(
+                sender=SERVER_ID, step=k, q=readings[q], q_dot=readings[q_dot], wrench=readings[w]
+            )
+            for i, (q, q_dot, w) in zip(self.ids, self._reading_slices, strict=True)
+        }
 
     def truth(self) -> Truth:
-        """Noise-free joint states, tool wrenches (with the tool position) and box position."""
-        qs, qds, wrenches = [], [], []
-        for i in self.ids:
-            r = self.cell.true_sensing(i)
-            qs.append(r.q)
-            qds.append(r.q_dot)
-            wrenches.append((r.wrench_tool, self.cell.tool_pose(i)[0]))
-        return qs, qds, wrenches, self.cell.box_state()[0]
+        """The true state of the current step (read once per step: the physics has not moved
+        since the sensing; the arrays are new each step and must not be written to)."""
+        if self._truth is None:
+            self._truth = Truth(
+                self.cell.team_reading(self.team), self.cell.box_position(), self.team.joints
+            )
+        return self._truth
 
-    def advance(self, k: int, torques: dict[int, np.ndarray]) -> None:
-        """Apply the torques of step k (clipped to the effort limits, counted), step the physics
-        to t_{k+1} (`substeps` MuJoCo steps), then switch the grasp if an event falls due.
+    def advance(self, k: int, torques: Mapping[int, np.ndarray] | np.ndarray) -> None:
+        """Apply the torques of step k (per robot id, or stacked in topology order; clipped to
+        the effort limits, counted), step the physics to t_{k+1} (`substeps` MuJoCo steps),
+        then switch the grasp if an event falls due.
 
         Raises:
             NumericalFault: a non-finite torque, or a non-finite state after the step, naming
                 the robot or the box, the quantity and k.
             PhysicsError: MuJoCo warned (e.g. its constraint arena is full).
         """
-        for i in self.ids:
-            tau = torques[i]
-            if not np.isfinite(tau).all():
-                raise NumericalFault(f"robot {i}: non-finite torque at step {k}")
-            self.saturations[i] += self.cell.apply_torques(i, tau).n_saturated
+        tau = (
+            torques
+            if isinstance(torques, np.ndarray)
+            else np.concatenate([torques[i] for i in self.ids])
+        )
+        try:
+            clipped = self.cell.apply_team_torques(self.team, tau)
+        except PhysicsError:  # a non-finite torque: name the (first) robot
+            bad = next(
+                i
+                for i, t in zip(self.ids, self.team.split(tau), strict=True)
+                if not np.isfinite(t).all()
+            )
+            raise NumericalFault(f"robot {bad}: non-finite torque at step {k}") from None
+        self._truth = None  # the state moves
+        if clipped.any():
+            for i, n in zip(self.ids, clipped.tolist(), strict=True):
+                self.saturations[i] += n
         cell = self.cell
         for _ in range(self._substeps):
             try:

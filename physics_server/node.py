@@ -3,7 +3,8 @@ physics stepped in lockstep), around the physics core (physics_server.core.Physi
 
 The same node runs over the in-memory transport (coop.run.inprocess) and over Zenoh
 (physics_server.process). Step k: publish each robot's Sensing(k); collect every Command(k)
-(`try_advance`); when all are in, record the step, apply the torques, step the physics.
+(`try_advance`); when all are in, keep the step (for the metrics and the record, computed in
+blocks: below), apply the torques, step the physics.
 
 Impairments (coop.wire.impairments) act at the receiving side in simulation time: the server may
 send a held, older reading on a robot's sensing link, and apply a robot's previous torque when
@@ -12,6 +13,16 @@ its command link delayed or lost Command(k). Robots whose agent was lost are `he
 
 A Command that does not decode, has other sizes than its robot's, claims another sender than
 its key's owner, or is not the first for step k is dropped and counted per reason (`dropped`).
+
+Lean and flat: a link without impairments (LinkConfig.is_ideal) is not simulated (it always
+delivers at once: age 0, nothing lost, the statistics HeldLink would report); each payload is
+encoded and decoded once; a step only keeps references to what it saw, and the metrics and the
+record are computed and written a block of steps at a time (physics_server.metrics, `flush`:
+at most BLOCK_STEPS steps, or when the record is due), with array operations over the block,
+while the code and data are in the caches, and after the next Sensing is out, while the agents
+compute (in a distributed run the lockstep does not wait for it); the wall times (step,
+Sensing(k) -> Command(k) per robot) go to fixed-size histograms (physics_server.stats.
+LogHistogram). Nothing the node keeps grows with the run (unless `keep_series`).
 """
 
 from __future__ import annotations
@@ -30,37 +41,41 @@ from coop.wire.impairments import LinkStats, held_link
 from coop.wire.messages import DROP_REASONS, SERVER_ID, Command, Final, Sensing, check_sizes
 from coop.wire.transport import Transport
 from physics_server.core import PhysicsCore
-from physics_server.metrics import MetricsRecorder
+from physics_server.metrics import BLOCK_STEPS, MetricsRecorder, StepBlock
+from physics_server.stats import LogHistogram
 
 if TYPE_CHECKING:
     from coop.scenario.scenarios import Scenario
 
 
 class StepSink(Protocol):
-    """Where each lockstep step goes once its commands are in (coop.results.record.StepRecorder)."""
+    """Where the lockstep steps go (coop.results.record.StepRecorder): `begin` at the first
+    step (with its Commands), then blocks of steps (physics_server.metrics.StepBlock), written
+    when `due` says so and when the run ends."""
 
-    def record(
-        self,
-        k: int,
-        commands: list[Command],
-        qs: list[np.ndarray],
-        qds: list[np.ndarray],
-        metrics: MetricsRecorder,
-        core: PhysicsCore,
-    ) -> None: ...
+    def begin(self, scenario: Scenario, commands: list[Command]) -> None: ...
+
+    def due(self, pending: int) -> bool: ...
+
+    def write(self, block: StepBlock) -> None: ...
 
 
 class ServerNode:
-    """The server's message logic: sensing out, commands in, physics stepped in lockstep."""
+    """The server's message logic: sensing out, commands in, physics stepped in lockstep.
+    `keep_series`: the metrics also keep every step's errors in memory (MetricsRecorder; for
+    tests and short runs: the memory then grows with the run, ~2.2 kB a step at N = 16)."""
 
-    def __init__(self, scenario: Scenario, transport: Transport, run: str) -> None:
+    def __init__(
+        self, scenario: Scenario, transport: Transport, run: str, keep_series: bool = True
+    ) -> None:
         self.scenario = scenario
         self.core = PhysicsCore(scenario)
         self.ids = self.core.ids
         self.transport = transport
         self.run = run
-        self.metrics = MetricsRecorder(scenario)
-        self.recorder: StepSink | None = None  # the per-step record, once per step
+        self.metrics = MetricsRecorder(scenario, keep_series=keep_series)
+        self.recorder: StepSink | None = None  # the per-step record, in blocks of steps
+        self._recording = False  # the recorder has begun
         self._commands = {i: transport.subscribe(keys.command_key(run, i)) for i in self.ids}
         self._sensing_keys = {i: keys.sensing_key(run, i) for i in self.ids}
         self._received: dict[int, Command] = {}
@@ -72,15 +87,15 @@ class ServerNode:
         self.command_links = {
             i: held_link(impairments, "command", seed, SERVER_ID, i) for i in self.ids
         }
+        self._ideal_sensing = impairments.sensing.is_ideal  # no link to simulate
+        self._ideal_command = impairments.command.is_ideal
         self.torque_reused = {i: 0 for i in self.ids}  # steps a robot got an older torque
         # Robots whose torque is held (their agent was lost; physics_server.process): the step
         # waits for neither their command nor their estimates, and applies their last torque.
         self.held: set[int] = set()
         self.commands_late = {i: 0 for i in self.ids}  # wall-clock mode: slot ended first
-        # [us] Sensing(k) published -> Command(k) received, per step and robot (NaN: late or
-        # held); allocated for the whole run, as the metrics are
-        self.command_wait_us = np.full((scenario.options.steps, len(self.ids)), np.nan)
-        self._column = {i: c for c, i in enumerate(self.ids)}
+        # [us] Sensing(k) published -> Command(k) received, per robot (late or held: none)
+        self.command_wait_us = {i: LogHistogram() for i in self.ids}
         self._last_command: dict[int, Command] = {}
         self._timed: set[int] = set()  # robots whose Command(k) arrival time is recorded
         self._filled: set[int] = set()  # held robots whose Command(k) did not come
@@ -89,7 +104,7 @@ class ServerNode:
         self.k = 0
         self.dropped: Counter[str] = Counter()  # messages dropped, per reason (DROP_REASONS)
         self._command_sizes, self._final_sizes = _expected_sizes(scenario)
-        self.step_us: list[float] = []  # wall time of each lockstep step [us]
+        self.step_us = LogHistogram()  # wall time of each lockstep step [us]
         self._t_step = 0.0
 
     @property
@@ -108,9 +123,12 @@ class ServerNode:
             else {}
         )
         for i, msg in self.core.sense(k).items():
-            link = self.sensing_links[i]
-            link.offer(k, msg)
-            s, reading = link.use(k)
+            if self._ideal_sensing:
+                s, reading = k, msg
+            else:
+                link = self.sensing_links[i]
+                link.offer(k, msg)
+                s, reading = link.use(k)
             # a delayed or lost reading (the newest one this link lets through), or lost agents
             if s != k or lost:
                 msg = Sensing(
@@ -122,6 +140,10 @@ class ServerNode:
                     **lost,
                 )
             self.transport.publish(self._sensing_keys[i], msg.encode())
+        # the steps kept so far, while the agents compute (a distributed run does not wait)
+        pending = self.metrics.pending
+        if pending >= BLOCK_STEPS or (self.recorder is not None and self.recorder.due(pending)):
+            self.flush()
 
     def missing(self) -> tuple[int, ...]:
         """The robots whose Command(k) the step still waits for."""
@@ -152,13 +174,11 @@ class ServerNode:
         received [ms], p50 and p99 (the round trip, the agent's step and its wait for its
         neighbours included); and the late commands of the wall-clock mode."""
         links = {}
-        for i, c in self._column.items():
-            w = self.command_wait_us[: self.k, c]
-            w = w[np.isfinite(w)] / 1e3
-            if w.size:
+        for i, waits in self.command_wait_us.items():
+            if waits.count:
                 links[f"server<->{i}"] = {
-                    "p50_ms": float(np.percentile(w, 50)),
-                    "p99_ms": float(np.percentile(w, 99)),
+                    "p50_ms": waits.percentile(50) / 1e3,
+                    "p99_ms": waits.percentile(99) / 1e3,
                 }
         return {
             "command_latency": links,
@@ -203,33 +223,47 @@ class ServerNode:
                     self.dropped[exc.reason] += 1
                     if exc.reason == "stale":  # a late command: its agent is alive
                         self.last_heard[i] = time.perf_counter()
-        now = time.perf_counter()
-        for i in self._received.keys() - self._timed:
-            self.command_wait_us[self.k, self._column[i]] = (now - self._t_step) * 1e6
-            self.last_heard[i] = now
-            self._timed.add(i)
-        if self.missing():
+        if len(self._timed) < len(self._received):
+            now = time.perf_counter()
+            for i in self._received.keys() - self._timed:
+                self.command_wait_us[i].add((now - self._t_step) * 1e6)
+                self.last_heard[i] = now
+                self._timed.add(i)
+        if len(self._received) < len(self.ids) and self.missing():
             return False
-        for i in self.held - self._received.keys():  # a real Command(k) of theirs is used
-            self._received[i] = self._last_command[i]
-            self.torque_reused[i] += 1
-            self._filled.add(i)
+        if self.held:
+            for i in self.held - self._received.keys():  # a real Command(k) of theirs is used
+                self._received[i] = self._last_command[i]
+                self.torque_reused[i] += 1
+                self._filled.add(i)
         self._last_command.update(self._received)
         commands = [self._received[i] for i in self.ids]
-        qs, qds, wrenches, box_pos = self.core.truth()
-        self.metrics.record(self.k, qs, qds, wrenches, box_pos, commands)
-        if self.recorder is not None:
-            self.recorder.record(self.k, commands, qs, qds, self.metrics, self.core)
-        self.core.advance(self.k, self._applied_torques(commands))
+        k = self.k
+        tau = np.concatenate([c.tau for c in commands])  # commanded, stacked
+        metrics, recorder = self.metrics, self.recorder
+        metrics.add(k, self.core.truth(), commands, tau, self.core.cell.box_pose().copy())
+        if recorder is not None and not self._recording:
+            recorder.begin(self.scenario, commands)
+            self._recording = True
+        self.core.advance(k, tau if self._ideal_command else self._applied(commands))
         self._received.clear()
         self._timed.clear()
-        self._silent = frozenset(self._filled)
-        self._filled.clear()
-        self.k += 1
-        self.step_us.append((time.perf_counter() - self._t_step) * 1e6)
+        if self._filled or self._silent:
+            self._silent = frozenset(self._filled)
+            self._filled.clear()
+        self.k = k + 1
+        self.step_us.add((time.perf_counter() - self._t_step) * 1e6)
         return True
 
-    def _applied_torques(self, commands: list[Command]) -> dict[int, np.ndarray]:
+    def flush(self) -> None:
+        """Compute the metrics of the steps not yet flushed and hand them to the recorder:
+        after publishing Sensing(k) once BLOCK_STEPS steps are kept or the recorder is due
+        (every 0.1 s), and at the end of a run (physics_server.summary.finish_summary)."""
+        block = self.metrics.flush()
+        if block is not None and self.recorder is not None and self._recording:
+            self.recorder.write(block)
+
+    def _applied(self, commands: list[Command]) -> dict[int, np.ndarray]:
         """The torque each robot gets at step k: its Command(k)'s, or, if the command link
         delayed or lost it, the newest one it let through (the torque interface holds it)."""
         out = {}

@@ -59,7 +59,7 @@ def run_server(
     transport = ZenohTransport(settings)
     node = None
     try:
-        node = ServerNode(scenario, transport, run)
+        node = ServerNode(scenario, transport, run, keep_series=False)  # flat memory
         node.recorder = recorder
         ids = node.ids
         finals = {i: transport.subscribe(keys.final_key(run, i)) for i in ids}

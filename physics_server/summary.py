@@ -43,6 +43,7 @@ def finish_summary(
 ) -> dict[str, Any]:
     """The run's summary (the `--json` object), the same keys in-process and distributed.
     Without `finals` (a run that ended on a fault) there is no state hash."""
+    server.flush()  # the metrics of the last steps, and the record's last chunk
     scenario = server.scenario
     summary = base_summary(scenario, server.k, wall)
     if server.k == 0:  # ended before its first step: nothing was measured
@@ -53,9 +54,9 @@ def finish_summary(
     summary.update(_server_link_summary(server))
     dropped = Counter(server.dropped)
     _add_drop_summary(summary, dropped)
-    if server.step_us:
-        summary["step_us_median"] = float(np.median(server.step_us))
-        summary["step_us_p99"] = float(np.percentile(server.step_us, 99))
+    if server.step_us.count:
+        summary["step_us_median"] = server.step_us.median()
+        summary["step_us_p99"] = server.step_us.percentile(99)
     if finals is None:
         summary["state_hash"] = None
         return summary

@@ -478,6 +478,41 @@ class RobotIndex:
     tool_site: int
 
 
+@dataclass(frozen=True, eq=False)
+class TeamIndex:
+    """Several robots of the cell in a given order (a team), as gather indices into mjData:
+    what `WorkCell.team_reading` and `WorkCell.apply_team_torques` read and write with one
+    array operation each instead of one per robot. A stacked joint vector holds robot r's
+    n_r joints at [offsets[r], offsets[r + 1])."""
+
+    ids: tuple[int, ...]
+    offsets: np.ndarray  # (N + 1,)
+    qpos: np.ndarray  # (sum n_r,) qpos addresses
+    qvel: np.ndarray  # (sum n_r,) qvel addresses
+    ctrl: np.ndarray | slice  # (sum n_r,) ctrl addresses (a slice when contiguous)
+    effort: np.ndarray  # (sum n_r,) [N or N m]
+    effort_low: np.ndarray  # -effort
+    wrench: np.ndarray  # (N, 6) sensordata addresses of the tool force and torque
+    site: np.ndarray  # (N,) tool sites
+
+    joints: tuple[slice, ...]  # robot r's joints in a stacked joint vector
+
+    def split(self, stacked: np.ndarray) -> list[np.ndarray]:
+        """Views of a stacked joint vector, one per robot."""
+        return [stacked[s] for s in self.joints]
+
+
+class TeamReading(NamedTuple):
+    """`WorkCell.true_sensing` of every robot of a team at once, in its order: q [m, rad] and
+    q_dot [m/s, rad/s] stacked (TeamIndex.offsets), wrench (N, 6) = [force [N]; torque [N m]]
+    at each tool point, world frame, and tool_pos (N, 3) [m], the tool-centre points."""
+
+    q: np.ndarray
+    q_dot: np.ndarray
+    wrench: np.ndarray
+    tool_pos: np.ndarray
+
+
 def _contiguous(ids: list[int], what: str) -> slice:
     if ids != list(range(ids[0], ids[0] + len(ids))):
         raise PhysicsError(f"{what} are not contiguous in the compiled model: {ids}")
@@ -529,6 +564,9 @@ class WorkCell:
         # Views into mjData (its buffers never move): numpy re-wraps them on every attribute
         # access, which costs more than the per-step checks that read them.
         self._qpos, self._sensordata = self.data.qpos, self.data.sensordata
+        self._qvel, self._ctrl = self.data.qvel, self.data.ctrl
+        self._site_xpos, self._site_xmat = self.data.site_xpos, self.data.site_xmat
+        self._xpos = self.data.xpos
         self._warning_counts = self.data.warning.number
         self.reset()
 
@@ -681,6 +719,55 @@ class WorkCell:
         self.data.ctrl[ix.ctrl] = applied
         return TorqueCommand(applied, int(np.count_nonzero(applied != tau)))
 
+    def team(self, ids: tuple[int, ...] | list[int]) -> TeamIndex:
+        """The TeamIndex of robots `ids` (in that order)."""
+        ixs = [self._ix(i) for i in ids]
+        sizes = [len(ix.joint_names) for ix in ixs]
+
+        def gather(part: str) -> np.ndarray:
+            return np.concatenate(
+                [np.arange(getattr(ix, part).start, getattr(ix, part).stop) for ix in ixs]
+            )
+
+        ctrl = gather("ctrl")
+        contiguous = bool(np.all(np.diff(ctrl) == 1))
+        offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        o = offsets.tolist()
+        return TeamIndex(
+            ids=tuple(ids),
+            offsets=offsets,
+            qpos=gather("qpos"),
+            qvel=gather("qvel"),
+            ctrl=slice(int(ctrl[0]), int(ctrl[-1]) + 1) if contiguous else ctrl,
+            effort=np.concatenate([ix.effort for ix in ixs]),
+            effort_low=-np.concatenate([ix.effort for ix in ixs]),
+            wrench=np.array(
+                [
+                    np.r_[ix.force_adr : ix.force_adr + 3, ix.torque_adr : ix.torque_adr + 3]
+                    for ix in ixs
+                ]
+            ),
+            site=np.array([ix.tool_site for ix in ixs]),
+            joints=tuple(slice(a, b) for a, b in zip(o[:-1], o[1:], strict=True)),
+        )
+
+    def apply_team_torques(self, team: TeamIndex, tau: np.ndarray) -> np.ndarray:
+        """`apply_torques` for every robot of `team` at once: `tau` stacked (TeamIndex.offsets)
+        [N, N m], clipped to +-effort elementwise (the same numbers robot by robot). Returns
+        the number of clipped joints per robot. Raises PhysicsError on non-finite torques."""
+        if tau.shape != team.effort.shape:
+            raise ConfigError(f"team torques need shape {team.effort.shape}, got {tau.shape}")
+        applied = np.minimum(np.maximum(tau, team.effort_low), team.effort)  # np.clip's numbers
+        clipped = applied != tau  # an infinite torque is clipped too: checked with them
+        # a NaN stays NaN through the clip and the sum of squares of bounded values does not
+        # overflow: one dot product tells whether the torques are finite
+        if not math.isfinite(applied.dot(applied)) or (
+            clipped.any() and not np.isfinite(tau).all()
+        ):
+            raise PhysicsError("non-finite torque command")
+        self._ctrl[team.ctrl] = applied
+        return np.add.reduceat(clipped, team.offsets[:-1])
+
     def step(self) -> None:
         """Advance one timestep with the torques set, then refresh every derived quantity at the
         new state (module docstring: time semantics). Raises PhysicsError if the state turns
@@ -693,7 +780,7 @@ class WorkCell:
         mujoco.mj_implicit(m, d)
         # one reduction instead of elementwise checks: a NaN or inf in qacc reaches qvel (and
         # qpos) through the integration, and the inputs are checked where they are set
-        if not np.isfinite(d.qvel.sum()):
+        if not math.isfinite(self._qvel.sum()):
             raise PhysicsError(f"non-finite velocities at t = {d.time:.4f} s")
         mujoco.mj_forward(m, d)
         self._stale = False
@@ -772,6 +859,20 @@ class WorkCell:
             d.qpos[ix.qpos].copy(), d.qvel[ix.qvel].copy(), np.concatenate([force, torque])
         )
 
+    def team_reading(self, team: TeamIndex) -> TeamReading:
+        """`true_sensing` (and the tool positions) of every robot of `team` at once: gathers and
+        one stacked rotation per quantity, bit for bit the numbers robot by robot (the stacked
+        matrix-vector products run the same BLAS kernel)."""
+        self._fresh()
+        R = self._site_xmat[team.site].reshape(-1, 1, 3, 3)  # tool site -> world
+        site_wrench = self._sensordata[team.wrench].reshape(-1, 2, 3, 1)  # force, torque
+        return TeamReading(
+            self._qpos[team.qpos],
+            self._qvel[team.qvel],
+            (R @ site_wrench).reshape(-1, 6),
+            self._site_xpos[team.site],
+        )
+
     def noisy_sensing(
         self, agent_id: int, rng: np.random.Generator, noise: NoiseConfig
     ) -> RobotReading:
@@ -796,6 +897,11 @@ class WorkCell:
         """(x, y, z [m], qw, qx, qy, qz) of the box COM: a view of its free joint's qpos (the
         body frame is the COM), valid without a forward pass. Do not write to it."""
         return self.data.qpos[self._box_qpos : self._box_qpos + 7]
+
+    def box_position(self) -> np.ndarray:
+        """The box COM position [m] (BoxState.pos without the twist)."""
+        self._fresh()
+        return self._xpos[self._box_body].copy()
 
     def box_state(self) -> BoxState:
         """Box pose and world-frame twist at its COM (see BoxState)."""

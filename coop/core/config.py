@@ -16,14 +16,15 @@ from coop.core.errors import ConfigError
 
 class _Frozen(BaseModel):
     """Base of every configuration model: immutable, unknown keys rejected, numbers finite
-    (no NaN or inf), and a bool is not accepted where a number is expected (pydantic would
-    read `seconds: true` as 1.0)."""
+    (no NaN or inf), and numbers are numbers: a bool or a string is not accepted where a number
+    is expected (pydantic would read `seconds: true` as 1.0 and `dt: "1e-3"` as 0.001; an int
+    is a number where a float is expected)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     @model_validator(mode="before")
     @classmethod
-    def _no_bool_for_a_number(cls, data: Any) -> Any:
+    def _numbers_are_numbers(cls, data: Any) -> Any:
         # A model validator, not a field one: pydantic refuses "before" field validators on
         # the discriminator fields of coop.wire.impairments. `validated` moves the field named in
         # the message into the error's location.
@@ -33,6 +34,11 @@ class _Frozen(BaseModel):
                 value = data.get(key)
                 if isinstance(value, bool) and _is_numeric(info.annotation):
                     raise ValueError(f"field '{key}': expected a number, got the bool {value}")
+                if isinstance(value, str) and _wants_a_number(info.annotation):
+                    raise ValueError(
+                        f"field '{key}': Input should be a valid number, got the string "
+                        f"{_shown(value)}{_QUOTED if _looks_numeric(value) else ''}"
+                    )
         return data
 
 
@@ -71,6 +77,11 @@ class Gains(_Frozen):
 
 
 PAPER_K_PI = 150.0  # K_pi = 150 I, Section VII
+# The grasp welds' time constant (MuJoCo solref[0], physics_server.workcell.WeldSpec): MuJoCo
+# silently raises a constraint time constant below two physics steps to two steps, so a
+# physics step above half of it would change the grasp stiffness; ScenarioOptions refuses it
+# before anything runs (the work-cell checks it again, physics_server.core.cell_config).
+GRASP_WELD_TIMECONST = 0.017  # [s]
 GAIN_SETS = {"default": {}, "paper": {"k_pi": PAPER_K_PI}}  # `--gains NAME`: Gains fields set
 
 
@@ -163,6 +174,42 @@ def _is_numeric(annotation: Any) -> bool:
     if typing.get_origin(annotation) in (typing.Union, types.UnionType):
         return any(_is_numeric(arg) for arg in typing.get_args(annotation))
     return False
+
+
+def _wants_a_number(annotation: Any) -> bool:
+    """Whether a field annotation is a number and nothing that a string could be: int or float,
+    possibly in a union with None or models (never with str or a Literal)."""
+    if not _is_numeric(annotation):
+        return False
+    args = typing.get_args(annotation) if typing.get_origin(annotation) is not None else ()
+    return not any(_takes_a_string(arg) for arg in args)
+
+
+def _takes_a_string(annotation: Any) -> bool:
+    origin = typing.get_origin(annotation)
+    if annotation in (str, Any) or origin is Literal:
+        return True
+    if origin is typing.Annotated:
+        return _takes_a_string(typing.get_args(annotation)[0])
+    if origin in (typing.Union, types.UnionType):
+        return any(_takes_a_string(arg) for arg in typing.get_args(annotation))
+    return False
+
+
+_QUOTED = " (a number in quotes is a string: write it without quotes)"
+
+
+def _looks_numeric(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _shown(value: str, limit: int = 40) -> str:
+    text = repr(_one_line(value))
+    return text if len(text) <= limit else text[: limit - 4] + "...'"
 
 
 def _one_line(text: Any) -> str:

@@ -54,8 +54,7 @@ from coop.core.errors import RecordError
 if TYPE_CHECKING:  # annotations only (the server loads this module to record)
     from coop.scenario.scenarios import Scenario
     from coop.wire.messages import Command
-    from physics_server.core import PhysicsCore
-    from physics_server.metrics import MetricsRecorder
+    from physics_server.metrics import StepBlock
 
 MAGIC = b"COOPREC1"
 FORMAT = "coop-record"
@@ -66,7 +65,8 @@ BLOCK_STEPS = 100  # steps per chunk at most
 FLUSH_INTERVAL = 0.1  # [s] wall time between chunk writes at most
 FSYNC_INTERVAL = 1.0  # [s] wall time between fsyncs at most (a flush alone survives SIGKILL)
 
-# Team-shaped fields taken from each agent's Command of the step: (name, Command attribute).
+# Team-shaped fields taken from each agent's Command of the step (the Command attributes); the
+# scalars in the order of physics_server.metrics.TELEMETRY_SCALARS (the rows of its telemetry).
 _AGENT_VECTORS = ("x_hat", "zeta_hat", "h_int_hat", "u_f")
 _AGENT_SCALARS = (
     "pi_error",
@@ -214,12 +214,13 @@ def _frame(payload: bytes) -> bytes:
 
 
 class StepRecorder:
-    """Appends a run's steps to `path` in chunks (module docstring). The server node calls
-    `record` once per step; the header is written at the first step, from that step's data.
-    Use as a context manager, or call `close`, so that the last partial chunk is written.
-
-    A step costs one concatenation and three row writes: the float fields of a step are
-    columns of one (block_steps, F) buffer, the integer fields of another, in header order."""
+    """Appends a run's steps to `path` in chunks (module docstring), from the server's blocks
+    of steps (physics_server.metrics.StepBlock: the server stacks and computes a block's
+    errors at once). The server node calls `begin` at its first step (the header, from that
+    step's Commands: an existing record is refused then), asks `due` after every step whether
+    its pending steps should be written (every `block_steps` steps or `flush_interval`
+    seconds of wall time), and `write`s them as one chunk. Use as a context manager, or call
+    `close`. The recorder keeps nothing but its file: the record is on disk."""
 
     def __init__(
         self,
@@ -235,13 +236,15 @@ class StepRecorder:
         self.header: RecordHeader | None = None
         self.steps = 0  # steps written to the file
         self._file: BinaryIO | None = None
-        self._rows = 0
-        self._k0 = 0
         self._t_flush = 0.0
         self._t_fsync = 0.0
 
     # -- writing ------------------------------------------------------------------------------
-    def _start(self, scenario: Scenario, commands: Sequence[Command]) -> None:
+    def begin(self, scenario: Scenario, commands: Sequence[Command]) -> None:
+        """Create the file and write the header of a record of `scenario`, the team-field
+        sizes taken from its first step's Commands (topology order)."""
+        if self.header is not None:
+            raise RecordError(f"{self.path}: begin() twice")
         self.header = header_for(scenario, commands)
         try:
             self._file = open(self.path, "xb")  # noqa: SIM115 (kept open for the whole run)
@@ -250,103 +253,33 @@ class StepRecorder:
         except OSError as exc:
             raise RecordError(f"cannot create {self.path}: {exc.strerror}") from None
         self._file.write(MAGIC + _frame(msgpack.packb(self.header.to_msg(), use_bin_type=True)))
-        layout: list[tuple[str, str, slice]] = []  # field, dtype kind, its columns
-        widths = {"f": 0, "i": 0}
-        for f in self.header.fields:
-            kind = np.dtype(f.dtype).kind
-            width = int(np.prod(f.shape, dtype=np.int64))
-            layout.append((f.name, kind, slice(widths[kind], widths[kind] + width)))
-            widths[kind] += width
-        self._f = np.empty((self.block_steps, widths["f"]), "<f8")
-        self._i = np.empty((self.block_steps, widths["i"]), "<i8")
-        self._columns: list[tuple[str, np.ndarray, slice]] = [  # field, buffer, its columns
-            (name, self._f if kind == "f" else self._i, cols) for name, kind, cols in layout
-        ]
-        first_scalar = next(cols.start for name, _, cols in self._columns if name == "t")
-        self._vec_cols = slice(0, first_scalar)
-        self._scalar_cols = slice(first_scalar, widths["f"])
-        self._n_links = len(self.header.links)
-        # Whether the agents report the estimates they used (one entry per neighbour, in the
-        # neighbour order of `links`); the lost counts they report are cumulative.
-        degrees = [sum(1 for _, i in self.header.links if i == a) for a in self.header.ids]
-        self._reported = all(
-            np.size(getattr(c, "estimate_step", ())) == d
-            and np.size(getattr(c, "estimate_dropped", ())) == d
-            for c, d in zip(commands, degrees, strict=True)
-        )
-        self._lost_before = np.zeros(self._n_links, np.int64)
+        self._lost_before = np.zeros(len(self.header.links), np.int64)  # cumulative, per link
         self._sync(force=True)
 
-    def record(
-        self,
-        k: int,
-        commands: Sequence[Command],
-        qs: Sequence[np.ndarray],
-        qds: Sequence[np.ndarray],
-        metrics: MetricsRecorder,
-        core: PhysicsCore,
-    ) -> None:
-        """Step k: the Commands of step k and the true q, q_dot (topology order), the metrics
-        recorder (the error norms and true internal wrenches of step k), the physics core (the
-        box pose). Called before the physics steps."""
-        if self._file is None:
-            if self.header is not None:
-                raise RecordError(f"{self.path}: record() after close()")
-            self._start(core.scenario, commands)
-            self._k0 = k
-        r = self._rows
-        vectors: list[np.ndarray] = []
-        for c, q, qd in zip(commands, qs, qds, strict=True):
-            vectors += (q, qd, c.tau)
-        vectors += [c.x_hat for c in commands]
-        vectors += [c.zeta_hat for c in commands]
-        vectors += [c.h_int_hat for c in commands]
-        vectors += [c.u_f for c in commands]
-        vectors += (metrics.h_int_true[k].ravel(), core.cell.box_pose())
-        row = self._f[r]
-        row[self._vec_cols] = np.concatenate(vectors)
-        row[self._scalar_cols] = [
-            metrics.t[k],
-            *[c.pi_error for c in commands],
-            *[c.kappa for c in commands],
-            *[c.s_norm for c in commands],
-            *[c.gravity_mismatch for c in commands],
-            *[c.pi_error_identifiable for c in commands],
-            metrics.observer_error[k],
-            metrics.task_error[k],
-            metrics.task_rate_error[k],
-            metrics.reference_error[k],
-        ]
-        ints = self._i[r]
-        nl = self._n_links
-        ints[0] = k
-        ints[1 + nl : 1 + 2 * nl] = k
-        if self._reported:
-            ints[1 : 1 + nl] = np.concatenate([c.estimate_step for c in commands])
-            lost = np.concatenate([c.estimate_dropped for c in commands]).astype(np.int64)
-            ints[1 + 2 * nl :] = lost - self._lost_before
-            self._lost_before = lost
-        else:  # lockstep: agent i used Estimate(k-1) of every neighbour at step k, none lost
-            ints[1 : 1 + nl] = k - 1
-            ints[1 + 2 * nl :] = 0
-        self._rows = r + 1
-        if (
-            self._rows == self.block_steps
-            or time.monotonic() - self._t_flush >= self.flush_interval
-        ):
-            self.flush()
+    def due(self, pending: int) -> bool:
+        """Whether `pending` steps not yet written should be written now."""
+        return pending >= self.block_steps or (
+            pending > 0 and time.monotonic() - self._t_flush >= self.flush_interval
+        )
 
-    def flush(self) -> None:
-        """Write the buffered steps as one chunk and hand it to the OS."""
-        if self._file is None or self._rows == 0:
+    def write(self, block: StepBlock) -> None:
+        """Append the steps of `block` as one chunk and hand it to the OS."""
+        if self._file is None:
+            raise RecordError(
+                f"{self.path}: write() " + ("after close()" if self.header else "before begin()")
+            )
+        if block.n == 0:
             return
-        n = self._rows
-        chunk: dict[str, int | bytes] = {"k0": self._k0 + self.steps, "n": n}
-        for name, buf, cols in self._columns:
-            chunk[name] = buf[:n, cols].tobytes()
+        header = self.header
+        assert header is not None  # set with the file
+        fields = _chunk_fields(header, block, self._lost_before)
+        if block.estimate_dropped is not None:
+            self._lost_before = block.estimate_dropped[-1].astype(np.int64)
+        chunk: dict[str, int | bytes] = {"k0": int(block.k[0]), "n": block.n}
+        for f in header.fields:
+            chunk[f.name] = np.ascontiguousarray(fields[f.name], f.dtype).tobytes()
         self._file.write(_frame(msgpack.packb(chunk, use_bin_type=True)))
-        self.steps += n
-        self._rows = 0
+        self.steps += block.n
         self._sync()
 
     def _sync(self, force: bool = False) -> None:
@@ -362,7 +295,6 @@ class StepRecorder:
     def close(self) -> None:
         if self._file is None:
             return
-        self.flush()
         self._sync(force=True)
         self._file.close()
         self._file = None
@@ -372,6 +304,36 @@ class StepRecorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _chunk_fields(
+    header: RecordHeader, b: StepBlock, lost_before: np.ndarray
+) -> dict[str, np.ndarray]:
+    """Every field of the header for the steps of block `b` (first axis the step)."""
+    out: dict[str, np.ndarray] = {"k": b.k, "t": b.t}
+    offsets = np.cumsum([0, *header.nv]).tolist()
+    for r, i in enumerate(header.ids):
+        joints = slice(offsets[r], offsets[r + 1])
+        out[f"q/{i}"], out[f"q_dot/{i}"], out[f"tau/{i}"] = (
+            b.q[:, joints],
+            b.q_dot[:, joints],
+            b.tau[:, joints],
+        )
+    for name in (*_AGENT_VECTORS, *_ERRORS, "h_int_true"):
+        out[name] = getattr(b, name)
+    for row, name in enumerate(_AGENT_SCALARS):
+        out[name] = b.scalars[:, row]
+    out["box_pos"], out["box_quat"] = b.box_pose[:, :3], b.box_pose[:, 3:]
+    used = np.repeat(b.k[:, None], len(header.links), axis=1)
+    out["link_used"] = used
+    if b.estimate_step is None or b.estimate_dropped is None:
+        # lockstep: agent i used Estimate(k-1) of every neighbour at step k, none lost
+        out["link_sent"], out["link_dropped"] = used - 1, np.zeros_like(used)
+    else:  # as the agents report them; their lost counts are cumulative
+        lost = b.estimate_dropped.astype(np.int64)
+        out["link_sent"] = b.estimate_step.astype(np.int64)
+        out["link_dropped"] = np.diff(lost, axis=0, prepend=lost_before[None])
+    return out
 
 
 # -- reading -----------------------------------------------------------------------------------

@@ -29,6 +29,7 @@ import yaml
 from coop.core.config import validated
 from coop.core.errors import RecordError
 from coop.results.record import PER_ROBOT, RECORD_FILE, RecordHeader, read_record
+from coop.scenario.files import parse_yaml
 from coop.scenario.scenarios import Scenario, ScenarioOptions
 
 CONFIG_FILE = "config.yaml"
@@ -142,7 +143,7 @@ def config_yaml(options: ScenarioOptions) -> str:
 
 def read_config(path: Path) -> ScenarioOptions:
     try:
-        data = yaml.safe_load(Path(path).read_text())
+        data = parse_yaml(Path(path).read_text())
     except FileNotFoundError:
         raise RecordError(f"no {CONFIG_FILE} in {Path(path).parent}") from None
     except (OSError, yaml.YAMLError) as exc:

@@ -13,10 +13,12 @@ below the IO. Memory is in MB = 2**20 bytes, as /proc reports it (kB = 1024 byte
 
 from __future__ import annotations
 
+import os
+import platform
 import tempfile
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,7 +26,9 @@ import numpy as np
 import yaml
 from numpy.typing import ArrayLike
 
-from coop.core.config import NoiseConfig
+from agents.compiled import BACKENDS
+from coop.core.config import validated
+from coop.core.errors import ConfigError
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, build_scenario
 
 SAMPLE_INTERVAL = 1.0  # [s] wall time between memory samples
@@ -50,36 +54,100 @@ def ring_topology(n: int) -> Path:
     return path
 
 
-def bench(agents: int = 4, seconds: float = 2.0, noise: bool = True) -> dict:
-    """Steps per second in-process and distributed, their ratio, per-agent control-step time
-    and lockstep step time (medians and p99s) [us]."""
-    opts = ScenarioOptions(
-        scenario="case2",
-        topology=str(ring_topology(agents)),
-        seconds=seconds,
-        noise=NoiseConfig(enabled=noise),
-    )
+def machine() -> dict[str, object]:
+    """The machine a figure comes from: CPU model, cores, load averages at the time."""
+    model = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": model or platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+        "load_average_1_5_15": [round(x, 2) for x in os.getloadavg()],
+        "python": platform.python_version(),
+    }
+
+
+def bench(
+    agents: int = 4,
+    seconds: float = 2.0,
+    noise: bool = True,
+    backends: Sequence[str] = BACKENDS,
+    zenoh_profile: str | None = None,
+    floor_profiles: Sequence[str] = ("default", "tuned"),
+    floor_seconds: float = 3.0,
+) -> dict:
+    """Case 2 on a ring of `agents`, per backend: steps/s in-process and distributed, their
+    ratio, the agents' control-step time (median, p99), the server's step, the real-time factor
+    (distributed steps/s x dt); and the Zenoh floor (coop.wire.floor: the same exchange with no
+    compute) per Zenoh profile, and the server's own work per step in-process
+    (physics_server.profile). All in one invocation, so that every figure comes from the same
+    machine under the same load (`machine`, before and after)."""
     from coop.run.inprocess import run_inprocess
     from coop.run.launcher import run_distributed
+    from coop.wire.floor import zenoh_floor
+    from coop.wire.zenoh_transport import profile_named
+    from physics_server.profile import server_step_us
 
-    local = run_inprocess(build_scenario(opts)).summary
-    dist = run_distributed(opts)
-    return {
+    result: dict = {
         "agents": agents,
         "seconds": seconds,
-        "steps": dist["steps"],
-        "inprocess_steps_per_s": local["steps_per_s"],
-        "distributed_steps_per_s": dist["steps_per_s"],
-        "ratio": dist["steps_per_s"] / local["steps_per_s"],
-        "agent_step_us_median": local["agent_step_us_median"],
-        "agent_step_us_p99": local["agent_step_us_p99"],
-        "distributed_agent_step_us_median": dist["agent_step_us_median"],
-        "distributed_agent_step_us_p99": dist["agent_step_us_p99"],
-        "inprocess_step_us_median": local["step_us_median"],
-        "step_us_median": dist["step_us_median"],
-        "step_us_p99": dist["step_us_p99"],
-        "same_state_hash": local["state_hash"] == dist["state_hash"],
+        "machine_before": machine(),
+        "backends": {},
     }
+    for backend in backends:
+        if backend not in BACKENDS:
+            raise ConfigError(f"--backend '{backend}' (valid: {', '.join(BACKENDS)})")
+    chosen = [
+        validated(
+            ScenarioOptions,
+            {
+                "scenario": "case2",
+                "topology": str(ring_topology(agents)),
+                "seconds": seconds,
+                "noise": {"enabled": noise},
+                "backend": backend,
+            },
+            "--backend",
+        )
+        for backend in backends
+    ]  # every option checked before anything runs
+    if zenoh_profile is not None:
+        profile_named(zenoh_profile)
+    for profile in floor_profiles:
+        profile_named(profile)
+    for opts in chosen:
+        local = run_inprocess(build_scenario(opts)).summary
+        dist = run_distributed(opts, zenoh_profile=zenoh_profile)
+        result["backends"][local["backend"]] = {
+            "inprocess_steps_per_s": local["steps_per_s"],
+            "distributed_steps_per_s": dist["steps_per_s"],
+            "ratio": dist["steps_per_s"] / local["steps_per_s"],
+            "realtime_factor": dist["steps_per_s"] * opts.dt,
+            "agent_step_us_median": local["agent_step_us_median"],
+            "agent_step_us_p99": local["agent_step_us_p99"],
+            "distributed_agent_step_us_median": dist["agent_step_us_median"],
+            "distributed_agent_step_us_p99": dist["agent_step_us_p99"],
+            "distributed_step_us_median": dist["step_us_median"],
+            "distributed_step_us_p99": dist["step_us_p99"],
+            "same_state_hash": local["state_hash"] == dist["state_hash"],
+        }
+    server = server_step_us(ring_topology(agents), seconds, noise)
+    result["server_step_us"] = {
+        "median": server["server_us_median"],
+        "p90": server["server_us_p90"],
+        "cpu_median": server["server_cpu_us_median"],
+    }
+    result["zenoh_floor_steps_per_s"] = {
+        profile: zenoh_floor(agents, profile, floor_seconds)["steps_per_s"]
+        for profile in floor_profiles
+    }
+    result["machine_after"] = machine()
+    return result
 
 
 # ---- statistics: pure functions of the samples ------------------------------------------------

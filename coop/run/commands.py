@@ -199,10 +199,13 @@ def run(
             out=out,
             record=record,
         )
+    from coop.run.launcher import check_distributed
+    from coop.scenario.topology import load_topology
     from physics_server.team import check_policy
 
     opts = _resolved(args.options())
     check_policy(on_agent_loss, hold_steps, realtime)  # before a run directory is made
+    check_distributed(load_topology(opts.topology), deadline)
     run_dir = _open_run_dir(out, opts, "run", record, quiet=as_json)
     server_args = (
         "--on-agent-loss",
@@ -263,6 +266,11 @@ def _run_experiment(
             err=True,
         )
     opts = _resolved(exp.options())
+    if mode == "distributed":
+        from coop.run.launcher import check_distributed
+        from coop.scenario.topology import load_topology
+
+        check_distributed(load_topology(opts.topology), deadline)  # before the run directory
     run_dir = _open_run_dir(out, opts, "run", record, quiet=as_json)
     with console.progress(f"{exp.name} {mode}", opts.steps, not as_json) as progress:
         if mode == "inprocess":
@@ -311,6 +319,7 @@ def server(
     listen: Sequence[str] | None,
     zenoh_config: Path | None,
     zenoh_mode: str | None,
+    zenoh_profile: str | None = None,
     on_agent_loss: str,
     hold_steps: int,
     realtime: float,
@@ -330,10 +339,13 @@ def server(
 
     opts = args.options()
     settings = settings_from_options(
-        server_settings(port), connect, listen, zenoh_config, zenoh_mode
+        server_settings(port), connect, listen, zenoh_config, zenoh_mode, zenoh_profile
     )
     if record_dir is not None and (out is not None or not record):
         raise ConfigError("--record-dir excludes --out and --no-record")
+    from coop.run.launcher import check_deadline
+
+    check_deadline(deadline)  # before a run directory is made
     scenario = build_scenario(opts)
     run_dir = None  # the directory this process makes, and writes the summary into
     if record_dir is None:
@@ -385,6 +397,7 @@ def agent(
     listen: Sequence[str] | None,
     zenoh_config: Path | None,
     zenoh_mode: str | None,
+    zenoh_profile: str | None = None,
     rejoin: bool,
     fail_at_step: int | None,
 ) -> int:
@@ -408,6 +421,7 @@ def agent(
         listen,
         zenoh_config,
         zenoh_mode,
+        zenoh_profile,
     )
     scenario = build_scenario(opts)
     outcome = run_agent(
@@ -563,15 +577,30 @@ def plot(run_dir: Path, *, out: Path | None, dpi: int) -> int:
     return 0
 
 
-def export(run_dir: Path, *, csv: bool, out: Path | None) -> int:
-    """`coop export`: a run's record as CSV files."""
+def export(run_dir: Path, *, csv: bool, mcap: bool = False, out: Path | None) -> int:
+    """`coop export`: a run's record as CSV files and/or an MCAP file."""
     from coop.results.export import export_csv
+    from coop.results.mcap import MCAP_FILE, export_mcap
     from coop.results.rundir import load_run
 
-    if not csv:
-        raise ConfigError("choose an export format (valid: --csv)")
-    paths = export_csv(load_run(run_dir), out)
-    console.echo(f"{len(paths)} CSV files in {paths[0].parent if paths else out}")
+    if not csv and not mcap:
+        raise ConfigError("choose an export format (valid: --csv, --mcap)")
+    run = load_run(run_dir)
+    if csv:
+        paths = export_csv(run, out)
+        console.echo(f"{len(paths)} CSV files in {paths[0].parent if paths else out}")
+    if mcap:
+        if out is None:
+            target = None
+        elif Path(out).suffix == ".mcap" and not csv:
+            target = Path(out)
+        else:
+            target = Path(out) / MCAP_FILE
+        result = export_mcap(run, target)
+        console.echo(
+            f"{result.path}: {result.channels} channels, {result.messages} messages "
+            "(MCAP, JSON; Foxglove, PlotJuggler)"
+        )
     return 0
 
 
@@ -671,15 +700,29 @@ def topology_check(path: Path) -> int:
 
 
 # ---- benchmarks ---------------------------------------------------------------------------------
-def bench(agents: int, seconds: float, *, as_json: bool) -> int:
-    """`coop bench`: case 2 in-process and distributed, their speeds and step times."""
+def bench(
+    agents: int,
+    seconds: float,
+    *,
+    backends: Sequence[str],
+    zenoh_profile: str | None,
+    floor_seconds: float,
+    as_json: bool,
+) -> int:
+    """`coop bench`: case 2 in-process and distributed per backend, the Zenoh floor."""
     from coop.run.bench import bench as run_bench
 
-    result = run_bench(agents, seconds)
+    result = run_bench(
+        agents,
+        seconds,
+        backends=backends,
+        zenoh_profile=zenoh_profile,
+        floor_seconds=floor_seconds,
+    )
     if as_json:
         console.echo_json(result)
     else:
-        console.print_figures(f"case 2, ring of {agents}, {seconds:g} s simulated", result)
+        console.print_bench(result)
     return 0
 
 

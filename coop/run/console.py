@@ -95,3 +95,48 @@ def progress(label: str, total: int, enabled: bool) -> Iterator[Progress | None]
             bar.update(task, completed=k)
 
         yield update
+
+
+# The columns of `coop bench`'s table: (key of coop.run.bench.bench's per-backend figures, title)
+_BENCH_COLUMNS = (
+    ("inprocess_steps_per_s", "in-process [steps/s]"),
+    ("distributed_steps_per_s", "distributed [steps/s]"),
+    ("ratio", "ratio"),
+    ("realtime_factor", "real-time factor"),
+    ("agent_step_us_median", "agent step median [us]"),
+    ("agent_step_us_p99", "agent step p99 [us]"),
+    ("distributed_step_us_median", "lockstep step median [us]"),
+    ("same_state_hash", "distributed == in-process"),
+)
+
+
+def print_bench(result: Mapping[str, Any]) -> None:
+    """`coop bench`'s figures: one row per backend, the Zenoh floor per profile, the machine."""
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    table = Table(title=f"case 2, ring of {result['agents']}, {result['seconds']:g} s simulated")
+    table.add_column("backend")
+    for _, title in _BENCH_COLUMNS:
+        table.add_column(title, justify="right")
+    for backend, figures in result["backends"].items():
+        table.add_row(backend, *(_figure(figures[key]) for key, _ in _BENCH_COLUMNS))
+    console.print(table)
+    server = result["server_step_us"]
+    console.print(
+        f"server's own work per step, in-process: median {server['median']:.1f} us, "
+        f"p90 {server['p90']:.1f} us (CPU time median {server['cpu_median']:.1f} us)"
+    )
+    floor = Table(title="Zenoh floor: the same exchange, no compute")
+    floor.add_column("profile")
+    floor.add_column("steps/s", justify="right")
+    for profile, steps_per_s in result["zenoh_floor_steps_per_s"].items():
+        floor.add_row(profile, _figure(steps_per_s))
+    console.print(floor)
+    for when in ("machine_before", "machine_after"):
+        m = result[when]
+        console.print(
+            f"{when.replace('_', ' ')}: {m['cpu']}, {m['cores']} cores, "
+            f"load {' / '.join(map(str, m['load_average_1_5_15']))} (1/5/15 min)"
+        )

@@ -5,30 +5,74 @@ All children are started with subprocess (fork + exec, before any Zenoh session 
 process) into one process group, which is killed on Ctrl-C, on any failure and at the end. The
 server reports progress and its result as JSON lines on its stdout; the agents' output goes to
 log files whose tails are shown when something fails.
+
+Ports. The embedded loopback layout gives a run a block of consecutive ports (the server on the
+first, agent i on the first + i: coop.wire.zenoh_transport). `free_port_block` reserves one: a
+lock file per port (<tmp>/coop-port-<p>.lock, flock), taken before the port is probed and held
+until the run ends, so that any number of runs started at once on one machine (`coop run`,
+`coop sweep --mode distributed`, tests in threads) never pick the same port: a lock per port
+rather than per block, because blocks of different sizes overlap. The kernel drops a lock when
+its holder exits, however it exits, so a lock is never stale. Probing (a bind) keeps off ports
+that other programs listen on, and the search stays below the kernel's ephemeral range, where
+any outgoing connection (another run's agents connecting, say) may take a port at any time.
+
+Watching. Between the server's reports the launcher looks at its children every WATCH_PERIOD:
+- an agent that exits before the run has started (before the server's first progress report)
+  ends the run within the step deadline, named with how it exited and the last line of its
+  log: the server would wait for it for its whole 60 s start timeout if it never said it was
+  alive (the deadline is the server's time to report on it first, had the run started: it
+  then names the agent itself, or holds it and reports on);
+- a server that dies (its stdout closes without a result) ends the run at once, named with how
+  it ended and the last step it reported;
+- a server that is stopped (SIGSTOP: /proc state 'T') once no agent is left (the agents leave
+  a silent server after their 5 s `--server-timeout`), or that is silent for longer than the
+  step deadline, its final-state collection and a margin while stopped or without agents, is
+  hung: the process group is killed and the run ends naming the server and its last step.
+After the start an agent's exit is the server's to handle (its team policy: abort or hold).
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
+import math
 import os
 import secrets
+import selectors
 import signal
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from agents import compiled
-from coop.core.errors import CoopError
+from coop.core.errors import ConfigError, CoopError
 from coop.scenario.scenarios import ScenarioOptions
-from coop.scenario.topology import load_topology
+from coop.scenario.topology import Topology, load_topology
 
 AGENT_EXIT_GRACE = 5.0  # [s] agents get this long to exit after the server is done
 LOG_TAIL = 20  # lines of each failing child's log shown in the error report
+WATCH_PERIOD = 0.1  # [s] longest time between two looks at the children
+# A silent server is hung only after the step deadline, its collection of the agents' final
+# states (physics_server.process.run_server's finals_timeout) and this margin have passed.
+SERVER_FINALS_TIMEOUT = 5.0  # [s]
+SERVER_SILENCE_MARGIN = 2.0  # [s]
+SERVER_PROGRESS_STEPS = 100  # the server reports its progress every this many steps
+PORT_START = 7650  # first port of the search for a free block
+MAX_PORT = 65535
+EPHEMERAL_FALLBACK = 32768  # Linux's default first ephemeral port, where /proc does not say
+LEGACY_STOP = 40000  # the search's end where the ephemeral range leaves no room below it
+LOCK_DIR = Path(tempfile.gettempdir())
+# numba's kernels are compiled (or loaded from its cache) once per process; two threads that
+# start runs at once must not do it at the same time (agents.compiled is not thread-safe).
+_COMPILE_LOCK = threading.Lock()
 
 
 class RunFailed(CoopError):
@@ -47,25 +91,172 @@ class Child:
     log: Path
 
 
-def free_port_block(count: int, start: int = 7650, stop: int = 40000) -> int:
-    """The first port p >= start such that p .. p + count - 1 are all free on loopback."""
+# ---- ports ------------------------------------------------------------------------------------
+class PortBlock(int):
+    """The first port of a block of `count` consecutive loopback ports reserved for one run.
+    It is an int (use it as the port), and it holds one lock file per port until `release()`,
+    the end of a `with` block, or until it is garbage-collected: as long as the caller keeps
+    it, no other coop launcher on this machine picks any of these ports."""
+
+    count: int
+    _fds: list[int]
+
+    def __new__(cls, port: int, count: int, fds: list[int]) -> PortBlock:
+        block = super().__new__(cls, port)
+        block.count = count
+        block._fds = fds
+        return block
+
+    @property
+    def ports(self) -> range:
+        return range(int(self), int(self) + self.count)
+
+    def release(self) -> None:
+        """Give the ports back (idempotent)."""
+        fds, self._fds = getattr(self, "_fds", []), []
+        for fd in fds:
+            os.close(fd)
+
+    def __enter__(self) -> PortBlock:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.release()
+
+    def __del__(self) -> None:
+        self.release()
+
+
+def free_port_block(count: int, start: int = PORT_START, stop: int | None = None) -> PortBlock:
+    """The first block of `count` consecutive ports p .. p + count - 1 in [start, stop) that no
+    other coop run holds and nothing listens on, reserved (PortBlock) for as long as the
+    caller keeps the result. `stop`: search_stop(), below the kernel's ephemeral range."""
+    stop = search_stop() if stop is None else stop
     port = start
-    while port + count < stop:
-        ok = True
+    while port + count <= stop:
+        fds: list[int] = []
         for p in range(port, port + count):
-            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-                s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-                try:
-                    s.bind(("127.0.0.1", p))
-                except OSError:
-                    ok = False
-                    port = p + 1
-                    break
-        if ok:
-            return port
-    raise CoopError(f"no block of {count} free TCP ports on 127.0.0.1 in [{start}, {stop})")
+            fd = _lock_port(p)
+            if fd is None or not _bindable(p):
+                if fd is not None:
+                    os.close(fd)
+                break
+            fds.append(fd)
+        else:
+            return PortBlock(port, count, fds)
+        for fd in fds:
+            os.close(fd)
+        port = p + 1
+    raise CoopError(
+        f"no block of {count} free TCP ports on 127.0.0.1 in [{start}, {stop}) "
+        "(held by other coop runs or in use)"
+    )
 
 
+def search_stop() -> int:
+    """The end (exclusive) of the search for a free block: the first port of the kernel's
+    ephemeral range (where outgoing connections take theirs at any time), or LEGACY_STOP where
+    that range starts below PORT_START."""
+    try:
+        low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        low = EPHEMERAL_FALLBACK
+    return low if low > PORT_START else LEGACY_STOP
+
+
+def _lock_port(port: int) -> int | None:
+    """A file descriptor holding the lock of `port`, or None if another process holds it."""
+    path = LOCK_DIR / f"coop-port-{port}.lock"
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)  # flock needs no write access
+    except FileNotFoundError:
+        try:
+            fd = os.open(path, os.O_RDONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
+        except FileExistsError:  # created by another launcher meanwhile
+            return _lock_port(port)
+        except OSError:
+            return None
+    except OSError:  # e.g. another user's file, unreadable: keep off that port
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return None
+    return fd
+
+
+def _bindable(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as Zenoh's listener binds
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def ports_needed(topology: Topology) -> int:
+    """The ports of a run's block: the server's and one per agent id up to the largest."""
+    return max(topology.ids) + 1
+
+
+def check_distributed(topology: Topology, deadline: float, port: int | None = None) -> None:
+    """What a distributed run of `topology` needs beyond its options: a step deadline > 0, ids
+    that fit the loopback port layout (agent i listens on port + i), and a readable
+    $ZENOH_CONFIG (every process reads it). run_distributed checks it before any process
+    starts; the commands should call it before they make a run directory.
+
+    Raises:
+        ConfigError: one line naming the option or the agent id, and the bound.
+    """
+    check_deadline(deadline)
+    top = max(topology.ids)
+    if port is None:
+        first, last = PORT_START, search_stop() - 1
+        where = f"ports {first}..{last}, below the ephemeral range"
+    else:
+        first, last = port, MAX_PORT
+        where = f"--port {port}"
+    if first + top > last:
+        raise ConfigError(
+            f"{topology.source}: agent id {top} does not fit a distributed run's loopback "
+            f"ports (agent i listens on port + i; {where}): ids up to {last - first}"
+        )
+    if os.environ.get("ZENOH_CONFIG"):
+        from coop.wire.zenoh_transport import server_settings
+
+        server_settings(first).to_config()  # a ConfigError naming the file
+
+
+def check_deadline(deadline: float) -> None:
+    """ConfigError unless the step deadline (`--deadline`) is a number of seconds > 0."""
+    if not (math.isfinite(deadline) and deadline > 0):
+        raise ConfigError(f"--deadline must be a number of seconds > 0, got {deadline:g}")
+
+
+@contextmanager
+def _reserved(port: int | None, count: int) -> Iterator[int]:
+    """The run's first port: a block reserved for the run (port None), the caller's own
+    PortBlock, or a port the caller chose, whose ports are locked where no other coop run
+    holds them (the caller's choice stands either way)."""
+    if port is None:
+        with free_port_block(count) as block:
+            yield block
+        return
+    if isinstance(port, PortBlock):
+        if port.count < count:
+            raise ConfigError(
+                f"the port block at {int(port)} has {port.count} ports, {count} needed"
+            )
+        yield port
+        return
+    fds = [fd for fd in (_lock_port(p) for p in range(port, port + count)) if fd is not None]
+    with PortBlock(port, count, fds):
+        yield port
+
+
+# ---- the run ----------------------------------------------------------------------------------
 def _cli() -> list[str]:
     return [sys.executable, "-m", "cli"]
 
@@ -90,23 +281,63 @@ def run_distributed(
     server_args: Sequence[str] = (),
     agent_args: dict[int, Sequence[str]] | None = None,
     on_children: Callable[[dict[str, int]], None] | None = None,
+    zenoh_profile: str | None = None,
 ) -> dict:
     """Run `options` with one OS process per robot plus the physics server; return the summary
-    (the same object as the in-process run's). Raises RunFailed on any fault. With
+    (the same object as the in-process run's). Raises RunFailed on any fault (ConfigError, before
+    any process starts, on options a distributed run cannot take: check_distributed). With
     `record_dir` (an existing run directory), the server writes the per-step record
     (coop.results.record) into it; without, it records nothing. `server_args`
     go to `coop server` as they are (e.g. the agent-loss policy), `agent_args[i]` to agent i's.
+    `port`: the block's first port; None reserves a free block (free_port_block) for the run.
+    `zenoh_profile`: `--zenoh-profile` of every process (None: theirs, the default).
 
     on_started({agent_id: pid}) is called once the processes exist (tests use it to inject
     faults); on_children({"server": pid, "agent <id>": pid, ...}) then too (`coop bench load`
     samples their memory)."""
     topology = load_topology(options.topology)
+    check_distributed(topology, deadline, port)
+    if zenoh_profile is not None:
+        from coop.wire.zenoh_transport import profile_named
+
+        profile_named(zenoh_profile)  # a ConfigError naming the valid ones, before any process
     if options.backend == "numba":
         # Compile the kernels (or load them from numba's cache) once, here, so that N agents
         # started at once do not each compile them; a backend that cannot load runs numpy.
-        options = options.model_copy(update={"backend": compiled.resolve_backend("numba")})
-    port = port if port is not None else free_port_block(max(topology.ids) + 1)
+        with _COMPILE_LOCK:
+            options = options.model_copy(update={"backend": compiled.resolve_backend("numba")})
     run = run or f"run{os.getpid()}x{secrets.token_hex(3)}"
+    profile = ["--zenoh-profile", zenoh_profile] if zenoh_profile is not None else []
+    with _reserved(port, ports_needed(topology)) as first_port:
+        return _launch(
+            options,
+            topology,
+            run,
+            int(first_port),
+            deadline=deadline,
+            progress=progress,
+            on_started=on_started,
+            on_children=on_children,
+            record_dir=record_dir,
+            server_args=[*profile, *server_args],
+            agent_args={i: [*profile, *(agent_args or {}).get(i, ())] for i in topology.ids},
+        )
+
+
+def _launch(
+    options: ScenarioOptions,
+    topology: Topology,
+    run: str,
+    port: int,
+    *,
+    deadline: float,
+    progress: Callable[[int, int], None] | None,
+    on_started: Callable[[dict[int, int]], None] | None,
+    on_children: Callable[[dict[str, int]], None] | None,
+    record_dir: Path | None,
+    server_args: Sequence[str],
+    agent_args: dict[int, Sequence[str]],
+) -> dict:
     logdir = Path(tempfile.mkdtemp(prefix="coop-run-"))
     common = _common_args(options, run, port)
     children: list[Child] = []
@@ -120,53 +351,44 @@ def run_distributed(
             if record_dir is not None
             else ["--no-record"]
         )
-        server = subprocess.Popen(
-            _cli()
-            + ["server", *common, "--deadline", str(deadline), "--jsonl", *record, *server_args],
-            stdout=subprocess.PIPE,
-            stderr=server_log.open("w"),
-            stdin=subprocess.DEVNULL,
-            process_group=0,
-            text=True,
-        )
+        with server_log.open("w") as err:
+            server = subprocess.Popen(
+                _cli()
+                + ["server", *common, "--deadline", str(deadline), "--jsonl", *record]
+                + list(server_args),
+                stdout=subprocess.PIPE,
+                stderr=err,
+                stdin=subprocess.DEVNULL,
+                process_group=0,
+            )
         pgid = server.pid
         children.append(Child("server", server, server_log))
         for agent_id in topology.ids:
             log = logdir / f"agent{agent_id}.log"
-            argv = agent_argv(options, agent_id, run, port) + list(
-                (agent_args or {}).get(agent_id, ())
-            )
-            proc = subprocess.Popen(
-                argv,
-                stdout=log.open("w"),
-                stderr=subprocess.STDOUT,
-                stdin=subprocess.DEVNULL,
-                process_group=pgid,
-            )
+            argv = agent_argv(options, agent_id, run, port) + list(agent_args.get(agent_id, ()))
+            with log.open("w") as out:
+                proc = subprocess.Popen(
+                    argv,
+                    stdout=out,
+                    stderr=subprocess.STDOUT,
+                    stdin=subprocess.DEVNULL,
+                    process_group=pgid,
+                )
             children.append(Child(f"agent {agent_id}", proc, log))
         if on_started is not None:
             on_started({int(c.name.split()[1]): c.proc.pid for c in children[1:]})
         if on_children is not None:
             on_children({c.name: c.proc.pid for c in children})
-        summary, error = None, None
-        assert server.stdout is not None  # stdout=PIPE
-        for line in server.stdout:
-            try:
-                event = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if "progress" in event and progress is not None:
-                progress(*event["progress"])
-            elif "summary" in event:
-                summary, error = event["summary"], event.get("error")
-        server.wait()
-        _wait_all(children[1:], AGENT_EXIT_GRACE)
+        gap = progress_gap(options, server_args)
+        watch = _Watch(children, progress, options.steps, deadline + gap, deadline + gap)
+        summary, error = watch.follow()
+        try:
+            server.wait(AGENT_EXIT_GRACE)  # its output closed: it is exiting
+        except subprocess.TimeoutExpired:
+            pass
         if summary is None:
-            raise RunFailed(
-                f"the physics server exited ({server.returncode}) without a result",
-                None,
-                _logs(children),
-            )
+            raise RunFailed(watch.server_ended(server.returncode, error), None, _logs(children))
+        _wait_all(children[1:], AGENT_EXIT_GRACE)
         if error is not None:
             raise RunFailed(error, summary, _logs(children))
         return summary
@@ -174,6 +396,161 @@ def run_distributed(
         raise RunFailed("interrupted (Ctrl-C): all processes stopped") from None
     finally:
         _kill_group(pgid, children)
+
+
+def progress_gap(options: ScenarioOptions, server_args: Sequence[str]) -> float:
+    """[s] The longest wall time between two of the server's progress reports that its pace
+    explains: in wall-clock mode (`--realtime R`) SERVER_PROGRESS_STEPS steps take that many
+    slots of dt / R; as fast as lockstep, none."""
+    realtime = _flag_value(server_args, "--realtime")
+    return SERVER_PROGRESS_STEPS * options.dt / realtime if realtime and realtime > 0 else 0.0
+
+
+def _flag_value(args: Sequence[str], flag: str) -> float | None:
+    args = list(args)
+    for k, arg in enumerate(args):
+        value = arg.partition("=")[2] if arg.startswith(flag + "=") else None
+        if arg == flag and k + 1 < len(args):
+            value = args[k + 1]
+        if value is not None:
+            try:
+                return float(value)
+            except ValueError:
+                return None  # the server refuses it itself
+    return None
+
+
+class _Watch:
+    """Follows the server's JSON lines and watches every child meanwhile (module docstring).
+    `answer_time` [s]: how long the server may take to report on an agent that left (if the
+    run had started, it names the agent itself, within a step's deadline); `step_time` [s]:
+    the longest step a live server may take, beyond which a silent server is looked at."""
+
+    def __init__(
+        self,
+        children: list[Child],
+        progress: Callable[[int, int], None] | None,
+        steps: int,
+        answer_time: float,
+        step_time: float,
+    ):
+        self.server, self.agents = children[0], children[1:]
+        self.children = children
+        self.progress = progress
+        self.steps = steps
+        self.answer_time = answer_time
+        self.silence_limit = step_time + SERVER_FINALS_TIMEOUT + SERVER_SILENCE_MARGIN
+        self.last_step: int | None = None  # the last step the server reported
+        self._gone: dict[str, float] = {}  # agents seen exited before the first report: when
+
+    def follow(self) -> tuple[dict | None, str | None]:
+        """Until the server's stdout closes: its summary and error (None, None without)."""
+        proc = self.server.proc
+        assert proc.stdout is not None  # stdout=PIPE
+        fd = proc.stdout.fileno()
+        summary, error = None, None
+        pending = b""
+        heard = time.monotonic()
+        with selectors.DefaultSelector() as selector:
+            selector.register(fd, selectors.EVENT_READ)
+            while True:
+                if selector.select(WATCH_PERIOD):
+                    chunk = os.read(fd, 1 << 16)
+                    if not chunk:
+                        return summary, error
+                    heard = time.monotonic()
+                    *lines, pending = (pending + chunk).split(b"\n")
+                    for line in lines:
+                        event = _event(line)
+                        if "progress" in event:
+                            self.last_step = int(event["progress"][0])
+                            if self.progress is not None:
+                                self.progress(*event["progress"])
+                        elif "summary" in event:
+                            summary, error = event["summary"], event.get("error")
+                if summary is None:
+                    self._look(time.monotonic(), heard)
+
+    def _look(self, now: float, heard: float) -> None:
+        """RunFailed if an agent died before the start or the server hung (module docstring)."""
+        if self.last_step is None:
+            for agent in self.agents:
+                code = agent.proc.poll()
+                if code is None:
+                    continue
+                # If the run had started, the server names the agent itself (abort) or holds
+                # it and reports on: give it the time to, then name the agent here.
+                if now - self._gone.setdefault(agent.name, now) < self.answer_time:
+                    continue
+                last = _tail(agent.log, 1)
+                raise RunFailed(
+                    f"{agent.name} exited ({_how(code)}) before the run started"
+                    + (f": {_clip(last)}" if last else ""),
+                    None,
+                    _logs(self.children),
+                )
+        if self.server.proc.poll() is not None:
+            return  # its output closes next: follow() reports it
+        silent = now - heard
+        stopped = _process_state(self.server.proc.pid) == "T"
+        orphaned = all(a.proc.poll() is not None for a in self.agents)
+        # Stopped with every agent gone (they leave a silent server after their timeout),
+        # nothing can go on; otherwise give a live server its time to finish.
+        if (stopped and orphaned) or (silent > self.silence_limit and (stopped or orphaned)):
+            why = "stopped (SIGSTOP)" if stopped else "left without agents"
+            raise RunFailed(
+                f"the physics server (pid {self.server.proc.pid}) hung: {why} and silent for "
+                f"{silent:.0f} s {self._at()}; its processes were killed",
+                None,
+                _logs(self.children),
+            )
+
+    def server_ended(self, code: int | None, error: str | None) -> str:
+        """The message for a server whose output closed without a result."""
+        if error is not None:
+            return f"the physics server failed {self._at()}: {error}"
+        how = "closed its output" if code is None else _how(code)
+        last = _tail(self.server.log, 1)
+        return f"the physics server died ({how}) {self._at()}" + (
+            f": {_clip(last)}" if last and code is not None and code >= 0 else ""
+        )
+
+    def _at(self) -> str:
+        if self.last_step is None:
+            return "before its first progress report"
+        return f"after step {self.last_step} of {self.steps}"
+
+
+def _event(line: bytes) -> dict[str, Any]:
+    try:
+        event = json.loads(line)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return {}
+    return event if isinstance(event, dict) else {}
+
+
+def _how(code: int) -> str:
+    """A process's exit status in words: 'exit code 2', 'killed by SIGKILL'."""
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit code {code}"
+
+
+def _clip(text: str, limit: int = 200) -> str:
+    text = " ".join(text.split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _process_state(pid: int) -> str | None:
+    """The state letter of /proc/<pid>/stat ('R', 'S', 'T' stopped, 'Z', ...), None if gone."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    return stat.rpartition(")")[2].split()[0]  # after the command name, which may hold spaces
 
 
 def _common_args(options: ScenarioOptions, run: str, port: int) -> list[str]:
@@ -196,7 +573,7 @@ def agent_argv(
     takes its robot back from a server holding it)."""
     return (
         _cli()
-        + ["agent", "--id", str(agent_id), *_common_args(options, run, port)]
+        + ["agent", "--id", str(agent_id), *_common_args(options, run, int(port))]
         + (["--rejoin"] if rejoin else [])
     )
 
@@ -218,6 +595,8 @@ def _kill_group(pgid: int | None, children: list[Child]) -> None:
             break
         try:
             os.killpg(pgid, sig)
+            if sig == signal.SIGTERM:
+                os.killpg(pgid, signal.SIGCONT)  # a stopped process acts on SIGTERM only then
         except ProcessLookupError:
             break
         _wait_all(children, 2.0)

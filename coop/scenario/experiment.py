@@ -22,7 +22,8 @@ Format, version 1::
 
 Unknown keys are rejected; every problem is one ConfigError line naming the file and the field
 (the topology files and the desired internal wrenches of every point are checked at load too).
-An override `--set a.b=v` parses v as YAML (`--set loss=0.2`, `--set seeds=[0,1]`,
+An override `--set a.b=v` parses v as YAML (coop.scenario.files: `1e-3` is a number, `"1e-3"` a
+string, refused where a number is expected; `--set loss=0.2`, `--set seeds=[0,1]`,
 `--set control=kinematic`, `--set sweep.loss=[0,0.5]`) and sets it before validation.
 """
 
@@ -39,7 +40,7 @@ import yaml
 
 from coop.core.config import validated
 from coop.core.errors import ConfigError
-from coop.scenario.files import read_yaml_file
+from coop.scenario.files import parse_yaml, read_yaml_file
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions
 
 SUPPORTED_VERSIONS = (1,)
@@ -181,7 +182,7 @@ def parse_override(text: str) -> tuple[str, Any]:
     if not sep or not key:
         raise ConfigError(f"--set {text!r}: expected KEY=VALUE, e.g. --set control=kinematic")
     try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
+        value = parse_yaml(raw) if raw.strip() else ""
     except yaml.YAMLError:
         raise ConfigError(f"--set {text!r}: the value is not valid YAML") from None
     return key, value

@@ -1,7 +1,15 @@
-"""Reading the project's YAML files (topologies, experiments): one reader, one-line errors."""
+"""Reading the project's YAML files (topologies, experiments): one reader, one-line errors.
+
+Numbers are read as YAML 1.2 reads them: PyYAML follows YAML 1.1, where `1e-3` (an exponent
+without a dot) is the string '1e-3'; here it is the float 0.001, as is `1.0e-3`. A number in
+quotes stays a string, and the configuration refuses a string where a number is expected
+(coop.core.config), so `dt: "1e-3"` is an error that names the field, never a silent
+conversion.
+"""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
@@ -9,6 +17,33 @@ import yaml
 
 from coop.core.config import _one_line
 from coop.core.errors import ConfigError
+
+
+class _Loader(yaml.SafeLoader):
+    """yaml.SafeLoader with YAML 1.2's floats (an exponent needs no dot)."""
+
+
+# PyYAML's own float pattern with the mantissa's dot made optional when an exponent follows.
+_FLOAT = re.compile(
+    r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+    |[-+]?(?:[0-9][0-9_]*)[eE][-+]?[0-9]+
+    |[-+]?\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+    |[-+]?[0-9][0-9_]*(?::[0-5]?[0-9])+\.[0-9_]*
+    |[-+]?\.(?:inf|Inf|INF)
+    |\.(?:nan|NaN|NAN))$""",
+    re.VERBOSE,
+)
+# Replace (not add to) the float resolver: resolvers are tried in order, the first match wins.
+_Loader.yaml_implicit_resolvers = {
+    first: [(tag, regexp) for tag, regexp in resolvers if tag != "tag:yaml.org,2002:float"]
+    for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
+}
+_Loader.add_implicit_resolver("tag:yaml.org,2002:float", _FLOAT, list("-+0123456789."))
+
+
+def parse_yaml(text: str) -> Any:
+    """`text` parsed as YAML (safe: plain data only; YAML 1.2 floats). Raises yaml.YAMLError."""
+    return yaml.load(text, Loader=_Loader)  # noqa: S506 - _Loader is a SafeLoader
 
 
 def read_yaml_file(path: str | Path, what: str, error: type[ConfigError] = ConfigError) -> Any:
@@ -22,7 +57,7 @@ def read_yaml_file(path: str | Path, what: str, error: type[ConfigError] = Confi
     except (OSError, UnicodeDecodeError) as exc:
         raise error(f"{source}: cannot read {what} file: {_one_line(exc)}") from None
     try:
-        return yaml.safe_load(text)
+        return parse_yaml(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""

@@ -21,8 +21,10 @@ motion/force compatibility J_sigma h_int_d = 0 of Theorem 6.1 (case 1's square J
 only zero).
 
 Clocks. `dt` is the control period; the physics steps `dt / physics_dt` times per control
-period with the torques held (default physics_dt = dt: one step). physics_dt must divide dt and
-seconds must be a whole number of control periods (to PERIOD_TOL relative), else ConfigError.
+period with the torques held (default physics_dt = dt: one step). physics_dt must divide dt,
+seconds must be a whole number of control periods (to PERIOD_TOL relative), and the physics
+step must be at most half the grasp welds' time constant (coop.core.config.GRASP_WELD_TIMECONST),
+else ConfigError: all checked with the options, before anything runs.
 
 References are sums of 7th-order polynomial steps (C^3: velocity, acceleration and jerk vanish
 at both ends), as the paper requires sigma_d three times differentiable.
@@ -42,7 +44,15 @@ from agents import tasks
 from agents.compiled import default_backend, import_numba, resolve_backend
 from agents.controller import AgentConfig
 from agents.trajectory import PiecewiseReference, Segment
-from coop.core.config import GAIN_SETS, EstimatorConfig, Gains, NoiseConfig, _Frozen, validated
+from coop.core.config import (
+    GAIN_SETS,
+    GRASP_WELD_TIMECONST,
+    EstimatorConfig,
+    Gains,
+    NoiseConfig,
+    _Frozen,
+    validated,
+)
 from coop.core.errors import ConfigError
 from coop.core.rotations import euler_zyx_from_matrix, unwrap_near
 from coop.core.types import ControlMode
@@ -111,7 +121,9 @@ class ScenarioOptions(_Frozen):
     def _wrench_numbers(cls, value: Any) -> Any:
         if isinstance(value, dict):
             for agent_id, wrench in value.items():
-                if isinstance(wrench, list | tuple) and any(isinstance(v, bool) for v in wrench):
+                if isinstance(wrench, list | tuple) and any(
+                    isinstance(v, bool | str) for v in wrench
+                ):
                     raise ValueError(
                         f"robot {agent_id}: expected 6 numbers [N, N m], got {wrench!r}"
                     )
@@ -127,6 +139,13 @@ class ScenarioOptions(_Frozen):
                     f"{self.dt:g} s (dt / physics_dt = {ratio:.6g}); valid: dt / n for a whole "
                     f"n >= 1, e.g. {self.dt / 2:g} or {self.dt / 4:g}"
                 )
+        step = self.physics_step
+        if 2 * step > GRASP_WELD_TIMECONST:
+            raise ValueError(
+                f"field 'physics_dt': the physics step {step:g} s (physics_dt, default dt) "
+                f"exceeds {GRASP_WELD_TIMECONST / 2:g} s, half the grasp welds' time constant "
+                f"{GRASP_WELD_TIMECONST:g} s; set physics_dt = dt / n, e.g. {self.dt / 2:g}"
+            )
         if self.seconds is not None:
             periods = self.seconds / self.dt
             if round(periods) < 1 or abs(periods - round(periods)) > PERIOD_TOL * periods:

@@ -13,6 +13,7 @@ Format, version 1::
       default: {delay_steps: 2, loss: 0.05}   # every directed agent link
       links: [{from: 2, to: 1, loss: 0.3}]    # one directed link (2's estimates reaching 1)
 
+Agent ids are ints in 1 .. MAX_AGENT_ID (2**53, what the wire carries exactly).
 `leader: true` marks b_i = 1 in eq. (15): the robot knows sigma_d and its derivatives. The graph
 must be undirected and connected with at least one leader (Theorem 4.2). Every problem is
 reported as a one-line TopologyError naming the file.
@@ -46,6 +47,10 @@ AGENT_KEYS_OPTIONAL = ("leader", "base")
 BASE_KEYS_REQUIRED = ("x", "y")
 BASE_KEYS_OPTIONAL = ("yaw",)
 _MAX_SHOWN = 40  # characters of an offending value quoted in a message
+# The largest agent id the wire carries exactly: an id travels as a msgpack int (the `sender`
+# field of every message: at most 2**64 - 1) and as a float64 entry of Sensing.held / .silent
+# (coop.wire.messages; docs/wire.md: whole numbers inside arrays are float64), exact up to 2**53.
+MAX_AGENT_ID = 2**53
 
 
 @dataclass(frozen=True)
@@ -213,6 +218,11 @@ def _parse_agents(raw: Any, source: str) -> tuple[AgentSpec, ...]:
         if not _is_int(agent_id) or agent_id < 1:
             raise TopologyError(
                 f"{source}: field '{where}.id' must be a positive int, got {_typed(agent_id)}"
+            )
+        if agent_id > MAX_AGENT_ID:
+            raise TopologyError(
+                f"{source}: field '{where}.id': agent id {agent_id} exceeds {MAX_AGENT_ID} "
+                "(2**53), the largest id the wire carries exactly"
             )
         if agent_id in first_seen:
             raise TopologyError(

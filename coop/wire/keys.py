@@ -51,6 +51,12 @@ def fault_key(run: str, agent_id: int) -> str:
     return f"{PREFIX}/{_check_run(run)}/@/fault/{agent_id}"
 
 
+def hello_key(run: str, agent_id: int) -> str:
+    """Control plane, agent -> its neighbours: the handshake of the Zenoh floor benchmark
+    (coop.wire.floor), on a key of its own so that the data keys carry only lockstep traffic."""
+    return f"{PREFIX}/{_check_run(run)}/@/hello/{agent_id}"
+
+
 def control_key(run: str) -> str:
     """Control plane, server -> agents: start / stop."""
     return f"{PREFIX}/{_check_run(run)}/@/control"

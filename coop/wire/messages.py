@@ -1,15 +1,43 @@
 """Message schemas: the one module that defines what goes on the wire.
 
-Each message is a frozen dataclass with `encode() -> bytes` and `decode(bytes)`. Payloads are
-msgpack maps with the schema version `v`, the message type `type`, the sender id and the step k;
-arrays travel as raw little-endian float64 bytes with their length, so a run is bit-exact
+Each message is a frozen dataclass with `encode() -> bytes` and `decode(bytes)`, carrying the
+sender id and the step k. Arrays travel as raw little-endian float64, so a run is bit-exact
 whichever transport carries it. Decoded arrays are read-only views of the payload (a message is
 immutable; copying every array would cost ~0.5 us each). The physics server's sender id is 0;
 agents use their topology id (>= 1).
 
-`decode` accepts a payload only if it is well formed: at most MAX_PAYLOAD bytes of msgpack, a map
-of this schema version and message type, every field present with its wire type (a bool is not
-an int), every array whole float64 and every number finite. Anything else raises SchemaError,
+Wire format, schema version 5: one msgpack array (a fixarray: at most 15 elements)
+
+    [v, type, <scalar fields>, lengths, arrays]
+
+- `v` (int): SCHEMA_VERSION.
+- `type` (str): the message class's TYPE ("sensing", "estimate", ...).
+- the scalar fields, every field that is not in the class's ARRAYS, in dataclass field order
+  (`sender`, `step`, then the class's own), each as its msgpack type: int for int; float for
+  float (an int is accepted too); str for str; bin for bytes.
+- `lengths` (bin): one uint32 little-endian per array field, in ARRAYS order (the field order
+  of the array fields): the number of float64 entries of that field. 4 * len(ARRAYS) bytes.
+- `arrays` (bin): every array field's entries, IEEE 754 float64 little-endian, concatenated in
+  ARRAYS order: 8 * sum(lengths) bytes. An array field is sent flattened (C order).
+
+A message type without array fields sends two empty bins. The encoder writes v as a positive
+fixint and type as a fixstr, so every payload of one type begins with the same bytes (the
+decoder's fast path); any other valid msgpack encoding of the same array is accepted too.
+Example: Estimate(sender=2, step=7, x_hat (24 entries), zeta_hat (6), zeta_hat_dot (6)) is
+`[5, "estimate", 2, 7, <24, 6, 6 as 12 bytes>, <288 bytes>]`, 318 bytes.
+
+Versions 1-4 sent a msgpack map of field name to value (each array its own bin) with keys `v`
+and `type`; a map is rejected as another version. Version 5 sends no field names and one bin
+for all arrays, and each class's encoder and decoder are compiled from its fields (straight-line
+code, as dataclasses writes __init__; `_codec_source`): encode + decode of a ring4 Command
+costs ~9 us instead of ~23, of an Estimate ~6 instead of ~13 (coop.wire.floor.codec_costs),
+with the same bytes in every array.
+
+`decode` accepts a payload only if it is well formed, checked in this order: bytes of at most
+MAX_PAYLOAD, msgpack, an array (a map is an older version's) of this schema version, of this
+message type and of this type's number of elements; every scalar field of its wire type (a
+bool is not an int) and finite; lengths and arrays both bin, the lengths one uint32 per array
+field adding up to the arrays' bytes; every float64 finite. Anything else raises SchemaError,
 whose `reason` (DROP_REASONS) receivers count by; `check_sizes` adds the array sizes a receiver
 expects. What a receiver can use beyond that (sender, step) it checks itself (agents.node,
 physics_server.node).
@@ -18,28 +46,30 @@ physics_server.node).
 from __future__ import annotations
 
 import math
+import struct
 from collections import Counter
 from dataclasses import Field, dataclass, field, fields
 from functools import cache
-from typing import Any, ClassVar, Self
+from typing import Any, ClassVar, NamedTuple, Self
 
 import msgpack
 import numpy as np
 
 from coop.core.errors import SchemaError
 
-# 2: Command.estimate_step/_dropped, Final.link_stats (impairments); 3: Final.dropped
-SCHEMA_VERSION = 4
+# 2: Command.estimate_step/_dropped, Final.link_stats (impairments); 3: Final.dropped;
+# 4: Command.gravity_mismatch/pi_error_identifiable; 5: an array, all arrays in one bin
+SCHEMA_VERSION = 5
 SERVER_ID = 0
 # Generous: the largest message of a 16-robot team (a Final: state, link stats) is ~5 KB.
 MAX_PAYLOAD = 64 * 1024  # [bytes]
 # Why a receiver drops a message; the Final carries an agent's counts in this order.
 DROP_REASONS = (
-    "undecodable",  # not bytes, not msgpack, truncated, or not a map
+    "undecodable",  # not bytes, not msgpack, truncated, or not an array
     "oversized",  # longer than MAX_PAYLOAD
-    "version",  # another schema version
+    "version",  # another schema version (a map: versions 1-4)
     "type",  # another message type
-    "field",  # a field missing or of the wrong wire type
+    "field",  # a field missing or of the wrong wire type, lengths that do not fit the arrays
     "non_finite",  # a NaN or inf in an array or a float
     "size",  # an array of another size than the receiver's
     "sender",  # a sender id other than the owner of the key it came on
@@ -56,31 +86,262 @@ _NONE.flags.writeable = False
 # The exact wire type(s) accepted for each scalar annotation (msgpack gives ints for whole
 # floats; exact types, so that a bool, a subclass of int, is not taken for one).
 _SCALAR_TYPES = {"int": (int,), "float": (float, int), "str": (str,), "bytes": (bytes,)}
-_MISSING = object()
+_HEAD = 2  # v, type
+# One Packer for every encode: packb would build one per call (~0.3 us). Safe across threads:
+# pack() holds the GIL from start to end.
+_PACKER = msgpack.Packer(use_bin_type=True)
 
 
-def _pack_array(a: np.ndarray) -> bytes:
-    return np.ascontiguousarray(a, dtype=_F64).tobytes()
+class _Layout(NamedTuple):
+    """Where each field of a message class goes on the wire (see the module docstring)."""
 
-
-def _wire_name(raw: object) -> str:
-    return "missing" if raw is _MISSING else f"a {type(raw).__name__}"
+    scalars: tuple[tuple[str, str], ...]  # (name, annotation) of the scalar fields, in order
+    arrays: tuple[str, ...]  # the array fields (ARRAYS)
+    size: int  # elements of the wire array
+    prefix: bytes  # the canonical first bytes: the array's header, v, type
+    lengths: struct.Struct  # the lengths element: one <u4 per array field
 
 
 @cache
-def _schema(cls: type[_Message]) -> tuple[tuple[str, tuple[type, ...] | None], ...]:
-    """Each field of message class `cls` in order, with the wire types its value may have
-    (None: a float64 array). dataclasses.fields() costs ~1.5 us, too much for every message."""
+def _layout(cls: type[_Message]) -> _Layout:
+    """The wire layout of message class `cls`, checked."""
     if hasattr(cls, "__post_init__"):  # decode does not call __init__
         raise TypeError(f"{cls.__name__}: a message class cannot have __post_init__")
-    schema = tuple(
-        # f.type is the annotation's text (from __future__ import annotations)
-        (f.name, None if f.name in cls.ARRAYS else _SCALAR_TYPES[str(f.type)])
-        for f in fields(cls)
-    )
-    if tuple(name for name, types in schema if types is None) != cls.ARRAYS:
+    names = tuple(f.name for f in fields(cls))
+    if tuple(n for n in names if n in cls.ARRAYS) != cls.ARRAYS:
         raise TypeError(f"{cls.__name__}: ARRAYS must list its array fields in field order")
-    return schema
+    # f.type is the annotation's text under `from __future__ import annotations`, else the type
+    scalars = tuple(
+        (f.name, f.type if isinstance(f.type, str) else getattr(f.type, "__name__", ""))
+        for f in fields(cls)
+        if f.name not in cls.ARRAYS
+    )
+    unknown = [f"{name}: {kind}" for name, kind in scalars if kind not in _SCALAR_TYPES]
+    if unknown:
+        raise TypeError(f"{cls.__name__}: fields of no wire type: {', '.join(unknown)}")
+    size = _HEAD + len(scalars) + 2
+    if size > 15:
+        raise TypeError(f"{cls.__name__}: more than 11 scalar fields (a msgpack fixarray)")
+    return _Layout(
+        scalars=scalars,
+        arrays=cls.ARRAYS,
+        size=size,
+        prefix=bytes([0x90 | size]) + _PACKER.pack(SCHEMA_VERSION) + _PACKER.pack(cls.TYPE),
+        lengths=struct.Struct(f"<{len(cls.ARRAYS)}I"),
+    )
+
+
+# ---- why a payload is malformed: the slow paths of the compiled decoders -----------------------
+def _wire_name(raw: object) -> str:
+    return f"a {type(raw).__name__}"
+
+
+def _not_bytes(payload: object) -> SchemaError:
+    return SchemaError(f"payload is a {type(payload).__name__}, not bytes", "undecodable")
+
+
+def _oversized(payload: bytes | bytearray) -> SchemaError:
+    return SchemaError(f"payload of {len(payload)} bytes (at most {MAX_PAYLOAD})", "oversized")
+
+
+def _undecodable(exc: Exception) -> SchemaError:
+    return SchemaError(f"undecodable payload ({type(exc).__name__})", "undecodable")
+
+
+def _check_head(cls: type[_Message], body: object) -> None:
+    """SchemaError unless `body` (the payload, unpacked) is an array of `cls`'s size that
+    begins with this schema version and `cls`'s type."""
+    if type(body) is not list:
+        if type(body) is dict:  # the layout of schema versions 1-4
+            raise SchemaError(
+                f"a map of schema version {body.get('v')!r} (supported: {SCHEMA_VERSION}, "
+                "an array)",
+                "version",
+            )
+        raise SchemaError(f"payload is a {type(body).__name__}, not an array", "undecodable")
+    version = body[0] if body else None
+    if type(version) is not int or version != SCHEMA_VERSION:
+        raise SchemaError(f"schema version {version!r} (supported: {SCHEMA_VERSION})", "version")
+    kind = body[1] if len(body) > 1 else None
+    if type(kind) is not str or kind != cls.TYPE:
+        raise SchemaError(f"message type {kind!r}, expected '{cls.TYPE}'", "type")
+    layout = _layout(cls)  # type: ignore[arg-type]  # mypy#11470
+    if len(body) != layout.size:
+        raise SchemaError(
+            f"{cls.TYPE}: {len(body)} elements, expected {layout.size} (v, type, "
+            f"{', '.join(name for name, _ in layout.scalars)}, lengths, arrays)",
+            "field",
+        )
+
+
+def _check_scalars(cls: type[_Message], body: list[Any]) -> None:
+    """SchemaError ("field", "non_finite") naming the first scalar field of `body` that is not
+    of its wire type or not finite; nothing if they all are (an int in a float field, a sum
+    of finite floats that overflowed)."""
+    layout = _layout(cls)  # type: ignore[arg-type]  # mypy#11470
+    for (name, kind), raw in zip(layout.scalars, body[_HEAD:-2], strict=True):
+        types = _SCALAR_TYPES[kind]
+        if type(raw) not in types:
+            raise SchemaError(
+                f"{cls.TYPE}: field '{name}' is {_wire_name(raw)}, expected "
+                f"{' or '.join(t.__name__ for t in types)}",
+                "field",
+            )
+        if type(raw) is float and not math.isfinite(raw):
+            raise SchemaError(f"{cls.TYPE}: field '{name}' is {raw}", "non_finite")
+
+
+def _bad_arrays(cls: type[_Message], lengths: object, blob: object) -> SchemaError:
+    if type(lengths) is not bytes or type(blob) is not bytes:
+        return SchemaError(
+            f"{cls.TYPE}: lengths and arrays are {_wire_name(lengths)} and {_wire_name(blob)}, "
+            "expected bytes",
+            "field",
+        )
+    return SchemaError(
+        f"{cls.TYPE}: {len(lengths)} bytes of lengths that do not give the {len(blob)} bytes "
+        f"of arrays ({', '.join(cls.ARRAYS) or 'none'})",
+        "field",
+    )
+
+
+def _non_finite_array(
+    cls: type[_Message], flat: np.ndarray, counts: tuple[int, ...]
+) -> SchemaError:
+    ends = np.cumsum(counts)
+    bad = next(
+        name
+        for name, start, end in zip(cls.ARRAYS, ends - counts, ends, strict=True)
+        if not np.isfinite(flat[start:end]).all()
+    )
+    return SchemaError(f"{cls.TYPE}: field '{bad}' is not finite", "non_finite")
+
+
+def _f64_bytes(a: object) -> bytes:
+    return np.ascontiguousarray(a, dtype=_F64).tobytes()
+
+
+# ---- the compiled codec ------------------------------------------------------------------------
+# Each message class gets an encoder and a decoder written out for its fields (as dataclasses
+# writes __init__): straight-line code with the field names and counts as constants runs in
+# half the time of a loop over the fields (coop.wire.floor.codec_costs). `_codec_source(cls)`
+# is the text; the checks and their order are the module docstring's, the errors come from the
+# functions above.
+_EXACT = {"int": "int", "float": "float", "str": "str", "bytes": "bytes"}  # the first wire type
+
+
+def _tuple(names: list[str]) -> str:
+    return f"({names[0]},)" if len(names) == 1 else f"({', '.join(names)})"
+
+
+def _codec_source(cls: type[_Message]) -> str:
+    """The Python source of `cls`'s `encode(self)` and `decode(cls, payload)`."""
+    layout = _layout(cls)  # type: ignore[arg-type]  # mypy#11470
+    s = [f"s{i}" for i in range(len(layout.scalars))]  # the scalars, as locals
+    n = len(layout.arrays)
+    c, e = [f"c{i}" for i in range(n)], [f"e{i}" for i in range(n + 1)]  # chunks, array ends
+    counts = [f"n{i}" for i in range(n)]
+    floats = [v for v, (_, kind) in zip(s, layout.scalars, strict=True) if kind == "float"]
+    exact = " or ".join(
+        f"type({v}) is not {_EXACT[kind]}" for v, (_, kind) in zip(s, layout.scalars, strict=True)
+    )
+    lines = ["def encode(self):", "    d = self.__dict__"]
+    for chunk, name in zip(c, layout.arrays, strict=True):
+        lines += [
+            f"    a = d[{name!r}]",
+            f"    {chunk} = a.tobytes() if type(a) is ndarray and a.dtype is F64 else f64_bytes(a)",
+        ]
+    blob = {0: 'b""', 1: "c0"}.get(n, f"b''.join({_tuple(c)})")
+    lines += [
+        "    return pack((",
+        "        VERSION, TYPE,",
+        *[f"        d[{name!r}]," for name, _ in layout.scalars],
+        f"        LENGTHS.pack({', '.join(f'len({x}) >> 3' for x in c)}),",
+        f"        {blob},",
+        "    ))",
+        "",
+        "def decode(cls, payload):",
+        "    if type(payload) is not bytes and type(payload) is not bytearray:",
+        "        raise not_bytes(payload)",
+        "    if len(payload) > MAX_PAYLOAD:",
+        "        raise oversized(payload)",
+        "    try:",
+        "        body = unpackb(payload)",
+        "    except Exception as exc:  # msgpack raises several unrelated types",
+        "        raise undecodable(exc) from None",
+        "    if not payload.startswith(PREFIX):  # not the encoder's header: check each part",
+        "        check_head(cls, body)",
+        f"    _, _, {''.join(f'{v}, ' for v in s)}lengths, blob = body",
+        f"    if {exact}:",
+        "        check_scalars(cls, body)",
+    ]
+    if floats:  # a sum of finite numbers is finite unless it overflows: then the loop decides
+        lines += [f"    if not isfinite({' + '.join(floats)}):", "        check_scalars(cls, body)"]
+    lines += [
+        "    if type(lengths) is not bytes or type(blob) is not bytes:",
+        "        raise bad_arrays(cls, lengths, blob)",
+        "    try:",
+        f"        {_tuple(counts)} = LENGTHS.unpack(lengths)",
+        "    except struct_error:",
+        "        raise bad_arrays(cls, lengths, blob) from None",
+        "    e0 = 0",
+        *[f"    {e[i + 1]} = {e[i]} + {counts[i]}" for i in range(n)],
+        f"    if 8 * {e[n]} != len(blob):",
+        "        raise bad_arrays(cls, lengths, blob)",
+    ]
+    if n:  # one buffer for all arrays, one finiteness scan; each field a read-only view
+        lines += [
+            "    flat = frombuffer(blob, F64)",
+            f"    if (len(blob[7::8].translate(None, TOP_BYTES)) != {e[n]}",
+            f"            and count_nonzero(isfinite_array(flat)) != {e[n]}):",
+            f"        raise non_finite_array(cls, flat, {_tuple(counts)})",
+        ]
+    lines += [
+        "    msg = new(cls)",
+        "    d = msg.__dict__",
+        *[f"    d[{name!r}] = {v}" for v, (name, _) in zip(s, layout.scalars, strict=True)],
+        *[f"    d[{name!r}] = flat[{e[i]}:{e[i + 1]}]" for i, name in enumerate(layout.arrays)],
+        "    return msg",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def _install_codec(cls: type[_Message]) -> type[_Message]:
+    """Compile `cls`'s codec (_codec_source) and set it as its encode and decode."""
+    layout = _layout(cls)  # type: ignore[arg-type]  # mypy#11470
+    namespace: dict[str, Any] = {
+        "VERSION": SCHEMA_VERSION,
+        "TYPE": cls.TYPE,
+        "PREFIX": layout.prefix,
+        "LENGTHS": layout.lengths,
+        "MAX_PAYLOAD": MAX_PAYLOAD,
+        "F64": _F64,
+        "TOP_BYTES": _TOP_BYTES_ALL_SET,
+        "pack": _PACKER.pack,
+        "unpackb": msgpack.unpackb,
+        "frombuffer": np.frombuffer,
+        "count_nonzero": np.count_nonzero,
+        "isfinite_array": np.isfinite,
+        "isfinite": math.isfinite,
+        "ndarray": np.ndarray,
+        "new": object.__new__,
+        "struct_error": struct.error,
+        "f64_bytes": _f64_bytes,
+        "not_bytes": _not_bytes,
+        "oversized": _oversized,
+        "undecodable": _undecodable,
+        "check_head": _check_head,
+        "check_scalars": _check_scalars,
+        "bad_arrays": _bad_arrays,
+        "non_finite_array": _non_finite_array,
+    }
+    exec(compile(_codec_source(cls), f"<codec of {cls.__name__}>", "exec"), namespace)
+    encode, decode = namespace["encode"], namespace["decode"]
+    encode.__qualname__, decode.__qualname__ = f"{cls.__name__}.encode", f"{cls.__name__}.decode"
+    encode.__doc__, decode.__doc__ = _Message.encode.__doc__, _Message.decode.__doc__
+    cls.encode = encode  # type: ignore[method-assign]
+    cls.decode = classmethod(decode)  # type: ignore[method-assign, assignment]
+    return cls
 
 
 class _Message:
@@ -94,79 +355,15 @@ class _Message:
     sender: int
     step: int
 
+    # Each message class gets its compiled codec at import (MESSAGE_TYPES) or at its first use
     def encode(self) -> bytes:
-        body = {"v": SCHEMA_VERSION, "type": self.TYPE}
-        # the ignore: mypy does not see a class as Hashable, for functools.cache (mypy#11470)
-        for name, scalar_types in _schema(type(self)):  # type: ignore[arg-type]
-            value = getattr(self, name)
-            body[name] = value if scalar_types else _pack_array(value)
-        return msgpack.packb(body, use_bin_type=True)
+        """The payload of this message (the module docstring's wire format)."""
+        return _install_codec(type(self)).encode(self)
 
     @classmethod
     def decode(cls, payload: object) -> Self:
         """The message in `payload`; SchemaError (with its `reason`) if it is malformed."""
-        if type(payload) is not bytes and type(payload) is not bytearray:
-            raise SchemaError(f"payload is a {type(payload).__name__}, not bytes", "undecodable")
-        if len(payload) > MAX_PAYLOAD:
-            raise SchemaError(
-                f"payload of {len(payload)} bytes (at most {MAX_PAYLOAD})", "oversized"
-            )
-        try:
-            body = msgpack.unpackb(payload, raw=False)
-        except Exception as exc:  # msgpack raises several unrelated types
-            raise SchemaError(
-                f"undecodable payload ({type(exc).__name__})", "undecodable"
-            ) from None
-        if type(body) is not dict:
-            raise SchemaError(f"payload is a {type(body).__name__}, not a map", "undecodable")
-        version = body.get("v")
-        if version != SCHEMA_VERSION or type(version) is not int:
-            raise SchemaError(
-                f"schema version {version!r} (supported: {SCHEMA_VERSION})", "version"
-            )
-        if body.get("type") != cls.TYPE:
-            raise SchemaError(f"message type {body.get('type')!r}, expected '{cls.TYPE}'", "type")
-        values = {}
-        arrays = []  # the raw bytes of the array fields, in ARRAYS order
-        for name, scalar_types in _schema(cls):  # type: ignore[arg-type]  # mypy#11470
-            raw = body.get(name, _MISSING)
-            if scalar_types is None:
-                if type(raw) is not bytes or len(raw) % 8:
-                    raise SchemaError(
-                        f"{cls.TYPE}: field '{name}' is {_wire_name(raw)}, expected float64 bytes",
-                        "field",
-                    )
-                arrays.append(raw)
-            elif type(raw) in scalar_types:
-                if type(raw) is float and not math.isfinite(raw):
-                    raise SchemaError(f"{cls.TYPE}: field '{name}' is {raw}", "non_finite")
-                values[name] = raw
-            else:
-                raise SchemaError(
-                    f"{cls.TYPE}: field '{name}' is {_wire_name(raw)}, expected "
-                    f"{' or '.join(t.__name__ for t in scalar_types)}",
-                    "field",
-                )
-        # One buffer for all arrays: one frombuffer and one finiteness check; each array field
-        # is a read-only view of it.
-        joined = b"".join(arrays)
-        flat = np.frombuffer(joined, dtype=_F64)
-        start = 0
-        for name, raw in zip(cls.ARRAYS, arrays, strict=True):
-            end = start + len(raw) // 8
-            values[name] = flat[start:end]
-            start = end
-        if (
-            len(joined[7::8].translate(None, _TOP_BYTES_ALL_SET)) != flat.size
-            and np.count_nonzero(np.isfinite(flat)) != flat.size
-        ):
-            bad = next(n for n in cls.ARRAYS if not np.isfinite(values[n]).all())
-            raise SchemaError(f"{cls.TYPE}: field '{bad}' is not finite", "non_finite")
-        # Every field is set from the payload: skip the frozen dataclass __init__, one
-        # object.__setattr__ per field (~2-5 us; _schema makes sure there is no __post_init__).
-        msg = object.__new__(cls)
-        msg.__dict__.update(values)
-        return msg
+        return _install_codec(cls).decode(payload)  # type: ignore[return-value]
 
 
 @dataclass(frozen=True)
@@ -272,6 +469,8 @@ class Final(_Message):
 
 
 MESSAGE_TYPES: tuple[type[_Message], ...] = (Sensing, Estimate, Command, Ready, Control, Final)
+for _cls in MESSAGE_TYPES:
+    _install_codec(_cls)
 
 
 def check_sizes(msg: _Message, sizes: dict[str, int]) -> None:

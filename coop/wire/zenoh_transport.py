@@ -11,22 +11,45 @@ a router with access control (coop.wire.acl) wants each process's user and passw
 
 Lockstep traffic is published reliable with congestion control BLOCK: the default DROP lost
 half the messages at high rate on these machines. Subscriptions deliver through a callback that
-only appends the payload to a deque and sets an event; the process loop waits on that event and
-drains the deques itself (no project code runs on Zenoh's threads).
+only appends the payload to its inbox's deque and signals the process loop, which waits for
+that signal and drains the deques itself (no project code runs on Zenoh's threads).
+
+Profiles (PROFILES, `--zenoh-profile`): "tuned", the default, turns Zenoh's shared memory off
+(1.10 uses it only for payloads above 3 KB, larger than any lockstep message, yet pays for it
+on every put), uses the lowlatency unicast transport (no batching, no QoS priorities: the
+project sets none) and wakes the loop through a queue.SimpleQueue (no lock per message unless
+the loop is blocked waiting). "default" is Zenoh's own configuration with a threading.Event
+per message (a lock and a notify each), as before. Measured with coop.wire.floor (1 server + 4
+agents, no compute, shared 2-core machine): tuned ~20-40 % more steps/s and ~25 % less CPU per
+step in every process. Processes of the two profiles exchange messages (measured, both ways),
+so a router or a monitor with the other profile still serves the run; the ACL router, TLS
+links and the distributed tests pass under "tuned". Its cost: the lowlatency transport drops a
+put larger than ~48 KB silently (measured in 1.10: 49 144 bytes arrive, 49 145 do not), so
+`publish` refuses payloads above LOWLATENCY_MAX_PAYLOAD under it (the largest message of a
+16-robot team, its Final, is ~2.4 KB).
+
+Subscriptions use zenoh-python's default callback handler, which hands each sample to a Python
+thread of its own per subscriber. Zenoh's FIFO channel handler (the loop itself receives, no
+thread hop) is cheaper still in the floor, but zenoh-python 1.10 offers only recv() without a
+timeout and try_recv() on one channel at a time, and the shells must wait for several keys
+with deadlines; running callbacks on Zenoh's own thread (ZenohProfile.direct_callbacks) is
+slower than either (coop.wire.floor measures all three).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import queue
 import threading
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from functools import partial
 
 import zenoh
 
-from coop.core.errors import ConfigError
+from coop.core.errors import ConfigError, SchemaError
 
 DEFAULT_PORT = 7650  # server endpoint of the embedded configuration; agent i uses PORT + i
 LOOPBACK = "127.0.0.1"
@@ -35,6 +58,51 @@ ROUTER_LISTEN = f"tcp/0.0.0.0:{ROUTER_PORT}"  # `coop router` default: every int
 DEFAULT_ROUTER = f"tcp/{LOOPBACK}:{ROUTER_PORT}"  # where `coop health` looks by default
 
 USER_ENV, PASSWORD_ENV = "COOP_ZENOH_USER", "COOP_ZENOH_PASSWORD"  # credentials for a router
+# Zenoh 1.10's lowlatency transport silently drops larger puts (~48 KB; measured): refused
+LOWLATENCY_MAX_PAYLOAD = 32 * 1024  # [bytes]
+
+
+@dataclass(frozen=True)
+class ZenohProfile:
+    """How a session trades Zenoh features for speed (PROFILES; module docstring). None
+    leaves Zenoh's own setting (or a config file's) alone."""
+
+    name: str
+    shared_memory: bool | None = None  # Zenoh's shared-memory transport optimisation
+    lowlatency: bool | None = None  # the lowlatency unicast transport (turns QoS off)
+    # How a subscription's callback wakes the process loop: "event" (threading.Event.set, a
+    # lock per message) or "queue" (queue.SimpleQueue.put: no lock unless the loop waits)
+    wake: str = "queue"
+    # Run subscription callbacks on Zenoh's receiving thread (zenoh.handlers.Callback with
+    # indirect=False) instead of zenoh-python's default hand-over to a Python thread
+    direct_callbacks: bool = False
+
+    def apply(self, config: zenoh.Config) -> None:
+        """Write this profile's entries into `config`."""
+        if self.wake not in WAKES:
+            raise ConfigError(f"Zenoh profile wake '{self.wake}' (valid: {', '.join(WAKES)})")
+        if self.shared_memory is not None:
+            config.insert_json5("transport/shared_memory/enabled", json.dumps(self.shared_memory))
+        if self.lowlatency is not None:
+            config.insert_json5("transport/unicast/lowlatency", json.dumps(self.lowlatency))
+            if self.lowlatency:  # Zenoh refuses lowlatency with QoS
+                config.insert_json5("transport/unicast/qos/enabled", "false")
+
+
+WAKES = ("event", "queue")
+PROFILES = {
+    "default": ZenohProfile("default", wake="event"),  # Zenoh's configuration, as before
+    "tuned": ZenohProfile("tuned", shared_memory=False, lowlatency=True, wake="queue"),
+}
+DEFAULT_PROFILE = "tuned"  # measured faster (coop.wire.floor)
+
+
+def profile_named(name: str) -> ZenohProfile:
+    """The profile `name` (`--zenoh-profile`); ConfigError naming the valid ones."""
+    try:
+        return PROFILES[name]
+    except KeyError:
+        raise ConfigError(f"Zenoh profile '{name}' (valid: {', '.join(PROFILES)})") from None
 
 
 def credentials_from_env() -> tuple[str | None, str | None]:
@@ -58,6 +126,8 @@ class ZenohSettings:
     user: str | None = None
     password: str | None = field(default=None, repr=False)
     extra: tuple[tuple[str, str], ...] = ()  # (config path, JSON value) inserted after the file
+    # Applied after a config file too, so that every process of a run has the same profile
+    profile: ZenohProfile = PROFILES[DEFAULT_PROFILE]
 
     def to_config(self) -> zenoh.Config:
         path = self.config_file or os.environ.get("ZENOH_CONFIG")
@@ -78,6 +148,7 @@ class ZenohSettings:
             config.insert_json5("transport/auth/usrpwd/user", json.dumps(self.user))
             config.insert_json5("transport/auth/usrpwd/password", json.dumps(self.password))
         config.insert_json5("mode", json.dumps(self.mode))
+        self.profile.apply(config)
         config.insert_json5("scouting/multicast/enabled", "false")
         config.insert_json5("scouting/gossip/enabled", json.dumps(self.gossip))
         if self.listen:
@@ -120,10 +191,12 @@ def settings_from_options(
     listen: Sequence[str] | None,
     config_file: str | os.PathLike[str] | None,
     mode: str | None = None,
+    profile: str | None = None,
 ) -> ZenohSettings:
     """The settings a process's options ask for (`--connect`, `--listen`, `--zenoh-config`,
-    `--zenoh-mode`): explicit endpoints or a config file replace `role_settings`, the process's
-    place in the embedded loopback layout (server_settings, agent_settings).
+    `--zenoh-mode`, `--zenoh-profile`): explicit endpoints or a config file replace
+    `role_settings`, the process's place in the embedded loopback layout (server_settings,
+    agent_settings). `profile` (a PROFILES name; None: DEFAULT_PROFILE) applies to either.
 
     A process that only connects (`--connect ROUTER`, no `--listen`) is a Zenoh client: a
     router does not forward between the peers attached to it (they are meant to reach each
@@ -134,10 +207,11 @@ def settings_from_options(
 
     Raises:
         ConfigError: `mode` not peer or client, or a mode other than the layout's without
-            endpoints or a config file.
+            endpoints or a config file; `profile` not in PROFILES.
     """
     if mode is not None and mode not in ("peer", "client"):
         raise ConfigError(f"--zenoh-mode '{mode}' (valid: peer, client)")
+    chosen = profile_named(profile or DEFAULT_PROFILE)
     if connect or listen or config_file:
         if mode is None:
             mode = "client" if connect and not listen else "peer"
@@ -149,13 +223,14 @@ def settings_from_options(
             config_file=os.fspath(config_file) if config_file else None,
             user=user,
             password=password,
+            profile=chosen,
         )
     if mode is not None and mode != role_settings.mode:
         raise ConfigError(
             "--zenoh-mode needs --connect, --listen or --zenoh-config (the "
             "embedded loopback layout is peer-to-peer)"
         )
-    return role_settings
+    return replace(role_settings, profile=chosen)
 
 
 def probe_liveliness(connect: Sequence[str], key: str | None, timeout: float) -> tuple[bool, str]:
@@ -211,19 +286,34 @@ class _Inbox:
 
 
 class ZenohTransport:
-    """publish/subscribe over one Zenoh session, plus liveliness and a wake-up event."""
+    """publish/subscribe over one Zenoh session, plus liveliness and a wake-up signal (the
+    settings' profile says which: a threading.Event or a queue.SimpleQueue of tokens)."""
 
     def __init__(self, settings: ZenohSettings):
+        profile = settings.profile
         try:
             self.session = zenoh.open(settings.to_config())
         except ConfigError:
             raise
         except Exception as exc:
             raise ConfigError(f"cannot open a Zenoh session: {str(exc).splitlines()[0]}") from None
+        self.profile = profile
+        self._max_payload = LOWLATENCY_MAX_PAYLOAD if profile.lowlatency else None
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers: list[zenoh.Subscriber[None]] = []  # callback subscribers
         self._tokens: list[zenoh.LivelinessToken] = []
-        self._wake = threading.Event()
+        # One of the two wake-up signals, by profile: `_signal()` from any thread, `wait` here
+        self._event = threading.Event()
+        self._arrivals: queue.SimpleQueue[None] = queue.SimpleQueue()
+        self._signal: Callable[[], None] = (
+            self._event.set if profile.wake == "event" else partial(self._arrivals.put, None)
+        )
+
+    def _handler(
+        self, on_sample: Callable[[zenoh.Sample], None]
+    ) -> zenoh.handlers.Callback[zenoh.Sample]:
+        # indirect=False: called on the receiving thread of Zenoh (the profile's choice)
+        return zenoh.handlers.Callback(on_sample, indirect=not self.profile.direct_callbacks)
 
     # ---- data plane -------------------------------------------------------------------------
     def publisher(self, key: str) -> zenoh.Publisher:
@@ -238,17 +328,23 @@ class ZenohTransport:
         return pub
 
     def publish(self, key: str, payload: bytes) -> None:
+        if self._max_payload is not None and len(payload) > self._max_payload:
+            raise SchemaError(
+                f"a payload of {len(payload)} bytes on '{key}': the '{self.profile.name}' "
+                f"Zenoh profile (lowlatency transport) carries at most {self._max_payload}",
+                "oversized",
+            )
         self.publisher(key).put(payload)
 
     def subscribe(self, key: str) -> _Inbox:
         inbox = _Inbox()
-        queue, wake = inbox._queue, self._wake
+        append, signal = inbox._queue.append, self._signal
 
         def on_sample(sample: zenoh.Sample) -> None:
-            queue.append(sample.payload.to_bytes())
-            wake.set()
+            append(sample.payload.to_bytes())
+            signal()
 
-        self._subscribers.append(self.session.declare_subscriber(key, on_sample))
+        self._subscribers.append(self.session.declare_subscriber(key, self._handler(on_sample)))
         return inbox
 
     def matched(self, key: str) -> bool:
@@ -258,12 +354,22 @@ class ZenohTransport:
 
     def wait(self, timeout: float) -> bool:
         """Block until a message arrived since the last call (or `timeout` [s] passed)."""
-        got = self._wake.wait(timeout)
-        self._wake.clear()
-        return got
+        if self.profile.wake == "event":
+            got = self._event.wait(timeout)
+            self._event.clear()
+            return got
+        arrivals = self._arrivals
+        if arrivals.empty():
+            try:
+                arrivals.get(timeout=max(timeout, 0.0))
+            except queue.Empty:
+                return False
+        while not arrivals.empty():  # one token per message: they are in their inboxes
+            arrivals.get_nowait()
+        return True
 
     def wake(self) -> None:
-        self._wake.set()
+        self._signal()
 
     # ---- liveliness ---------------------------------------------------------------------------
     def declare_alive(self, key: str) -> None:
@@ -271,13 +377,16 @@ class ZenohTransport:
 
     def watch_liveliness(self, key: str, on_change: Callable[[str, bool], None]) -> None:
         """Call on_change(key, alive) for tokens matching `key`, present ones included."""
+        signal = self._signal
 
         def on_sample(sample: zenoh.Sample) -> None:
             on_change(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
-            self._wake.set()
+            signal()
 
         self._subscribers.append(
-            self.session.liveliness().declare_subscriber(key, on_sample, history=True)
+            self.session.liveliness().declare_subscriber(
+                key, self._handler(on_sample), history=True
+            )
         )
 
     def close(self) -> None:

@@ -6,7 +6,9 @@ server drop and count them (per reason) and compute exactly what they compute wi
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
+import struct
 from collections import Counter
 
 import msgpack
@@ -14,6 +16,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from wire_body import BY_TYPE, fields_of, payload_of, with_fields
 
 from agents.controller import Agent
 from agents.node import AgentNode
@@ -105,7 +108,8 @@ def _example(cls):
     return cls(**values)
 
 
-def _packb(body: dict) -> bytes:
+def _packb(body: object) -> bytes:
+    """Any msgpack object as a payload (wire_body.payload_of lays out a message's fields)."""
     return msgpack.packb(body, use_bin_type=True)
 
 
@@ -181,12 +185,12 @@ def _acceptable(cls, name: str, value) -> str | None:
 @FUZZ
 @given(data=st.data())
 def test_a_field_of_any_other_value_is_accepted_exactly_when_its_schema_allows(cls, data):
-    body = msgpack.unpackb(data.draw(messages(cls)).encode())
+    body = fields_of(cls, data.draw(messages(cls)).encode())
     name = data.draw(st.sampled_from([f.name for f in dataclasses.fields(cls)]))
     value = data.draw(wire_values | st.binary(max_size=24).filter(lambda b: len(b) % 8 == 0))
     body[name] = value
     expected = _acceptable(cls, name, value)
-    got = _decode(cls, _packb(body))
+    got = _decode(cls, payload_of(cls, body))
     if expected is None:
         assert not isinstance(got, str), got
     else:
@@ -199,7 +203,7 @@ def test_a_field_of_any_other_value_is_accepted_exactly_when_its_schema_allows(c
 def test_nan_or_inf_anywhere_in_an_array_is_non_finite(cls, data):
     if not cls.ARRAYS:
         return
-    body = msgpack.unpackb(data.draw(messages(cls)).encode())
+    body = fields_of(cls, data.draw(messages(cls)).encode())
     name = data.draw(st.sampled_from(cls.ARRAYS))
     values = np.frombuffer(body[name], "<f8").copy()
     values = np.append(values, 0.0) if not values.size else values
@@ -207,7 +211,7 @@ def test_nan_or_inf_anywhere_in_an_array_is_non_finite(cls, data):
         st.sampled_from([np.nan, np.inf, -np.inf])
     )
     body[name] = values.tobytes()
-    assert _decode(cls, _packb(body)) == "non_finite"
+    assert _decode(cls, payload_of(cls, body)) == "non_finite"
 
 
 def test_every_finite_float_is_accepted_and_nan_and_inf_are_not():
@@ -241,48 +245,118 @@ def test_every_finite_float_is_accepted_and_nan_and_inf_are_not():
 @each_type
 def test_each_malformed_payload_names_its_reason(cls):
     msg = _example(cls)
-    body = msgpack.unpackb(msg.encode())
+    payload = msg.encode()
+    body = fields_of(cls, payload)
+    wire = msgpack.unpackb(payload)  # [v, type, <scalars>, lengths, arrays]
+
+    def packed(b: dict) -> bytes:
+        return payload_of(cls, b)
+
     cases = {
         "undecodable": [
             b"",
             b"\xc1",
-            b"\x93\x01\x02\x03",
             _packb(None),
             "a str",
             None,
-            memoryview(msg.encode()),
+            memoryview(payload),
             b"\x91" * 5000,
+            payload + b"\x00",  # trailing bytes
+            _packb(7),
         ],
-        "oversized": [_packb(dict(body, pad=bytes(MAX_PAYLOAD)))],
+        "oversized": [packed(dict(body, pad=bytes(MAX_PAYLOAD)))],
         "version": [
-            _packb(dict(body, v=SCHEMA_VERSION - 1)),
-            _packb(dict(body, v=True)),
-            _packb(dict(body, v=float(SCHEMA_VERSION))),
-            _packb({k: v for k, v in body.items() if k != "v"}),
+            packed(dict(body, v=SCHEMA_VERSION - 1)),
+            packed(dict(body, v=True)),
+            packed(dict(body, v=float(SCHEMA_VERSION))),
+            packed({k: v for k, v in body.items() if k != "v"}),
+            _packb([]),
+            b"\x93\x01\x02\x03",  # [1, 2, 3]: version 1
+            _packb(dict(body, v=SCHEMA_VERSION - 1)),  # the map of versions 1-4
+            _packb(dict(body)),  # a map, even of this version's fields
         ],
-        "type": [_packb(dict(body, type="other")), _packb(dict(body, type=None))],
+        "type": [packed(dict(body, type="other")), packed(dict(body, type=None)), _packb([5])],
         "field": [
-            _packb({k: v for k, v in body.items() if k != "step"}),
-            _packb(dict(body, step=True)),
-            _packb(dict(body, sender=1.0)),
-            _packb(dict(body, step="3")),
+            packed({k: v for k, v in body.items() if k != "step"}),
+            packed(dict(body, step=True)),
+            packed(dict(body, sender=1.0)),
+            packed(dict(body, step="3")),
+            packed(dict(body, pad=b"")),  # an element too many
+            _packb([*wire[:-2], list(wire[-2]), wire[-1]]),  # lengths not bytes
+            _packb([*wire[:-2], wire[-2] + b"\x00", wire[-1]]),  # a partial length
+            _packb([*wire[:-1], None]),  # arrays not bytes
         ],
     }
     if cls.ARRAYS:
         name = cls.ARRAYS[0]
         cases["field"] += [
-            _packb(dict(body, **{name: body[name] + b"\x00"})),
-            _packb(dict(body, **{name: [1.0, 2.0]})),
+            packed(dict(body, **{name: body[name] + b"\x00"})),
+            packed(dict(body, **{name: [1.0, 2.0]})),
+            packed({k: v for k, v in body.items() if k != name}),  # an array missing
+            _packb([*wire[:-1], wire[-1][:-8]]),  # the arrays shorter than the lengths
+            _packb([*wire[:-1], wire[-1] + bytes(8)]),  # longer
+            _packb([*wire[:-2], b"\xff" * len(wire[-2]), wire[-1]]),  # lengths far too long
         ]
-        cases["non_finite"] = [_packb(dict(body, **{name: np.array([1.0, np.nan]).tobytes()}))]
+        cases["non_finite"] = [packed(dict(body, **{name: np.array([1.0, np.nan]).tobytes()}))]
     floats = [f.name for f in dataclasses.fields(cls) if f.type == "float"]
     if floats:
-        cases.setdefault("non_finite", []).append(_packb(dict(body, **{floats[0]: math.inf})))
+        cases.setdefault("non_finite", []).append(packed(dict(body, **{floats[-1]: math.inf})))
     for reason, payloads in cases.items():
-        for payload in payloads:
+        for bad in payloads:
             with pytest.raises(SchemaError) as err:
-                cls.decode(payload)
-            assert err.value.reason == reason, (payload[:40], str(err.value))
+                cls.decode(bad)
+            assert err.value.reason == reason, (bad[:40], str(err.value))
+
+
+def _split(total: int, parts: int) -> st.SearchStrategy[list[int]]:
+    """Lists of `parts` counts >= 0 that sum to `total`."""
+    if parts == 0:
+        return st.just([])
+    cuts = st.lists(st.integers(0, total), min_size=parts - 1, max_size=parts - 1)
+    return cuts.map(lambda c: [b - a for a, b in itertools.pairwise([0, *sorted(c), total])])
+
+
+@each_type
+@FUZZ
+@given(data=st.data())
+def test_any_lengths_or_arrays_element_is_accepted_exactly_when_they_fit(cls, data):
+    """The two elements the v5 layout adds: lengths (one <u4 per array field) and the arrays
+    (all float64 entries in one bin). Any split of the entries is a valid message; any other
+    value is a "field" error, or "non_finite" for whole float64s that are not all finite."""
+    wire = msgpack.unpackb(data.draw(messages(cls)).encode())
+    n = len(cls.ARRAYS)
+    total = len(wire[-1]) // 8
+    lengths = data.draw(
+        wire_values
+        | st.binary(max_size=4 * n + 4)
+        | _split(total, n).map(lambda c: struct.pack(f"<{n}I", *c))
+    )
+    arrays = data.draw(
+        wire_values
+        | st.just(wire[-1])
+        | st.binary(min_size=8 * total, max_size=8 * total)
+        | st.binary(max_size=8 * total + 16)
+    )
+    counts = (
+        struct.unpack(f"<{n}I", lengths)
+        if type(lengths) is bytes and len(lengths) == 4 * n
+        else None
+    )
+    if type(arrays) is not bytes or counts is None or 8 * sum(counts) != len(arrays):
+        expected = "field"
+    elif not np.isfinite(np.frombuffer(arrays, "<f8")).all():
+        expected = "non_finite"
+    else:
+        expected = None
+    got = _decode(cls, _packb([*wire[:-2], lengths, arrays]))
+    if expected is None:
+        assert not isinstance(got, str), got
+        start = 0
+        for name, count in zip(cls.ARRAYS, counts, strict=True):
+            assert getattr(got, name).tobytes() == arrays[8 * start : 8 * (start + count)]
+            start += count
+    else:
+        assert got == expected
 
 
 def test_the_largest_messages_of_a_16_robot_team_fit_with_room_to_spare():
@@ -375,18 +449,27 @@ def recording() -> Recording:
     return rec
 
 
+def _cls(payload: bytes):
+    return BY_TYPE[msgpack.unpackb(payload)[1]]
+
+
 def _body(payload: bytes) -> dict:
-    return msgpack.unpackb(payload)
+    """The fields of a valid payload by name (wire_body)."""
+    return fields_of(_cls(payload), payload)
 
 
 def _with(payload: bytes, **changes) -> bytes:
-    return _packb(dict(_body(payload), **changes))
+    return with_fields(payload, **changes)
+
+
+def _without(payload: bytes, name: str) -> bytes:
+    return payload_of(_cls(payload), {n: v for n, v in _body(payload).items() if n != name})
 
 
 def _with_array(payload: bytes, name: str, change) -> bytes:
     body = _body(payload)
     body[name] = change(np.frombuffer(body[name], "<f8").copy()).tobytes()
-    return _packb(body)
+    return payload_of(_cls(payload), body)
 
 
 def _set(index: int, value: float):
@@ -407,7 +490,7 @@ def _estimate_junk(kind: str, valid: bytes, k: int, prior: bytes) -> tuple[bytes
         "version": lambda: (_with(valid, v=SCHEMA_VERSION - 1), "version"),
         "type": lambda: (_with(valid, type="command"), "type"),
         "missing": lambda: (
-            _packb({n: v for n, v in _body(valid).items() if n != "zeta_hat"}),
+            _without(valid, "zeta_hat"),
             "field",
         ),
         "bool_step": lambda: (_with(valid, step=True), "field"),
@@ -580,7 +663,7 @@ def _command_junk(k: int, valid: bytes) -> dict[str, list[bytes]]:
         "field": [
             _with(valid, sender=False),
             _with(valid, kappa="0"),
-            _packb({n: v for n, v in _body(valid).items() if n != "tau"}),
+            _without(valid, "tau"),
         ],
         "non_finite": [
             _with_array(valid, "tau", _set(0, np.nan)),

@@ -2,6 +2,7 @@
 fits the terminal, an agent's path that never loads the physics, and the topology report."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -123,6 +124,40 @@ def test_bench_soak_json_reports_steps_memory_per_process_and_step_windows(tmp_p
     for fig in out["memory"].values():
         assert fig["peak_rss_mb"] >= fig["rss_end_mb"] > 0
     assert not (tmp_path / "runs").exists()  # the launcher's server records only when told to
+
+
+@pytest.mark.slow
+def test_bench_json_reports_each_backend_the_server_and_the_zenoh_floor(tmp_path, monkeypatch):
+    """Figures, not timings: every figure present and positive, and per backend the distributed
+    run has the in-process run's state hash."""
+    monkeypatch.chdir(tmp_path)
+    result = runner.invoke(
+        app, ["bench", "--agents", "2", "--seconds", "0.2", "--floor-seconds", "0.5", "--json"]
+    )
+    assert result.exit_code == 0, result.output
+    out = json.loads(result.output)
+    assert set(out["backends"]) == {"numpy", "numba"}
+    for figures in out["backends"].values():
+        assert figures["same_state_hash"] is True
+        for key in ("inprocess_steps_per_s", "distributed_steps_per_s", "agent_step_us_median"):
+            assert figures[key] > 0, key
+        assert figures["ratio"] == pytest.approx(
+            figures["distributed_steps_per_s"] / figures["inprocess_steps_per_s"]
+        )
+        assert figures["realtime_factor"] == pytest.approx(
+            figures["distributed_steps_per_s"] * 1e-3
+        )
+    assert out["server_step_us"]["median"] > 0
+    assert set(out["zenoh_floor_steps_per_s"]) == {"default", "tuned"}
+    assert all(v > 0 for v in out["zenoh_floor_steps_per_s"].values())
+    assert out["machine_before"]["cores"] == os.cpu_count()
+
+
+def test_bench_refuses_an_unknown_backend_before_it_runs():
+    result = runner.invoke(app, ["bench", "--backend", "fortran"])
+    assert result.exit_code == 2
+    assert "backend" in result.output and "fortran" in result.output
+    assert len(result.output.strip().splitlines()) == 1
 
 
 def test_debug_shows_the_error_itself_instead_of_the_line():

@@ -9,11 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coop.core.config import validated
+from coop.core.config import GRASP_WELD_TIMECONST, validated
 from coop.core.errors import ConfigError
 from coop.run.inprocess import run_inprocess
 from coop.scenario.scenarios import ScenarioOptions, agent_config, build_scenario, grasp_residual
 from physics_server.core import PhysicsCore, cell_config
+from physics_server.workcell import WeldSpec
 
 ROOT = Path(__file__).resolve().parents[2]
 QUIET = {"enabled": False}
@@ -71,10 +72,16 @@ def test_physics_dt_dividing_dt_within_the_tolerance_is_accepted():
 
 
 def test_a_physics_step_too_long_for_the_welds_names_physics_dt():
-    sc = build_scenario(ScenarioOptions(dt=9e-3, seconds=0.018))
+    """Refused with the options, before anything runs (no run directory is made for it: the
+    command-line test below), with the work-cell's own time constant."""
     with pytest.raises(ConfigError, match=r"field 'physics_dt': the physics step 0.009 s"):
-        cell_config(sc)
+        validated(ScenarioOptions, {"dt": 9e-3, "seconds": 0.018}, "options")
+    with pytest.raises(ConfigError, match=r"field 'physics_dt': the physics step 0.009 s"):
+        validated(ScenarioOptions, {"dt": 9e-3, "physics_dt": 9e-3, "seconds": 0.018}, "o")
     cell_config(build_scenario(ScenarioOptions(dt=9e-3, physics_dt=3e-3, seconds=0.018)))
+    assert WeldSpec().solref[0] == GRASP_WELD_TIMECONST  # the options check the cell's value
+    # the longest step the welds allow is accepted, by the options and by the work-cell
+    cell_config(build_scenario(ScenarioOptions(dt=GRASP_WELD_TIMECONST / 2, seconds=0.017)))
 
 
 # ---- desired internal wrenches ----------------------------------------------------------------
@@ -234,3 +241,195 @@ def test_cli_bad_config_is_one_line_naming_the_field_and_exit_code_2(tmp_path, a
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1, result.stderr
     assert lines[0].startswith("error: ") and text in lines[0], lines[0]
+
+
+# ---- numbers are numbers ----------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "data,field",
+    [
+        ({"dt": "1e-3"}, "dt"),
+        ({"seconds": "2"}, "seconds"),
+        ({"seed": "3"}, "seed"),
+        ({"physics_dt": "5e-4"}, "physics_dt"),
+        ({"gains": {"k_o": "10"}}, "gains.k_o"),
+        ({"noise": {"q_sd": "0.1"}}, "noise.q_sd"),
+        ({"estimator": {"lowpass_cutoff": "60"}}, "estimator.lowpass_cutoff"),
+        ({"impairments": {"default": {"loss": "0.1"}}}, "impairments.default.loss"),
+        ({"impairments": {"default": {"delay_steps": "2"}}}, "impairments.default.delay_steps"),
+        ({"impairments": {"links": [{"from": "2", "to": 1}]}}, "impairments.links.0.from"),
+    ],
+)
+def test_a_number_in_quotes_is_refused_naming_the_field(data, field):
+    """pydantic alone turns "1e-3" into 0.001: a typo'd or quoted number would pass unseen."""
+    with pytest.raises(ConfigError) as err:
+        validated(ScenarioOptions, data, "options")
+    text = str(err.value)
+    assert f"field '{field}': Input should be a valid number, got the string '" in text, text
+    assert "write it without quotes" in text and "\n" not in text
+
+
+def test_a_quoted_wrench_entry_is_refused_and_ints_are_numbers_where_floats_are_expected():
+    with pytest.raises(ConfigError, match=r"field 'h_int_d': robot 1: expected 6 numbers"):
+        validated(ScenarioOptions, {"h_int_d": {1: ["7.5", 0, 0, 0, 0, 0]}}, "options")
+    opts = validated(
+        ScenarioOptions,
+        {"seconds": 2, "gains": {"k_o": 10}, "noise": {"q_sd": 0}, "h_int_d": SQUEEZE},
+        "options",
+    )
+    assert opts.seconds == 2.0 and isinstance(opts.seconds, float)
+    assert opts.gains.k_o == 10.0 and isinstance(opts.gains.k_o, float)
+    assert opts.h_int_d[1] == (7.5, 0.0, 0.0, 0.0, 0.0, 0.0)
+    assert validated(ScenarioOptions, {"seed": 3}, "options").seed == 3
+
+
+def test_yaml_numbers_are_read_as_yaml_1_2_reads_them(tmp_path):
+    """PyYAML (YAML 1.1) reads `1e-3` as a string; an experiment file, a `--set` value and a
+    topology's impairments read it as the number it is. Quoted, it stays a string: refused."""
+    from coop.scenario.experiment import load_experiment
+    from coop.scenario.files import parse_yaml
+    from coop.scenario.topology import load_topology
+
+    assert parse_yaml("[1e-3, 1.5E+2, -2e0, .5, 1.0, 3, '1e-3', 1e3x, .inf]") == [
+        0.001,
+        150.0,
+        -2.0,
+        0.5,
+        1.0,
+        3,
+        "1e-3",
+        "1e3x",
+        float("inf"),
+    ]
+    path = tmp_path / "exp.yaml"
+    path.write_text(EXPERIMENT + "dt: 1e-3\ngains: {k_pi: 1e0}\n")
+    opts = load_experiment(path, ["physics_dt=5e-4"]).options()
+    assert (opts.dt, opts.gains.k_pi, opts.physics_dt) == (0.001, 1.0, 5e-4)
+    with pytest.raises(ConfigError, match=r"field 'physics_dt': Input should be a valid number"):
+        load_experiment(path, ['physics_dt="5e-4"'])
+    topo = tmp_path / "lossy.yaml"
+    topo.write_text(
+        (ROOT / "topologies" / "ring4.yaml").read_text() + "impairments:\n  default: {loss: 5e-2}\n"
+    )
+    assert load_topology(topo).impairments.default.loss == 0.05
+
+
+# ---- agent ids: what the wire carries ---------------------------------------------------------
+def _two_robots(second_id: int) -> str:
+    return (
+        "version: 1\nname: two\nagents:\n  - {id: 1, robot: ur5_base, leader: true}\n"
+        f"  - {{id: {second_id}, robot: ur5_base}}\nedges: [[1, {second_id}]]\n"
+    )
+
+
+def test_agent_ids_are_bounded_by_what_the_wire_carries():
+    import yaml
+
+    from coop.core.errors import TopologyError
+    from coop.scenario.topology import MAX_AGENT_ID, parse_topology
+
+    assert MAX_AGENT_ID == 2**53 and float(MAX_AGENT_ID) == MAX_AGENT_ID  # exact in float64
+    assert parse_topology(yaml.safe_load(_two_robots(MAX_AGENT_ID)), "t").ids == (1, 2**53)
+    for too_big in (MAX_AGENT_ID + 1, 2**64, 10**26):
+        with pytest.raises(TopologyError) as err:
+            parse_topology(yaml.safe_load(_two_robots(too_big)), "two.yaml")
+        assert str(err.value) == (
+            f"two.yaml: field 'agents[1].id': agent id {too_big} exceeds {MAX_AGENT_ID} "
+            "(2**53), the largest id the wire carries exactly"
+        )
+
+
+@pytest.mark.slow
+def test_the_largest_agent_id_runs(tmp_path):
+    """A robot with id 2**53 runs: every message it sends and receives is encoded and decoded
+    with that id (the in-process run moves the encoded bytes too)."""
+    from coop.scenario.topology import MAX_AGENT_ID
+
+    path = tmp_path / "largest.yaml"
+    path.write_text(_two_robots(MAX_AGENT_ID))
+    opts = ScenarioOptions(topology=str(path), seconds=0.02, noise=QUIET)
+    summary = run_inprocess(build_scenario(opts)).summary
+    assert summary["steps"] == 20 and summary["state_hash"]
+
+
+def test_topology_check_refuses_an_id_the_wire_cannot_carry(tmp_path):
+    (tmp_path / "big.yaml").write_text(_two_robots(10**26))
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "cli.py"), "topology", "check", "big.yaml"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 2, result.stderr
+    (line,) = result.stderr.strip().splitlines()
+    assert line == (
+        f"error: big.yaml: field 'agents[1].id': agent id {10**26} exceeds 9007199254740992 "
+        "(2**53), the largest id the wire carries exactly"
+    )
+
+
+# ---- refused before a run directory exists ----------------------------------------------------
+@pytest.mark.parametrize(
+    "args,files,text",
+    [
+        (
+            ["run", "exp.yaml", "--mode", "inprocess"],
+            {"exp.yaml": EXPERIMENT + 'dt: "1e-3"\n'},
+            "field 'dt': Input should be a valid number, got the string '1e-3'",
+        ),
+        (
+            [
+                "run",
+                "exp.yaml",
+                "--mode",
+                "inprocess",
+                "--set",
+                "seconds=0.018",
+                "--set",
+                "dt=9e-3",
+            ],
+            {"exp.yaml": EXPERIMENT},
+            "field 'physics_dt': the physics step 0.009 s",
+        ),
+        (
+            ["run", "exp.yaml", "--set", "seconds=0.018", "--set", "dt=9e-3"],
+            {"exp.yaml": EXPERIMENT},
+            "field 'physics_dt': the physics step 0.009 s",
+        ),
+        (
+            ["simulate", "case2", "--topology", "big.yaml"],
+            {"big.yaml": _two_robots(10**26)},
+            "agent id 100000000000000000000000000 exceeds 9007199254740992 (2**53)",
+        ),
+        (
+            ["run", "case2", "--topology", "big.yaml"],
+            {"big.yaml": _two_robots(10**26)},
+            "agent id 100000000000000000000000000 exceeds 9007199254740992 (2**53)",
+        ),
+        (
+            ["run", "case2", "--seconds", "0.1", "--deadline", "0"],
+            {},
+            "--deadline must be a number of seconds > 0, got 0",
+        ),
+        (
+            ["run", "case2", "--seconds", "0.1", "--topology", "far.yaml"],
+            {"far.yaml": _two_robots(40000)},
+            "agent id 40000 does not fit a distributed run's loopback ports",
+        ),
+    ],
+)
+def test_cli_refuses_bad_input_before_it_makes_a_run_directory(tmp_path, args, files, text):
+    for name, content in files.items():
+        (tmp_path / name).write_text(content)
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "cli.py"), *args],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith("error: ") and text in lines[0], lines[0]
+    assert not (tmp_path / "runs").exists(), "a run directory was made for a refused run"

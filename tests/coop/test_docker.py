@@ -1,18 +1,31 @@
-"""The container deployment (docker/), checked without a Docker engine.
+"""The container deployment (docker/): the compose demo run for real under podman, and the
+compose files checked without a container engine.
 
-Every compose file is validated against the compose-spec JSON schema that check-jsonschema
+The slow podman test builds the image from docker/Dockerfile, starts docker/compose.yaml's
+router, server and ring4 agents with podman-compose (COOP_SECONDS=2), polls every service's
+healthcheck with `podman healthcheck run` (podman-compose 1.0.3 runs none without systemd),
+waits for the server with `podman wait`, and checks that the server's JSON line has the
+state_hash of `coop simulate case2 --seconds 2` run in the same image, and that nothing is left
+after `down`. docker/podman-setup.sh (idempotent) installs podman and builds the stand-in base
+image where no registry is reachable; the test skips, with the reason, only where podman
+cannot start a container.
+
+Every compose file is also validated against the compose-spec JSON schema that check-jsonschema
 vendors; its cross-references (depends_on, volumes, build files) and its agent services are
-checked against topologies/ring4.yaml. The slow test runs the compose services' own command
-lines and environments as local processes on loopback (the router's host name and port are
-the only things replaced) and checks that the run gives `coop simulate`'s state_hash.
+checked against topologies/ring4.yaml. Where podman cannot run the demo, a slow test runs the
+compose services' own command lines and environments as local processes on loopback (the
+router's host name and port are the only things replaced) and checks that the run gives `coop
+simulate`'s state_hash.
 """
 
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
+from functools import cache
 from pathlib import Path
 
 import pytest
@@ -130,6 +143,210 @@ def test_sweep_profile_references_the_robustness_experiment():
     assert sweeps[0]["command"][1] == "experiments/robustness_case2.yaml"
 
 
+# ---- the compose demo under podman ---------------------------------------------------------------
+PODMAN_SETUP = DOCKER / "podman-setup.sh"
+BASE_IMAGE = "docker.io/library/python:3.11-slim"  # docker/Dockerfile's FROM
+DEMO_SECONDS = 2  # [s] simulated
+# What docker/Dockerfile.dockerignore keeps out of the build context (and so out of /app).
+IGNORED_IN_IMAGE = (".git", ".pytest_cache", ".ruff_cache", ".mypy_cache", ".hypothesis")
+
+
+def _run(argv: list[str], timeout: float = 600, **kwargs) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        argv, capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL, **kwargs
+    )
+
+
+def _tail(proc: subprocess.CompletedProcess, chars: int = 3000) -> str:
+    return f"{proc.args}: exit {proc.returncode}\n{proc.stdout[-chars:]}\n{proc.stderr[-chars:]}"
+
+
+@cache
+def _podman_problem() -> str | None:
+    """Why podman cannot run the demo here (None: it can). As root, docker/podman-setup.sh
+    first makes sure of podman, its configuration and the base image (~0.1 s when they are
+    there; ~1.5 min to debootstrap the base image the first time)."""
+    if shutil.which("podman") is None or shutil.which("podman-compose") is None:
+        return "podman or podman-compose is not installed (`bash docker/podman-setup.sh` as root)"
+    if os.geteuid() == 0:
+        setup = _run(["bash", str(PODMAN_SETUP)], timeout=1200)
+        if setup.returncode != 0:
+            return f"docker/podman-setup.sh failed: {setup.stderr[-1500:]}"
+    probe = _run(["podman", "run", "--rm", BASE_IMAGE, "true"], timeout=300)
+    if probe.returncode != 0:
+        return f"podman cannot start a container from {BASE_IMAGE}: {probe.stderr[-1500:]}"
+    return None
+
+
+def _project_dependencies() -> list[str]:
+    import tomllib
+
+    return tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+
+
+def _container(project: str, service: str) -> str:
+    """The container podman-compose made for `service` (by its labels, not its naming)."""
+    names = _run(
+        [
+            "podman",
+            *("ps", "-a", "--format", "{{.Names}}"),
+            *("--filter", f"label=io.podman.compose.project={project}"),
+            *("--filter", f"label=com.docker.compose.service={service}"),
+        ]
+    ).stdout.split()
+    assert len(names) == 1, f"{service}: containers {names}"
+    return names[0]
+
+
+def _container_logs(names: list[str]) -> str:
+    out = []
+    for name in names:
+        logs = _run(["podman", "logs", name], timeout=60)
+        out.append(f"--- {name} ---\n{logs.stdout[-2000:]}{logs.stderr[-2000:]}")
+    return "\n".join(out)
+
+
+def _poll_healthy(name: str, logs: callable, attempts: int = 60) -> int:
+    """Run the container's own healthcheck until it passes (no sleeps: each attempt is a `coop
+    health` inside the container, which waits up to its own timeout); fail if the container
+    stops first. Returns the number of attempts it took."""
+    for attempt in range(1, attempts + 1):
+        check = _run(["podman", "healthcheck", "run", name], timeout=120)
+        if check.returncode == 0:
+            return attempt
+        state = _run(["podman", "inspect", "--format", "{{.State.Status}}", name]).stdout.strip()
+        assert state == "running", f"{name} is {state} before it was healthy\n" + logs()
+    pytest.fail(f"{name} never healthy: {_tail(check)}\n" + logs())
+
+
+def _project_leftovers(project: str, volumes_before: set[str]) -> dict[str, list[str]]:
+    label = f"label=io.podman.compose.project={project}"
+    return {
+        "containers": _run(["podman", "ps", "-a", "-q", "--filter", label]).stdout.split(),
+        "volumes": sorted(
+            set(_run(["podman", "volume", "ls", "-q"]).stdout.split()) - volumes_before
+        ),
+        "networks": [
+            n
+            for n in _run(["podman", "network", "ls", "--format", "{{.Name}}"]).stdout.split()
+            if n.startswith(f"{project}_")
+        ],
+    }
+
+
+@pytest.mark.slow
+def test_the_compose_demo_runs_under_podman_with_the_in_process_state_hash():
+    """Build the image, run the compose demo (router, server, ring4's agents; 2 s simulated),
+    pass every healthcheck, and get the state_hash of `coop simulate case2 --seconds 2` in the
+    same image; `down` leaves no container, volume or network of the project."""
+    problem = _podman_problem()
+    if problem:
+        pytest.skip(problem)
+    compose = _load(MAIN_COMPOSE)
+    services = compose["services"]
+    image, build = services["server"]["image"], services["server"]["build"]
+    context = (MAIN_COMPOSE.parent / build["context"]).resolve()
+    # Built as compose would (the same file, tag and context) with podman itself:
+    # podman-compose 1.0.3 exits 0 when a build fails.
+    before = _run(["podman", "image", "inspect", "--format", "{{.Id}}", image]).stdout.strip()
+    built = _run(
+        ["podman", "build", "-f", str(context / build["dockerfile"]), "-t", image, str(context)],
+        timeout=1800,
+    )
+    assert built.returncode == 0, _tail(built)
+    after = _run(["podman", "image", "inspect", "--format", "{{.Id}}", image]).stdout.strip()
+    if before and before != after:  # the image this build replaced, now untagged (~1.7 GB)
+        _run(["podman", "rmi", before])  # refused, harmlessly, while a container uses it
+    listing = _run(
+        [
+            *("podman", "run", "--rm", "--entrypoint", "python", image, "-c"),
+            "import json, os; numba = os.environ.get('NUMBA_CACHE_DIR', '/nonexistent'); "
+            "print(json.dumps([sorted(os.listdir('/app')), os.listdir('/app/runs'), "
+            "[d for d, _, _ in os.walk('/app') if d.endswith('__pycache__')], "
+            "[f for _, _, fs in os.walk(numba) for f in fs if f.endswith('.nbi')]]))",
+        ]
+    )
+    assert listing.returncode == 0, _tail(listing)
+    app, runs, caches, numba_index = json.loads(listing.stdout)
+    assert not set(IGNORED_IN_IMAGE) & set(app), app  # docker/Dockerfile.dockerignore
+    assert runs == [] and caches == [], (runs, caches)
+    if any(d.startswith("numba") for d in _project_dependencies()):
+        # the controller's kernels were compiled at build, where the containers find them
+        assert numba_index, "no numba cache in the image (NUMBA_CACHE_DIR)"
+
+    project = f"cooptest{os.getpid()}"
+    env = {**os.environ, "COOP_SECONDS": str(DEMO_SECONDS), "COOP_RUN": project}
+    podman_compose = ["podman-compose", "-p", project, "-f", str(MAIN_COMPOSE)]
+    agents = sorted(_agent_services(compose))
+    volumes_before = set(_run(["podman", "volume", "ls", "-q"]).stdout.split())
+    names: list[str] = []
+
+    def logs() -> str:
+        return _container_logs(names)
+
+    # The in-process run in the same image, beside the demo's start-up (podman-compose sleeps
+    # 1 s after each container it starts; the healthchecks mostly wait): ~15 s saved.
+    simulate = subprocess.Popen(
+        [
+            *("podman", "run", "--rm", "--name", f"{project}_simulate", image),
+            *("simulate", "case2", "--seconds", str(DEMO_SECONDS), "--json", "--no-record"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        stdin=subprocess.DEVNULL,
+        text=True,
+    )
+    try:
+        # Everything but the last agent first: the run cannot start without it, so every
+        # healthcheck can pass while the others wait (podman-compose ignores depends_on's
+        # conditions and starts the services at once; `profiles` too: name them).
+        first = ["router", "server", *agents[:-1]]
+        up = _run([*podman_compose, "up", "-d", "--no-build", *first], env=env)
+        assert up.returncode == 0, _tail(up)
+        names += [_container(project, s) for s in first]
+        for name in names:
+            _poll_healthy(name, logs)
+        up = _run([*podman_compose, "up", "-d", "--no-build", agents[-1]], env=env)
+        names.append(_container(project, agents[-1]))
+        _poll_healthy(names[-1], logs)
+        server = _container(project, "server")
+        waited = _run(["podman", "wait", server], timeout=600)
+        assert waited.stdout.strip() == "0", _tail(waited) + logs()
+        for name in names[2:]:
+            assert _run(["podman", "wait", name]).stdout.strip() == "0", logs()
+        out = _run(["podman", "logs", server]).stdout  # the container's stdout only
+        distributed = json.loads(out.strip().splitlines()[-1])
+        mount = _run(
+            ["podman", "volume", "inspect", "--format", "{{.Mountpoint}}", f"{project}_runs"]
+        ).stdout.strip()
+        recorded = [
+            json.loads(p.read_text()) for p in Path(mount).glob("*-case2-server/summary.json")
+        ]
+        sim_out, sim_err = simulate.communicate(timeout=600)
+        assert simulate.returncode == 0, sim_err[-3000:]
+    finally:
+        if simulate.poll() is None:
+            _run(["podman", "rm", "-f", f"{project}_simulate"])
+            simulate.kill()
+            simulate.wait()
+        down = _run([*podman_compose, "down", "-v"])
+    left = _project_leftovers(project, volumes_before)
+    # podman-compose 1.0.3's `down` removes the containers and volumes but not the project's
+    # network (docker compose's does): removed here, and then nothing is left.
+    for network in left["networks"]:
+        _run(["podman", "network", "rm", "-f", network])
+    assert down.returncode == 0, _tail(down)
+    assert left["containers"] == [] and left["volumes"] == [], left
+    assert left["networks"] in ([], [f"{project}_default"]), left
+    assert _project_leftovers(project, volumes_before)["networks"] == []
+
+    inprocess = json.loads(sim_out)
+    assert distributed["steps"] == inprocess["steps"] == DEMO_SECONDS * 1000
+    assert distributed["state_hash"] == inprocess["state_hash"]
+    assert distributed.get("backend") == inprocess.get("backend")
+    assert [r["state_hash"] for r in recorded] == [inprocess["state_hash"]]  # in the runs volume
+
+
 # ---- the compose command lines, run as local processes ------------------------------------------
 def _free_port() -> int:
     import socket
@@ -191,7 +408,10 @@ def test_compose_command_lines_run_through_a_router_on_loopback(tmp_path):
     """router, server and ring4's four agents with exactly the compose commands and
     environments (COOP_SECONDS=1): every process is a Zenoh client of the router, the
     healthchecks pass while the run waits to start, and the run ends with `coop simulate
-    case2 --seconds 1`'s state_hash and its run directory in runs/."""
+    case2 --seconds 1`'s state_hash and its run directory in runs/. Where podman can run the
+    compose demo itself (the test above), this one is redundant and skips."""
+    if _podman_problem() is None:
+        pytest.skip("podman ran these command lines in their containers (the test above)")
     compose = _load(MAIN_COMPOSE)
     services = compose["services"]
     router = f"tcp/127.0.0.1:{_free_port()}"

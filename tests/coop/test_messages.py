@@ -5,6 +5,7 @@ import dataclasses
 import msgpack
 import numpy as np
 import pytest
+from wire_body import fields_of, payload_of
 
 from coop.core.errors import ConfigError, SchemaError
 from coop.wire import keys
@@ -41,9 +42,11 @@ def test_message_contract(cls):
             assert a.tobytes() == b.tobytes()  # bit-exact float64
         else:
             assert a == b
-    body = msgpack.unpackb(payload)
-    assert body["v"] == SCHEMA_VERSION and body["type"] == cls.TYPE
-    assert "sender" in body and "step" in body
+    wire = msgpack.unpackb(payload)
+    assert type(wire) is list and wire[:2] == [SCHEMA_VERSION, cls.TYPE]
+    body = fields_of(cls, payload)
+    assert body["sender"] == msg.sender and body["step"] == msg.step
+    assert payload_of(cls, body) == payload  # the test layout is the encoder's
     # a different schema version, a different type, a missing field, garbage: SchemaError
     for bad in (
         dict(body, v=SCHEMA_VERSION + 1),
@@ -51,11 +54,20 @@ def test_message_contract(cls):
         {k: v for k, v in body.items() if k != "step"},
     ):
         with pytest.raises(SchemaError):
-            cls.decode(msgpack.packb(bad))
+            cls.decode(payload_of(cls, bad))
     with pytest.raises(SchemaError):
         cls.decode(b"\xc1\xff garbage")
     with pytest.raises(SchemaError):
         cls.decode(payload[: len(payload) // 2])
+
+
+def test_every_payload_of_a_type_begins_with_the_same_bytes():
+    """The decoder's fast path: what the encoder writes starts with the canonical header."""
+    rng = np.random.default_rng(1)
+    for cls in MESSAGE_TYPES:
+        heads = {_example(cls, rng).encode()[:12] for _ in range(5)}
+        header = msgpack.packb([SCHEMA_VERSION, cls.TYPE])[1:]
+        assert {h[1 : 1 + len(header)] for h in heads} == {header}
 
 
 def test_message_types_are_distinct():
@@ -75,3 +87,46 @@ def test_keys_name_each_agent_and_keep_the_control_plane_apart():
     assert all(k.startswith("coop/r1/@/") for k in control)
     with pytest.raises(ConfigError):
         keys.sensing_key("a/b", 1)
+
+
+def test_a_message_class_defined_anywhere_gets_its_codec_at_first_use():
+    """The compiled codec (coop.wire.messages._codec_source) of a class with one array, a
+    float, a str and a bytes field: it round-trips and rejects as the module's classes do."""
+    from dataclasses import dataclass
+    from typing import ClassVar
+
+    from coop.wire.messages import _codec_source, _Message
+
+    @dataclass(frozen=True)
+    class Probe(_Message):
+        TYPE: ClassVar[str] = "probe"
+        ARRAYS: ClassVar[tuple[str, ...]] = ("a",)
+        sender: int
+        step: int
+        a: np.ndarray
+        x: float
+        label: str
+        blob: bytes
+
+    assert "def encode(self)" in _codec_source(Probe)
+    msg = Probe(sender=3, step=-1, a=np.array([1.5, -0.0]), x=2.0, label="l", blob=b"\x00")
+    payload = msg.encode()
+    assert msgpack.unpackb(payload)[:2] == [SCHEMA_VERSION, "probe"]
+    back = Probe.decode(payload)
+    assert back.a.tobytes() == msg.a.tobytes() and (back.x, back.label, back.blob) == (
+        2.0,
+        "l",
+        b"\x00",
+    )
+    body = fields_of(Probe, payload)
+    for bad, reason in (
+        (dict(body, x=float("nan")), "non_finite"),
+        (dict(body, x=True), "field"),
+        (dict(body, a=np.array([np.inf]).tobytes()), "non_finite"),
+        (dict(body, a=b"\x00" * 7), "field"),
+        (dict(body, type="estimate"), "type"),
+    ):
+        with pytest.raises(SchemaError) as err:
+            Probe.decode(payload_of(Probe, bad))
+        assert err.value.reason == reason
+    assert Probe.decode(payload_of(Probe, dict(body, x=2))).x == 2  # an int for a float

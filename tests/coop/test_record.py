@@ -78,6 +78,14 @@ def test_the_record_holds_what_the_run_computed(recorded):
     assert np.array_equal(a["link_used"], np.repeat(a["k"][:, None], 8, axis=1))
     assert not a["link_dropped"].any()
     assert np.array_equal(rec.header.h_int_d, scenario.h_int_d)
+    # the summary's numbers from the record (0.2 s: the "last second" is the whole run)
+    s = result.summary
+    for name in ("observer_error", "task_error", "task_rate_error", "reference_error"):
+        w = a[name]
+        assert s[f"{name}_final"] == w.max() and s[f"{name}_rms"] == np.sqrt(w.dot(w) / w.size)
+    assert s["kappa_peak"] == a["kappa"].max() and s["pi_error_max"] == a["pi_error"].max()
+    assert s["gravity_mismatch_initial"] == a["gravity_mismatch"][0].max()
+    assert s["internal_force_final"] == a["h_int_true"][-1].tolist()
 
 
 def test_the_reader_stops_at_the_first_torn_or_corrupt_chunk(recorded, tmp_path):
@@ -226,3 +234,42 @@ def test_a_killed_run_leaves_a_record_readable_up_to_the_kill(tmp_path):
     assert np.array_equal(run["k"], np.arange(run.n))
     dt = np.diff(run.t)
     assert (dt > 0).all() and np.allclose(dt, run.dt, rtol=0, atol=1e-12)
+
+
+def test_the_recorder_writes_only_between_begin_and_close(tmp_path):
+    from physics_server.metrics import MetricsRecorder
+
+    scenario = build_scenario(ScenarioOptions(seconds=0.002))
+    recorder = StepRecorder(tmp_path / RECORD_FILE)
+    block = MetricsRecorder(scenario).flush()  # no steps: nothing to write
+    assert block is None and not (tmp_path / RECORD_FILE).exists()
+    assert not recorder.due(0) and recorder.due(recorder.block_steps)
+    result = run_inprocess(scenario, recorder=recorder)  # begins at step 0, written at the end
+    recorder.close()
+    assert read_record(tmp_path / RECORD_FILE).n == result.summary["steps"] == 2
+    with pytest.raises(RecordError, match="after close"):
+        recorder.write(_one_block(scenario))
+    with pytest.raises(RecordError, match="before begin"):
+        StepRecorder(tmp_path / "other.bin").write(_one_block(scenario))
+
+
+def _one_block(scenario):
+    """A block of the first step of `scenario` (its physics and agents in process)."""
+    from agents.controller import Agent
+    from agents.node import AgentNode
+    from coop.scenario.scenarios import agent_config
+    from coop.wire.transport import InMemoryTransport
+    from physics_server.node import ServerNode
+
+    transport = InMemoryTransport()
+    server = ServerNode(scenario, transport, "one")
+    nodes = [AgentNode(Agent(agent_config(scenario, i)), transport, "one") for i in server.ids]
+    for node in nodes:
+        node.announce()
+    server.publish_sensing()
+    for node in nodes:
+        node.poll()
+    assert server.try_advance()
+    block = server.metrics.flush()
+    assert block is not None and block.n == 1
+    return block

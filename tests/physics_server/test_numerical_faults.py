@@ -48,6 +48,23 @@ def test_a_non_finite_torque_names_robot_quantity_and_step(scenario, monkeypatch
     monkeypatch.setattr(
         controller, "slotine_li_torque", lambda *args: np.full(args[0].shape[0], np.nan)
     )
+    agent.backend = "numpy"  # the torque law replaced above is the numpy step's
+    with pytest.raises(NumericalFault, match=r"^robot 3: non-finite tau at step 1234$"):
+        agent.step(1234, s.q, s.q_dot, s.wrench, neighbours)
+
+
+def test_a_non_finite_torque_of_the_compiled_step_is_named_alike(scenario):
+    agent, s, neighbours = _step_inputs(scenario, 3)
+    assert agent.backend == "numba"
+    finish = agent._compiled._finish
+
+    def nan_torque(*args):
+        out, *rest = finish(*args)
+        out = out.copy()
+        out[0] = np.nan  # tau[0]
+        return (out, np.nan, *rest[1:])
+
+    agent._compiled._finish = nan_torque
     with pytest.raises(NumericalFault, match=r"^robot 3: non-finite tau at step 1234$"):
         agent.step(1234, s.q, s.q_dot, s.wrench, neighbours)
 
@@ -138,7 +155,8 @@ def test_the_saturation_count_reaches_the_summary(monkeypatch):
     monkeypatch.setattr(
         controller, "slotine_li_torque", lambda Y, *args: np.full(Y.shape[0], 2e3)
     )  # [N, N m] > every effort
-    sc = build_scenario(ScenarioOptions(seconds=0.02, noise=QUIET))
+    # the numpy step: its torque law is the one replaced
+    sc = build_scenario(ScenarioOptions(seconds=0.02, noise=QUIET, backend="numpy"))
     summary = run_inprocess(sc).summary
     joints = sum(r.q_start.size for r in sc.layout.robots)
     assert summary["torque_saturations"] == sc.options.steps * joints == 20 * 32
