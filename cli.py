@@ -282,6 +282,7 @@ def run(
     on_agent_loss: AgentLossOpt = "abort",
     hold_steps: HoldStepsOpt = 1000,
     realtime: RealtimeOpt = 0.0,
+    zenoh_profile: ZenohProfileOpt = None,
 ) -> None:
     """Run a scenario distributed: a server and one process per robot.
 
@@ -314,6 +315,7 @@ def run(
         on_agent_loss=on_agent_loss,
         hold_steps=hold_steps,
         realtime=realtime,
+        zenoh_profile=zenoh_profile,
     )
 
 
@@ -516,6 +518,7 @@ def router(
             "--print-acl", help="with --acl-from: print the router's Zenoh config and exit"
         ),
     ] = False,
+    zenoh_profile: ZenohProfileOpt = None,
 ) -> None:
     """A Zenoh router for processes on other hosts.
 
@@ -529,6 +532,7 @@ def router(
         credentials=credentials,
         write_acl=write_acl,
         print_acl=print_acl,
+        zenoh_profile=zenoh_profile,
     )
 
 

@@ -47,7 +47,7 @@ def ring_topology(n: int) -> Path:
         "version": 1,
         "name": f"ring{n}",
         "agents": [{"id": i, "robot": "ur5_base", "leader": i == 1} for i in range(1, n + 1)],
-        "edges": [[i, i % n + 1] for i in range(1, n + 1)],
+        "edges": [[i, i % n + 1] for i in range(1, n + 1)] if n > 2 else [[1, 2]],
     }
     path = Path(tempfile.mkdtemp(prefix="coop-bench-")) / f"ring{n}.yaml"
     path.write_text(yaml.safe_dump(data))

@@ -142,6 +142,7 @@ def _run_distributed_recorded(
     run_dir: Path | None,
     as_json: bool,
     server_args: tuple[str, ...] = (),
+    zenoh_profile: str | None = None,
 ) -> dict[str, Any]:
     """run_distributed into `run_dir`; on a fault the run dir keeps the partial summary and
     --json still prints it before the error."""
@@ -149,7 +150,12 @@ def _run_distributed_recorded(
 
     with _summary_on_fault(run_dir, as_json):
         return run_distributed(
-            opts, deadline=deadline, progress=progress, record_dir=run_dir, server_args=server_args
+            opts,
+            deadline=deadline,
+            progress=progress,
+            record_dir=run_dir,
+            server_args=server_args,
+            zenoh_profile=zenoh_profile,
         )
 
 
@@ -186,6 +192,7 @@ def run(
     on_agent_loss: str,
     hold_steps: int,
     realtime: float,
+    zenoh_profile: str | None = None,
 ) -> int:
     """`coop run`: the scenario distributed (server and one process per robot), or one point
     of an experiment file (args.scenario ends in .yaml), in the given mode."""
@@ -216,7 +223,9 @@ def run(
         str(realtime),
     )
     with console.progress(f"{args.scenario} distributed", opts.steps, not as_json) as progress:
-        summary = _run_distributed_recorded(opts, deadline, progress, run_dir, as_json, server_args)
+        summary = _run_distributed_recorded(
+            opts, deadline, progress, run_dir, as_json, server_args, zenoh_profile
+        )
     _close_run_dir(run_dir, summary)
     console.emit(summary, as_json)
     return 0
@@ -446,12 +455,19 @@ def router(
     credentials: Path | None,
     write_acl: Path | None,
     print_acl: bool,
+    zenoh_profile: str | None = None,
 ) -> int:
     """`coop router`: a Zenoh router, with access control from a topology (`acl_from`), until
     Ctrl-C."""
     import time
 
-    from coop.wire.zenoh_transport import ROUTER_LISTEN, ZenohSettings, ZenohTransport
+    from coop.wire.zenoh_transport import (
+        DEFAULT_PROFILE,
+        ROUTER_LISTEN,
+        ZenohSettings,
+        ZenohTransport,
+        profile_named,
+    )
 
     endpoints = tuple(listen or [ROUTER_LISTEN])
     extra: tuple[tuple[str, str], ...] = ()
@@ -478,7 +494,12 @@ def router(
             f"{'written to' if created else 'from'} {credentials}",
             err=True,
         )
-    settings = ZenohSettings(mode="router", listen=endpoints, extra=extra)
+    settings = ZenohSettings(
+        mode="router",
+        listen=endpoints,
+        extra=extra,
+        profile=profile_named(zenoh_profile or DEFAULT_PROFILE),
+    )
     transport = ZenohTransport(settings)
     console.echo(f"router listening on {', '.join(settings.listen)}", err=True)
     try:
