@@ -77,8 +77,16 @@ def test_a_killed_agent_restarted_with_rejoin_takes_its_robot_back_and_the_team_
     lasts ~310 steps; final observer error 5.4e-3 (7.5e-4 without the fault), task 2.0e-3
     (2.8e-4), force 0.06 N (0.11 N): the rejoined robot restarts its adaptation from its prior
     and its estimates from its neighbours', so it converges again, more slowly. At 10 s:
-    observer 1.4e-2."""
-    opts = _options(10.0, gains=Gains(k_pi=1.0), noise=NoiseConfig(enabled=False))
+    observer 1.4e-2.
+
+    The numpy step, on purpose: the hold lasts as many steps as the lockstep makes while the
+    new process starts, and the thresholds are for a hold of ~310 steps. With the compiled step
+    (faster steps, and numba's import and cached kernels in the start-up) the hold measured
+    700-1500 steps under load, and the team had not recovered as far (once: 1196 held steps,
+    observer 5.0e-2 at 16 s; once ~1000 steps, 3.2e-2 at 10 s): a longer hold is a bigger
+    fault, not a different mechanism. Bounding the hold in steps (a faster agent start, or the
+    server pacing while it holds) is open."""
+    opts = _options(10.0, gains=Gains(k_pi=1.0), noise=NoiseConfig(enabled=False), backend="numpy")
     port = free_port_block(5, start=7900)
     run = f"rejoin{os.getpid()}"
     pids, state = {}, {"restarted": None}
