@@ -473,9 +473,12 @@ class Agent:
         self, neighbours: Sequence[EstimateOut]
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """sum_j x_hat^j, sum_j zeta_hat_j and sum_j zeta_hat_dot_j over the neighbours (zeros
-        without neighbours): all that layers 0 and 1 need of them (a_ij = 1). Read-only."""
+        without neighbours): all that layers 0 and 1 need of them (a_ij = 1), as new arrays."""
         if not neighbours:
             return self._no_neighbours
+        if len(neighbours) == 1:  # copies: new, writable arrays (the compiled step needs them)
+            (e,) = neighbours
+            return e.x_hat.copy(), e.zeta_hat.copy(), e.zeta_hat_dot.copy()
         first, *others = neighbours
         x_hat_sum, zeta_hat_sum, zeta_hat_dot_sum = first.x_hat, first.zeta_hat, first.zeta_hat_dot
         for e in others:
@@ -563,25 +566,6 @@ class _CompiledStep:
         self._momentum_flat = self._empty
         self._momentum_state: interaction.MomentumObserverState | None = None
 
-    def _neighbour_sums(
-        self, neighbours: Sequence[EstimateOut]
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Agent._neighbour_sums as new (writable) arrays."""
-        if not neighbours:
-            return self.agent._no_neighbours
-        if len(neighbours) == 1:
-            (e,) = neighbours
-            return e.x_hat.copy(), e.zeta_hat.copy(), e.zeta_hat_dot.copy()
-        first, second, *others = neighbours
-        x_hat_sum = first.x_hat + second.x_hat
-        zeta_hat_sum = first.zeta_hat + second.zeta_hat
-        zeta_hat_dot_sum = first.zeta_hat_dot + second.zeta_hat_dot
-        for e in others:
-            x_hat_sum += e.x_hat
-            zeta_hat_sum += e.zeta_hat
-            zeta_hat_dot_sum += e.zeta_hat_dot
-        return x_hat_sum, zeta_hat_sum, zeta_hat_dot_sum
-
     def _joint_state(
         self, q: np.ndarray, q_dot: np.ndarray, wrench_tool: np.ndarray
     ) -> JointStateEstimate:
@@ -634,7 +618,7 @@ class _CompiledStep:
         J_geo = pin.getFrameJacobian(model, data, frame, pin.LOCAL_WORLD_ALIGNED)
         J_geo_dot = pin.getFrameJacobianTimeVariation(model, data, frame, pin.LOCAL_WORLD_ALIGNED)
 
-        x_hat_sum, zeta_hat_sum, zeta_hat_dot_sum = self._neighbour_sums(neighbours)
+        x_hat_sum, zeta_hat_sum, zeta_hat_dot_sum = agent._neighbour_sums(neighbours)
         zeta_ref = self._zeros_2m
         if self._reference is not None:
             zeta_ref = self._piecewise_zeta(k * dt, g.k_sigma, *self._reference)
