@@ -160,6 +160,15 @@ ZenohModeOpt = Annotated[
 ZenohConfigOpt = Annotated[
     Path | None, typer.Option("--zenoh-config", help="Zenoh JSON5 config (or set ZENOH_CONFIG)")
 ]
+TlsOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--tls",
+        envvar="COOP_TLS",
+        help="directory of `coop certs`: TLS with mutual authentication on every Zenoh link, "
+        "this process's own certificate from it (coop/wire/tls.py)",
+    ),
+]
 OptionsJsonOpt = Annotated[str | None, typer.Option("--options-json", hidden=True)]
 AgentLossOpt = Annotated[
     str,
@@ -283,6 +292,22 @@ def run(
     hold_steps: HoldStepsOpt = 1000,
     realtime: RealtimeOpt = 0.0,
     zenoh_profile: ZenohProfileOpt = None,
+    tls: Annotated[
+        Path | None,
+        typer.Option(
+            "--tls",
+            help="directory of `coop certs`: the processes are TLS clients (one certificate "
+            "each) of a router with certificate-keyed access control; none listens",
+        ),
+    ] = None,
+    router: Annotated[
+        bool,
+        typer.Option(
+            "--router",
+            help="through a Zenoh router of the run's own (`coop router` on the first port): "
+            "the processes are its clients; the router's death ends the run, named",
+        ),
+    ] = False,
 ) -> None:
     """Run a scenario distributed: a server and one process per robot.
 
@@ -316,6 +341,8 @@ def run(
         hold_steps=hold_steps,
         realtime=realtime,
         zenoh_profile=zenoh_profile,
+        tls_dir=tls,
+        router=router,
     )
 
 
@@ -350,6 +377,7 @@ def server(
     zenoh_config: ZenohConfigOpt = None,
     zenoh_mode: ZenohModeOpt = None,
     zenoh_profile: ZenohProfileOpt = None,
+    tls: TlsOpt = None,
     on_agent_loss: AgentLossOpt = "abort",
     hold_steps: HoldStepsOpt = 1000,
     realtime: RealtimeOpt = 0.0,
@@ -395,6 +423,7 @@ def server(
         zenoh_config=zenoh_config,
         zenoh_mode=zenoh_mode,
         zenoh_profile=zenoh_profile,
+        tls_dir=tls,
         on_agent_loss=on_agent_loss,
         hold_steps=hold_steps,
         realtime=realtime,
@@ -432,6 +461,7 @@ def agent(
     zenoh_config: ZenohConfigOpt = None,
     zenoh_mode: ZenohModeOpt = None,
     zenoh_profile: ZenohProfileOpt = None,
+    tls: TlsOpt = None,
     rejoin: Annotated[
         bool,
         typer.Option(
@@ -477,6 +507,7 @@ def agent(
         zenoh_config=zenoh_config,
         zenoh_mode=zenoh_mode,
         zenoh_profile=zenoh_profile,
+        tls_dir=tls,
         rejoin=rejoin,
         fail_at_step=fail_at_step,
     )
@@ -519,6 +550,16 @@ def router(
         ),
     ] = False,
     zenoh_profile: ZenohProfileOpt = None,
+    tls: Annotated[
+        Path | None,
+        typer.Option(
+            "--tls",
+            envvar="COOP_TLS",
+            help="directory of `coop certs`: TLS links only (tcp/ endpoints become tls/), "
+            "every process authenticated by its certificate; with --acl-from the rules key "
+            "on the certificates' common names, no passwords",
+        ),
+    ] = None,
 ) -> None:
     """A Zenoh router for processes on other hosts.
 
@@ -533,6 +574,7 @@ def router(
         write_acl=write_acl,
         print_acl=print_acl,
         zenoh_profile=zenoh_profile,
+        tls_dir=tls,
     )
 
 
@@ -557,6 +599,10 @@ def health(
     timeout: Annotated[
         float, typer.Option("--timeout", min=0.1, help="[s] to connect and to query")
     ] = 3.0,
+    tls: Annotated[
+        Path | None,
+        typer.Option("--tls", envvar="COOP_TLS", help="over TLS, with the monitor's certificate"),
+    ] = None,
 ) -> None:
     """Exit 0 if a router (and a liveliness token) answers.
 
@@ -571,7 +617,35 @@ def health(
         key=key,
         run_name=run_name,
         timeout=timeout,
+        tls_dir=tls,
     )
+
+
+@app.command()
+def certs(
+    ctx: typer.Context,
+    topology: Annotated[Path, typer.Argument(help="topology YAML: one certificate per agent")],
+    out: Annotated[Path, typer.Option("--out", help="directory to write into (new or empty)")],
+    hosts: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--host",
+            help="another DNS name or IP address the router is reached at (repeatable; "
+            "localhost, 127.0.0.1 and ::1 always)",
+        ),
+    ] = None,
+    days: Annotated[int, typer.Option("--days", help="validity [days]")] = 365,
+    force: Annotated[
+        bool, typer.Option("--force", help="write into a non-empty --out, replacing its files")
+    ] = False,
+) -> None:
+    """A CA and one key + certificate per process, for --tls.
+
+    With the `cryptography` package: a CA (ca.pem, ca-key.pem) and, for the server, the
+    router, each agent of TOPOLOGY and the monitor (`coop health`), <name>.pem and
+    <name>-key.pem (mode 0600), subject CN coop-<name>: what the router's access control
+    keys on. Copy ca.pem and a process's two files to its host."""
+    _call(ctx, commands.certs, topology, out=out, hosts=hosts or (), days=days, force=force)
 
 
 # ---- experiments --------------------------------------------------------------------------------
@@ -777,14 +851,68 @@ def bench_soak(
     ] = 600.0,
     window: WindowOpt = 30.0,
     port: BenchPortOpt = None,
+    wall: Annotated[
+        float | None,
+        typer.Option(
+            "--wall",
+            min=1.0,
+            help="stop after this much wall time [s] (e.g. 1800 with a --seconds that "
+            "outlasts it); its steps so far are the run",
+        ),
+    ] = None,
     as_json: JsonOpt = False,
 ) -> None:
     """The demo's run kept going: step-time drift, memory.
 
     The demo's run (case 2, default topologies/ring4.yaml, no impairments: nothing held)
     kept going: the lockstep step-time median per --window of wall time, the drift (last
-    window / first), and the memory figures of `bench load`. Exit 1 on a lost step."""
-    _call(ctx, commands.bench_soak, topology, seconds, window=window, port=port, as_json=as_json)
+    window / first), and the memory figures of `bench load`: per process (server, agent i)
+    the RSS slope over the second half [MB/min]. Exit 1 on a lost step."""
+    _call(
+        ctx,
+        commands.bench_soak,
+        topology,
+        seconds,
+        window=window,
+        port=port,
+        as_json=as_json,
+        wall=wall,
+    )
+
+
+@bench_app.command("chaos")
+def bench_chaos(
+    ctx: typer.Context,
+    faults: Annotated[int, typer.Option("--faults", min=1, help="runs, one fault each")] = 50,
+    seed: Annotated[int, typer.Option("--seed", help="seed of the faults' plan")] = 0,
+    jobs: Annotated[int, typer.Option("--jobs", min=1, help="runs at once")] = 1,
+    kinds: Annotated[
+        list[str] | None,
+        typer.Option("--kind", help="only this fault kind (repeatable; default: every kind)"),
+    ] = None,
+    backend: BackendOpt = None,
+    out: OutOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """A chaos drill: N short distributed runs, one seeded random fault each.
+
+    Case 2 on ring4, recording on; each run gets one fault at a random observed step: an
+    agent or the server SIGKILLed or SIGSTOPped, garbage on an agent's key, one agent or
+    two neighbours lost and rejoining under hold, the router of a router-mode run killed.
+    Checks: the run ends as its policy says, no process is left, the record reads back up
+    to the fault, the summary names it. Prints a table (--json: the object). Exit 1 on any
+    failed check."""
+    _call(
+        ctx,
+        commands.bench_chaos,
+        faults,
+        seed=seed,
+        jobs=jobs,
+        kinds=kinds,
+        backend=backend,
+        out=out,
+        as_json=as_json,
+    )
 
 
 if __name__ == "__main__":

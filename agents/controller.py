@@ -511,8 +511,11 @@ class Agent:
         return b"".join(np.ascontiguousarray(p, dtype=np.float64).tobytes() for p in parts)
 
 
-def _writable(a: np.ndarray) -> np.ndarray:
-    return a if a.flags.writeable else a.copy()
+# The Pinocchio calls of the compiled step, looked up once
+_frame_jacobian = pin.getFrameJacobian
+_frame_jacobian_dot = pin.getFrameJacobianTimeVariation
+_regressor = pin.computeJointTorqueRegressor
+_WORLD_ALIGNED = pin.LOCAL_WORLD_ALIGNED
 
 
 class _CompiledStep:
@@ -556,11 +559,30 @@ class _CompiledStep:
         nv = agent.model.nv
         self._zeros_2m = np.zeros(2 * m)
         self._zeros_nv = np.zeros(nv)
-        self._sizes = (nv, agent.x_hat.size, m)
-        self._layout = compiled.control_layout(*self._sizes)
+        self._nv, self._n_state, self._m = nv, agent.x_hat.size, m
         self._empty = np.zeros(0)
         self._h_int_d = np.asarray(cfg.h_int_d, dtype=float)
+        self._q_mid, self._limit_weight = agent.limits.q_mid, agent.limits.weight
+        self._dt, self._k_sigma, self._k_q = cfg.dt, g.k_sigma, g.k_q
         self._adaptation_rate = cfg.dt / g.k_pi
+        # Where each result lies in `control`'s output (compiled.control_layout)
+        o_phi, _, _, o_qsdd, o_v1, o_v2, _, o_x, o_z, o_zd, o_mo, o_h, o_uf, _ = (
+            compiled.control_layout(nv, self._n_state, m)
+        )
+        self._at_phi = slice(o_phi, o_phi + 3)
+        self._at_q_sigma_ddot = slice(o_qsdd, o_qsdd + nv)
+        self._at_v1, self._at_v2 = slice(o_v1, o_v1 + nv), slice(o_v2, o_v2 + nv)
+        self._at_x_hat = slice(o_x, o_x + self._n_state)
+        self._at_zeta_hat, self._at_zeta_hat_dot = slice(o_z, o_z + m), slice(o_zd, o_zd + m)
+        self._at_momentum = slice(o_mo, o_mo + 18)
+        self._at_h_int, self._at_u_f = slice(o_h, o_h + POSE), slice(o_uf, o_uf + POSE)
+        # The joint-state estimator's parts the Kalman step reads (the others: its `step`)
+        estimator = agent.state_estimator
+        self._kalman = estimator.cfg.kind == "kalman"
+        self._kalman_gains: np.ndarray = estimator.gains
+        dynamics = estimator.dynamics
+        self._prior = dynamics if isinstance(dynamics, PriorDynamics) else None
+        self._dynamics = dynamics
         # The momentum observer's state as the kernel keeps it, [integral, theta, momentum0],
         # and the MomentumObserverState of views into it that the agent holds.
         self._momentum_flat = self._empty
@@ -571,27 +593,25 @@ class _CompiledStep:
     ) -> JointStateEstimate:
         """The Kalman step of JointStateEstimator.step (the other kinds: that method)."""
         agent = self.agent
-        estimator, prev = agent.state_estimator, agent.joint_estimate
-        if estimator.cfg.kind != "kalman" or prev is None:
-            return estimator.step(prev, q, q_dot, wrench_tool, agent.tau_prev)
-        dynamics = estimator.dynamics
+        prev, tau_prev = agent.joint_estimate, agent.tau_prev
+        if not self._kalman or prev is None:
+            return agent.state_estimator.step(prev, q, q_dot, wrench_tool, tau_prev)
         a_model = self._zeros_nv
-        if isinstance(dynamics, PriorDynamics) and agent.tau_prev is not None:
+        prior = self._prior
+        if prior is not None and tau_prev is not None:
             # The tool Jacobian at the previous estimate: the kinematics of the previous step
             # are still in the controller's Data (PriorDynamics computes it afresh).
-            J_tool = pin.getFrameJacobian(
-                agent.model, agent.kin.data, self._tool_frame, pin.LOCAL_WORLD_ALIGNED
-            )
+            J_tool = _frame_jacobian(agent.model, agent.kin.data, self._tool_frame, _WORLD_ALIGNED)
             tau_net = self._prior_torque(
-                agent.tau_prev, dynamics.effort, dynamics.friction, prev.q_dot, J_tool, wrench_tool
+                tau_prev, prior.effort, prior.friction, prev.q_dot, J_tool, wrench_tool
             )
-            a_model = pin.aba(dynamics.model, dynamics.data, prev.q, prev.q_dot, tau_net)
-        elif dynamics is not None and agent.tau_prev is not None:
-            a_model = dynamics(prev.q, prev.q_dot, agent.tau_prev, wrench_tool)
-        gains = estimator.gains
+            a_model = pin.aba(prior.model, prior.data, prev.q, prev.q_dot, tau_net)
+        elif self._dynamics is not None and tau_prev is not None:
+            a_model = self._dynamics(prev.q, prev.q_dot, tau_prev, wrench_tool)
+        gains = self._kalman_gains
         L = gains[min(prev.n - 1, len(gains) - 1)]
-        x = self._kalman_correct(prev.q, prev.q_dot, prev.d, a_model, estimator.dt, L, q, q_dot)
-        nv = q.size
+        x = self._kalman_correct(prev.q, prev.q_dot, prev.d, a_model, self._dt, L, q, q_dot)
+        nv = self._nv
         return JointStateEstimate(x[:nv], x[nv : 2 * nv], x[2 * nv :], prev.n + 1)
 
     def step(
@@ -603,28 +623,32 @@ class _CompiledStep:
         neighbours: Sequence[EstimateOut],
     ) -> tuple[np.ndarray, EstimateOut, Telemetry]:
         agent = self.agent
-        cfg, g = agent.cfg, agent.cfg.gains
-        dt = cfg.dt
-        ref = agent.ref
         # The kernels are compiled for writable arrays only (agents.compiled.kernels): copies of
         # read-only inputs (decoded messages are read-only views of their payload).
-        q, q_dot, wrench_tool = _writable(q), _writable(q_dot), _writable(wrench_tool)
+        if not q.flags.writeable:
+            q = q.copy()
+        if not q_dot.flags.writeable:
+            q_dot = q_dot.copy()
+        if not wrench_tool.flags.writeable:
+            wrench_tool = wrench_tool.copy()
         joint = self._joint_state(q, q_dot, wrench_tool)
         agent.joint_estimate = joint
 
         model, data, frame = agent.model, agent.kin.data, agent.kin.frame_id
         pin.computeJointJacobiansTimeVariation(model, data, joint.q, joint.q_dot)
         T_world_frame = pin.updateFramePlacement(model, data, frame).homogeneous
-        J_geo = pin.getFrameJacobian(model, data, frame, pin.LOCAL_WORLD_ALIGNED)
-        J_geo_dot = pin.getFrameJacobianTimeVariation(model, data, frame, pin.LOCAL_WORLD_ALIGNED)
+        J_geo = _frame_jacobian(model, data, frame, _WORLD_ALIGNED)
+        J_geo_dot = _frame_jacobian_dot(model, data, frame, _WORLD_ALIGNED)
 
         x_hat_sum, zeta_hat_sum, zeta_hat_dot_sum = agent._neighbour_sums(neighbours)
         zeta_ref = self._zeros_2m
         if self._reference is not None:
-            zeta_ref = self._piecewise_zeta(k * dt, g.k_sigma, *self._reference)
-        elif cfg.reference is not None:
-            zeta_ref = np.concatenate(zeta_reference(*cfg.reference(k * dt), g.k_sigma))
-        self._params[compiled.P_N_NEIGHBOURS] = len(neighbours)
+            zeta_ref = self._piecewise_zeta(k * self._dt, self._k_sigma, *self._reference)
+        elif agent.cfg.reference is not None:
+            t = k * self._dt
+            zeta_ref = np.concatenate(zeta_reference(*agent.cfg.reference(t), self._k_sigma))
+        params = self._params
+        params[compiled.P_N_NEIGHBOURS] = len(neighbours)
         momentum = agent.momentum_observer
         if momentum is None:
             momentum_flat = self._empty
@@ -632,9 +656,10 @@ class _CompiledStep:
             momentum_flat = self._momentum_flat
         else:
             momentum_flat = np.concatenate((momentum.integral, momentum.theta, momentum.momentum0))
-        limits = agent.limits
+        ref = agent.ref
+        u_f = agent.force_integral.u_f
         out, kappa_i, pinv_ok, screen = self._control(
-            self._params,
+            params,
             joint.q,
             joint.q_dot,
             T_world_frame,
@@ -657,32 +682,26 @@ class _CompiledStep:
             agent.w_gravity,
             momentum_flat,
             self._h_int_d,
-            agent.force_integral.u_f,
-            limits.q_mid,
-            limits.weight,
+            u_f,
+            self._q_mid,
+            self._limit_weight,
         )
-        o_phi, _, _, o_qsdd, o_v1, o_v2, _, o_x, o_z, o_zd, o_mo, o_h, o_uf, _ = self._layout
-        nv, n_state, m = self._sizes
-        agent.kin._phi_prev = out[o_phi : o_phi + 3]
+        agent.kin._phi_prev = out[self._at_phi]
         if not pinv_ok:
             agent._raise_if_not_finite(k, q, q_dot, wrench_tool, neighbours, None, None)
             raise np.linalg.LinAlgError("J J^T is not positive definite: J is rank deficient")
-        if self._interacting:
-            self._momentum_flat = momentum_next = out[o_mo : o_mo + 18]
-            self._momentum_state = interaction.MomentumObserverState(
+        interacting = self._interacting
+        if interacting:
+            self._momentum_flat = momentum_next = out[self._at_momentum]
+            agent.momentum_observer = self._momentum_state = interaction.MomentumObserverState(
                 momentum_next[:6], momentum_next[6:12], momentum_next[12:]
             )
-            agent.momentum_observer = self._momentum_state
 
         regressor_data = agent.regressor.data
-        q_sigma_ddot = out[o_qsdd : o_qsdd + nv]
-        regressor_1 = pin.computeJointTorqueRegressor(
-            model, regressor_data, joint.q, out[o_v1 : o_v1 + nv], q_sigma_ddot
-        )
-        regressor_2 = pin.computeJointTorqueRegressor(
-            model, regressor_data, joint.q, out[o_v2 : o_v2 + nv], q_sigma_ddot
-        )
-        regressor_gravity = pin.computeJointTorqueRegressor(
+        q_sigma_ddot = out[self._at_q_sigma_ddot]
+        regressor_1 = _regressor(model, regressor_data, joint.q, out[self._at_v1], q_sigma_ddot)
+        regressor_2 = _regressor(model, regressor_data, joint.q, out[self._at_v2], q_sigma_ddot)
+        regressor_gravity = _regressor(
             model, regressor_data, joint.q, self._zeros_nv, self._zeros_nv
         )
         tau_pi, tau_pi_sq, deviation_sq, gravity_sq, seen_sq, s_sq = self._finish(
@@ -693,30 +712,34 @@ class _CompiledStep:
             agent.pi_true,
             agent._identifiable_T,
             out,
-            n_state,
-            m,
-            g.k_q,
+            self._n_state,
+            self._m,
+            self._k_q,
             self._adaptation_rate,
         )
-        tau = tau_pi[:nv]
-        agent.tau_prev = tau
-        if self._interacting:
-            agent.force_integral = interaction.ForceIntegralState(u_f=out[o_uf : o_uf + 6])
-        telemetry = Telemetry(
-            x_hat=agent.x_hat,
-            zeta_hat=ref.zeta_hat,
-            h_int_hat=out[o_h : o_h + 6] if self._interacting else np.zeros(POSE),
-            u_f=agent.force_integral.u_f,
-            kappa=kappa_i,
-            pi_error=math.sqrt(deviation_sq) / agent._pi_true_norm,
-            s_norm=math.sqrt(s_sq),
-            gravity_mismatch=math.sqrt(gravity_sq),
-            pi_error_identifiable=math.sqrt(seen_sq) / agent._pi_true_identifiable_norm,
-        )
+        nv = self._nv
+        agent.tau_prev = tau = tau_pi[:nv]
         agent.pi_hat = tau_pi[nv:]
-        agent.x_hat = out[o_x : o_x + n_state]
-        agent.ref = ReferenceState(out[o_z : o_z + m], out[o_zd : o_zd + m])
-        estimate = EstimateOut(agent.x_hat, agent.ref.zeta_hat, agent.ref.zeta_hat_dot)
+        if interacting:
+            u_f = out[self._at_u_f]
+            agent.force_integral = interaction.ForceIntegralState(u_f=u_f)
+            h_int_hat = out[self._at_h_int]
+        else:
+            h_int_hat = np.zeros(POSE)
+        telemetry = Telemetry(
+            agent.x_hat,
+            ref.zeta_hat,
+            h_int_hat,
+            u_f,
+            kappa_i,
+            math.sqrt(deviation_sq) / agent._pi_true_norm,
+            math.sqrt(s_sq),
+            math.sqrt(gravity_sq),
+            math.sqrt(seen_sq) / agent._pi_true_identifiable_norm,
+        )
+        agent.x_hat = x_hat = out[self._at_x_hat]
+        agent.ref = ref = ReferenceState(out[self._at_zeta_hat], out[self._at_zeta_hat_dot])
+        estimate = EstimateOut(x_hat, ref.zeta_hat, ref.zeta_hat_dot)
         # The numpy step's screen: the squares `control` and `finish` summed and the
         # telemetry's. The joint estimate is in it through s = q_sigma_dot - q_dot and the
         # kinematics of q; its disturbance d is finite while q_dot is (d_k = d_k-1 + L e_k).

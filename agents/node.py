@@ -30,6 +30,7 @@ import numpy as np
 
 from agents.controller import POSE, Agent, EstimateOut
 from coop.core.errors import CoopError, SchemaError
+from coop.core.stats import LogHistogram
 from coop.wire import keys
 from coop.wire.impairments import FIRST_STEP, NO_IMPAIRMENTS, HeldLink, ImpairmentConfig, held_link
 from coop.wire.messages import (
@@ -42,6 +43,8 @@ from coop.wire.messages import (
     drop_counts,
 )
 from coop.wire.transport import Transport
+
+_ABSENT = object()  # a joining robot's placeholder for an absent neighbour's estimate
 
 
 class AgentHeldOut(CoopError):
@@ -85,19 +88,22 @@ class AgentNode:
             j: held_link(impairments, "estimate", seed, self.id, j) for j in self.neighbours
         }
         self._sensing_queue: deque[Sensing] = deque()
-        self.step_us: list[float] = []
+        self.step_us = LogHistogram()  # [us] each step's controller time, in fixed memory
         self.k = -1  # the last step taken
         # Joining a running team (agents.process, rejoin): no priors; the first step not held
         # for this robot re-initialises the controller from the neighbours' newest estimates.
         self._joining = joining
         self._joined_links = False
+        # Joining: the neighbours the newest Sensing says are held or silent (lost too, or
+        # rejoining themselves): no estimate of theirs is waited for (has_priors, poll).
+        self._absent: set[int] = set()
         # The step of the next Sensing: the server sends every step in order (joining: from
         # whichever comes first).
         self._sensing_next: int | None = None if joining else 0
 
     @property
     def steps_done(self) -> int:
-        return len(self.step_us)
+        return self.step_us.count
 
     def announce(self) -> None:
         """Publish the priors as Estimate(-1) (before step 0; idempotent)."""
@@ -105,11 +111,33 @@ class AgentNode:
             self._publish_estimate(-1, self.agent.estimate())
 
     def has_priors(self) -> bool:
-        """Whether every neighbour's Estimate(-1) has arrived (joining: any estimate)."""
+        """Whether every neighbour's Estimate(-1) has arrived (joining: any estimate of every
+        neighbour the server does not hold, and of one at least)."""
         self._receive()
         if self._joining:
-            return all(link.received() for link in self.links.values())
+            return self._can_join()
         return all(link.ready(0) for link in self.links.values())
+
+    def _can_join(self) -> bool:
+        """Joining: whether an estimate of each neighbour has arrived, or the server says it
+        is absent (held, silent), and at least one estimate to start from has."""
+        received = {j for j, link in self.links.items() if link.received()}
+        return bool(received) and all(j in received or j in self._absent for j in self.links)
+
+    def _join_links(self, sensing: Sensing) -> bool:
+        """Joining, at the first step that counts this robot: each link starts at the oldest
+        estimate that has arrived; a neighbour absent at this step (held: lost too, or not yet
+        back; silent: back from this step too) starts at a placeholder of step k - 1, for
+        which this robot uses its own estimate until the neighbour's first (its edge adds
+        nothing meanwhile). False, and nothing joined, while an estimate is still awaited."""
+        self._absent = {int(j) for j in sensing.held} | {int(j) for j in sensing.silent}
+        if not self._can_join():
+            return False
+        for link in self.links.values():
+            if not link.received():
+                link.offer(sensing.step - 1, _ABSENT)
+            link.join()
+        return True
 
     def _publish_estimate(self, k: int, e: EstimateOut) -> None:
         msg = Estimate(
@@ -122,9 +150,13 @@ class AgentNode:
         (self.dropped) the rest: it never reaches the controller."""
         for payload in self._sensing.drain():
             try:
-                self._sensing_queue.append(self._usable_sensing(payload))
+                sensing = self._usable_sensing(payload)
             except SchemaError as exc:
                 self.dropped[exc.reason] += 1
+                continue
+            self._sensing_queue.append(sensing)
+            if self._joining:
+                self._absent = {int(j) for j in sensing.held} | {int(j) for j in sensing.silent}
         for j, inbox in self._estimates.items():
             for payload in inbox.drain():
                 try:
@@ -187,8 +219,8 @@ class AgentNode:
                     self._sensing_queue.popleft()
                     continue
                 if not self._joined_links:
-                    for link in self.links.values():
-                        link.join()
+                    if not self._join_links(sensing):
+                        break
                     self._joined_links = True
             for j in sensing.silent:  # no Command(k - 1) of j was used: nor its Estimate(k - 1)
                 if int(j) in self.links:
@@ -196,24 +228,28 @@ class AgentNode:
             if not all(link.ready(k) for link in self.links.values()):
                 break
             self._sensing_queue.popleft()
-            neighbours = []
+            got: list[EstimateOut | None] = []  # None: absent since this robot joined
             used = np.empty(len(self.neighbours))
             dropped = np.empty(len(self.neighbours))
             for n, j in enumerate(self.neighbours):
                 link = self.links[j]
                 used[n], e = link.use(k)
                 dropped[n] = link.stats.dropped
-                neighbours.append(EstimateOut(e.x_hat, e.zeta_hat, e.zeta_hat_dot))
-            if rejoining:
-                self.agent.rejoin(sensing.q, sensing.q_dot, neighbours)
+                absent = e is _ABSENT
+                got.append(None if absent else EstimateOut(e.x_hat, e.zeta_hat, e.zeta_hat_dot))
+            if rejoining:  # from the neighbours present only
+                self.agent.rejoin(sensing.q, sensing.q_dot, [e for e in got if e is not None])
                 self._joining = False
+            neighbours = [e for e in got if e is not None]
+            if len(neighbours) < len(got):
+                own = self.agent.estimate()
+                neighbours = [own if e is None else e for e in got]
             self.k = k
             t0 = time.perf_counter()
             tau, estimate, tel = self.agent.step(
                 k, sensing.q, sensing.q_dot, sensing.wrench, neighbours
             )
-            self.step_us.append((time.perf_counter() - t0) * 1e6)
-            self._publish_estimate(k, estimate)
+            self.step_us.add((time.perf_counter() - t0) * 1e6)
             cmd = Command(
                 sender=self.id,
                 step=k,
@@ -230,20 +266,23 @@ class AgentNode:
                 estimate_step=used,
                 estimate_dropped=dropped,
             )
+            # The command first: the server waits for it to step the physics, while the
+            # neighbours need the estimate only after the next sensing (the critical path).
             self.transport.publish(self._command_key, cmd.encode())
+            self._publish_estimate(k, estimate)
             done += 1
         return done
 
     def final(self) -> Final:
         """The end-of-run report: state bytes, counters, step times, each link's statistics."""
-        us = np.asarray(self.step_us) if self.step_us else np.zeros(1)
+        us, ran = self.step_us, self.steps_done > 0
         stats = [self.links[j].stats.as_array() for j in self.neighbours]
         return Final(
             sender=self.id,
             step=self.steps_done - 1,
             state=self.agent.state_bytes(),
-            step_us_median=float(np.median(us)),
-            step_us_p99=float(np.percentile(us, 99)),
+            step_us_median=us.median() if ran else 0.0,  # to 0.23 % (coop.core.stats)
+            step_us_p99=us.percentile(99) if ran else 0.0,
             link_stats=np.concatenate(stats) if stats else np.zeros(0),
             dropped=drop_counts(self.dropped),
         )

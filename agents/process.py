@@ -1,14 +1,16 @@
 """The agent process: a thin shell that moves messages between Zenoh and one robot's controller.
 
-Lifecycle: open the session, subscribe (own sensing, each neighbour's estimate, the control
-key, the server's liveliness), declare this agent's liveliness token, then keep publishing the
-priors (Estimate(-1)) until every neighbour's priors have arrived, and `Ready` until the first
-sensing arrives. Then step whenever the inbox allows (agents.node.AgentNode). The run ends on the
-server's `finish` (reply with `Final`), its `abort`, the loss of its liveliness token, or no
-message from it for `server_timeout` seconds (a hung server keeps its token for Zenoh's 10 s
-lease). An agent that has waited HEARTBEAT_PERIOD for its next step (for a neighbour, or the
-server) re-sends `Ready` with its last step as a heartbeat: in wall-clock mode the server then
-tells the hung agent (silent) from the ones waiting for it (physics_server.team).
+Lifecycle: open the session, declare this process's liveliness token (its own incarnation:
+coop.wire.keys), subscribe to the control key and the server's liveliness, build the controller
+(the slow part), subscribe to its own sensing and each neighbour's estimate, then keep
+publishing the priors (Estimate(-1)) until every neighbour's priors have arrived, and `Ready`
+until the first sensing arrives. Then step whenever the inbox allows (agents.node.AgentNode).
+The run ends on the server's `finish` (reply with `Final`), its `abort`, the loss of its
+liveliness token, or no message from it for `server_timeout` seconds (a hung server keeps its
+token for Zenoh's 10 s lease). An agent that has waited HEARTBEAT_PERIOD for its next step (for
+a neighbour, or the server) re-sends `Ready` with its last step as a heartbeat: in wall-clock
+mode the server then tells the hung agent (silent) from the ones waiting for it
+(physics_server.team).
 
 A step that fails (an exception, a non-finite torque or estimate) is reported to the server on
 the fault key, naming the step and the error, and ends this process (exit 1).
@@ -32,7 +34,7 @@ from coop.core.errors import CoopError, LockstepTimeout, SchemaError
 from coop.wire import keys
 from coop.wire.impairments import NO_IMPAIRMENTS, ImpairmentConfig
 from coop.wire.messages import SERVER_ID, Control, Ready
-from coop.wire.zenoh_transport import ZenohSettings, ZenohTransport
+from coop.wire.zenoh_transport import ZenohSettings, ZenohTransport, router_lost
 
 HANDSHAKE_PERIOD = 0.05  # [s] priors and Ready are re-sent this often until the run starts
 HEARTBEAT_PERIOD = 0.25  # [s] a running agent waiting this long for a step says it is alive
@@ -63,12 +65,13 @@ def run_agent(
     and `seed` decide what its incoming links let it use (the run's; coop.wire.impairments).
     `fail_at_step` (fault drills and tests) makes the controller raise at that step."""
     agent_id = config.agent_id
-    agent = Agent(config)
-    if fail_at_step is not None:
-        agent.step = _failing_at(agent.step, fail_at_step)  # type: ignore[method-assign]
     transport = ZenohTransport(settings)
     try:
-        node = AgentNode(agent, transport, run, impairments, seed, joining=rejoin)
+        # The token first, before the controller's start-up (the model, the gain schedule:
+        # the slow part): a process killed during it is then named by the server at once
+        # ("died before the run started"), not left to its start timeout.
+        transport.declare_alive(keys.liveliness_key(run, agent_id, keys.new_incarnation()))
+        # The server's token and word too: a server that ends meanwhile is not missed.
         control = transport.subscribe(keys.control_key(run))
         server = {"alive": False, "lost": False}
 
@@ -77,7 +80,10 @@ def run_agent(
             server["lost"] = server["lost"] or not alive
 
         transport.watch_liveliness(keys.liveliness_key(run, SERVER_ID), on_server)
-        transport.declare_alive(keys.liveliness_key(run, agent_id))
+        agent = Agent(config)
+        if fail_at_step is not None:
+            agent.step = _failing_at(agent.step, fail_at_step)  # type: ignore[method-assign]
+        node = AgentNode(agent, transport, run, impairments, seed, joining=rejoin)
         command_key = keys.command_key(run, agent_id)
         transport.publisher(keys.fault_key(run, agent_id))  # declared early: ready when needed
         ready = Ready(sender=agent_id, step=-1).encode()
@@ -126,6 +132,8 @@ def run_agent(
                 transport.publish(ready_key, Ready(sender=agent_id, step=node.k).encode())
                 last_beat = now
             if server["lost"]:
+                if router_lost(transport, settings):
+                    return AgentOutcome(node.steps_done, "lost the Zenoh router")
                 return AgentOutcome(node.steps_done, "the physics server went away")
             if started and now - last_heard > server_timeout:
                 raise LockstepTimeout(

@@ -21,7 +21,7 @@ record are computed and written a block of steps at a time (physics_server.metri
 at most BLOCK_STEPS steps, or when the record is due), with array operations over the block,
 while the code and data are in the caches, and after the next Sensing is out, while the agents
 compute (in a distributed run the lockstep does not wait for it); the wall times (step,
-Sensing(k) -> Command(k) per robot) go to fixed-size histograms (physics_server.stats.
+Sensing(k) -> Command(k) per robot) go to fixed-size histograms (coop.core.stats.
 LogHistogram). Nothing the node keeps grows with the run (unless `keep_series`).
 """
 
@@ -36,13 +36,13 @@ import numpy as np
 from agents.controller import POSE
 from coop.core.errors import LockstepTimeout, SchemaError
 from coop.core.robots import get_robot_type
+from coop.core.stats import LogHistogram
 from coop.wire import keys
 from coop.wire.impairments import LinkStats, held_link
 from coop.wire.messages import DROP_REASONS, SERVER_ID, Command, Final, Sensing, check_sizes
 from coop.wire.transport import Transport
 from physics_server.core import PhysicsCore
 from physics_server.metrics import BLOCK_STEPS, MetricsRecorder, StepBlock
-from physics_server.stats import LogHistogram
 
 if TYPE_CHECKING:
     from coop.scenario.scenarios import Scenario
@@ -63,10 +63,11 @@ class StepSink(Protocol):
 class ServerNode:
     """The server's message logic: sensing out, commands in, physics stepped in lockstep.
     `keep_series`: the metrics also keep every step's errors in memory (MetricsRecorder; for
-    tests and short runs: the memory then grows with the run, ~2.2 kB a step at N = 16)."""
+    tests that look at them: the memory then grows with the run, ~2.2 kB a step at N = 16);
+    off by default, as the summary and the record do not need them."""
 
     def __init__(
-        self, scenario: Scenario, transport: Transport, run: str, keep_series: bool = True
+        self, scenario: Scenario, transport: Transport, run: str, keep_series: bool = False
     ) -> None:
         self.scenario = scenario
         self.core = PhysicsCore(scenario)

@@ -23,7 +23,7 @@ from coop.scenario.scenarios import Scenario
 from coop.wire import keys
 from coop.wire.messages import SERVER_ID, Control, Final
 from coop.wire.transport import Inbox
-from coop.wire.zenoh_transport import ZenohSettings, ZenohTransport
+from coop.wire.zenoh_transport import ZenohSettings, ZenohTransport, router_lost
 from physics_server.node import ServerNode, StepSink
 from physics_server.pacer import Pacer
 from physics_server.summary import finish_summary
@@ -65,27 +65,35 @@ def run_server(
         finals = {i: transport.subscribe(keys.final_key(run, i)) for i in ids}
         team = Team(transport, node, run, on_agent_loss, hold_steps)
         transport.watch_liveliness(keys.liveliness_key(run, "*"), team.on_liveliness)
-        transport.declare_alive(keys.liveliness_key(run, SERVER_ID))
+        transport.declare_alive(keys.liveliness_key(run, SERVER_ID, keys.new_incarnation()))
         for i in ids:
             transport.publisher(keys.sensing_key(run, i))
         pacer = Pacer(scenario.options.dt, realtime)
         steps = node.steps
         error = None
         t0 = time.perf_counter()
+        holds_seen = 0
         try:
             _start_barrier(transport, node, team, startup_timeout)
             t0 = time.perf_counter()
+            if progress is not None:  # started: the launcher hears it now, not at step 100
+                progress(0, steps)
             while node.k < steps:
                 if on_agent_loss == "hold":
                     team.admit_rejoined()
                 node.publish_sensing()
                 ended_late = _await_commands(transport, node, team, pacer, deadline)
+                if len(team.holds) > holds_seen:  # new losses: all of them, with the router?
+                    holds_seen = len(team.holds)
+                    _check_router(transport, settings, node.k)
                 team.check_holds()
                 pacer.next_step(node.k, ended_late)
                 if progress is not None and (node.k % 100 == 0 or node.k == steps):
                     progress(node.k, steps)
         except CoopError as exc:
             error = str(exc)
+            if router_lost(transport, settings) and "Zenoh router" not in error:
+                error = _router_message(settings, node.k, error)
         wall = time.perf_counter() - t0
         agent_finals = None
         if error is None and node.held:
@@ -116,6 +124,15 @@ def run_server(
         return ServerResult(summary=summary, error=error, node=node)
     finally:
         transport.close()
+
+
+def _router_message(settings: ZenohSettings, k: int, why: str) -> str:
+    return f"lost the Zenoh router ({', '.join(settings.connect)}) at step {k}: {why}"
+
+
+def _check_router(transport: ZenohTransport, settings: ZenohSettings, k: int) -> None:
+    if router_lost(transport, settings):
+        raise CoopError(_router_message(settings, k, "every agent looks lost with it"))
 
 
 def _await_commands(

@@ -46,6 +46,9 @@ def finish_summary(
     server.flush()  # the metrics of the last steps, and the record's last chunk
     scenario = server.scenario
     summary = base_summary(scenario, server.k, wall)
+    failure = getattr(server.recorder, "failure", None)  # a StepRecorder's failed write
+    if failure is not None:
+        summary["record_error"] = str(failure)
     if server.k == 0:  # ended before its first step: nothing was measured
         summary["state_hash"] = None
         return summary

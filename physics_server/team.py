@@ -11,6 +11,13 @@ deadline (hung). The policy `on_agent_loss` decides:
   robot back: when it is alive and has said Ready, the server waits for it again from the next
   step. A robot held for more than `hold_steps` steps ends the run as under "abort".
 
+Liveliness is per process: each process declares a token of its own incarnation
+(coop.wire.keys.liveliness_key). The server counts one incarnation per agent, the first it saw
+(the start) or the one it admitted (a rejoin); only that one's token vanishing is a loss. A lost
+incarnation is retired, so the late lease lapse of a stopped process (Zenoh keeps a hung
+process's token for its 10 s lease) never holds the healthy process that replaced it, and a
+rejoin is admitted only with a token of a new incarnation.
+
 No IO of its own: it reads the ready and fault keys through a coop.wire Transport (the
 in-memory one in tests) and is told of liveliness changes (`on_liveliness`) by the shell.
 """
@@ -66,7 +73,10 @@ class Team:
         self.node = node
         self.on_agent_loss = on_agent_loss
         self.hold_steps = hold_steps
-        self.alive: dict[int, bool] = {}
+        self.alive: dict[int, bool] = {}  # whether the incarnation counted for each is alive
+        self.incarnation: dict[int, str] = {}  # the process counted for each agent
+        self._tokens: dict[int, list[str]] = {}  # alive incarnations per agent, oldest first
+        self._retired: dict[int, set[str]] = {}  # incarnations lost (held, then replaced)
         self._lost: list[int] = []
         self._readies = {i: transport.subscribe(keys.ready_key(run, i)) for i in node.ids}
         self._faults = {i: transport.subscribe(keys.fault_key(run, i)) for i in node.ids}
@@ -74,13 +84,28 @@ class Team:
         self._ready: set[int] = set()  # agents whose Ready (step -1) came, not yet taken
 
     def on_liveliness(self, key: str, is_alive: bool) -> None:
-        """A liveliness token of the run appeared (`is_alive`) or vanished."""
-        agent_id = int(key.rsplit("/", 1)[1])
-        if agent_id == SERVER_ID:
+        """A liveliness token of the run appeared (`is_alive`) or vanished. Only the counted
+        incarnation's vanishing loses its agent (module docstring)."""
+        parsed = keys.liveliness_owner(key)
+        if parsed is None or parsed[0] == SERVER_ID:
             return
-        if self.alive.get(agent_id) and not is_alive:
-            self._lost.append(agent_id)
-        self.alive[agent_id] = is_alive
+        agent_id, incarnation = parsed
+        tokens = self._tokens.setdefault(agent_id, [])
+        if is_alive:
+            if incarnation not in tokens:
+                tokens.append(incarnation)
+            self.incarnation.setdefault(agent_id, incarnation)
+        elif incarnation in tokens:
+            tokens.remove(incarnation)
+            if self.incarnation.get(agent_id) == incarnation:
+                self._lost.append(agent_id)
+        self.alive[agent_id] = self.incarnation.get(agent_id) in tokens
+
+    def _newcomer(self, agent: int) -> str | None:
+        """The newest alive incarnation of `agent` that was never lost (a rejoiner), if any."""
+        retired = self._retired.get(agent, set())
+        fresh = [t for t in self._tokens.get(agent, []) if t not in retired]
+        return fresh[-1] if fresh else None
 
     def lose_faulted(self) -> None:
         """Every agent newly lost (faults()) is lost by the policy; heartbeats are noted."""
@@ -147,6 +172,9 @@ class Team:
         if not node.can_hold(agent):
             raise AgentLost(f"{reason}; it never sent a torque to hold")
         node.held.add(agent)
+        if agent in self.incarnation:  # that process no longer counts, whatever it does
+            self._retired.setdefault(agent, set()).add(self.incarnation[agent])
+            self.alive[agent] = False
         self.holds.append(_Hold(agent, node.k, reason))
         print(
             f"server: {reason}: holding its last torque for up to {self.hold_steps} steps",
@@ -155,9 +183,13 @@ class Team:
         )
 
     def admit_rejoined(self) -> None:
-        """A held agent that is alive again and has said Ready counts again from this step."""
+        """A held agent that has said Ready, with the token of a new incarnation alive, counts
+        again from this step (that incarnation from now on)."""
         for i in self.ready_senders():
-            if i in self.node.held and self.alive.get(i):
+            newcomer = self._newcomer(i)
+            if i in self.node.held and newcomer is not None:
+                self.incarnation[i] = newcomer
+                self.alive[i] = True
                 self.node.held.discard(i)
                 self.node.last_heard[i] = time.perf_counter()
                 hold = next(h for h in reversed(self.holds) if h.agent == i)

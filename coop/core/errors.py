@@ -58,5 +58,13 @@ class RecordError(CoopError):
     exit_code = 2
 
 
+class RecordWriteError(RecordError):
+    """The run directory could not be written to while the run went (a full disk, no
+    permission, a read-only file system): the run ends there, the message naming the file, the
+    reason and the step; the record keeps every step before it (exit code 1: a failed run)."""
+
+    exit_code = 1
+
+
 class RenderError(CoopError):
     """Offscreen rendering or video encoding is not available or failed."""

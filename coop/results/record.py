@@ -49,7 +49,7 @@ from typing import TYPE_CHECKING, Any, BinaryIO
 import msgpack
 import numpy as np
 
-from coop.core.errors import RecordError
+from coop.core.errors import RecordError, RecordWriteError
 
 if TYPE_CHECKING:  # annotations only (the server loads this module to record)
     from coop.scenario.scenarios import Scenario
@@ -220,7 +220,12 @@ class StepRecorder:
     step's Commands: an existing record is refused then), asks `due` after every step whether
     its pending steps should be written (every `block_steps` steps or `flush_interval`
     seconds of wall time), and `write`s them as one chunk. Use as a context manager, or call
-    `close`. The recorder keeps nothing but its file: the record is on disk."""
+    `close`. The recorder keeps nothing but its file: the record is on disk.
+
+    A write that fails (a full disk, ENOSPC; EACCES, EROFS, EIO) raises RecordWriteError
+    naming the file, the reason and the step, once: the file is cut back to its last complete
+    frame (which frees what the torn one took, for the summary), every step before is in it,
+    and the recorder is `failure` from then on (later writes and close do nothing)."""
 
     def __init__(
         self,
@@ -235,7 +240,9 @@ class StepRecorder:
         self.fsync_interval = fsync_interval
         self.header: RecordHeader | None = None
         self.steps = 0  # steps written to the file
+        self.failure: RecordWriteError | None = None  # the write that failed, if one did
         self._file: BinaryIO | None = None
+        self._end = 0  # [bytes] where the last complete frame ends
         self._t_flush = 0.0
         self._t_fsync = 0.0
 
@@ -247,14 +254,16 @@ class StepRecorder:
             raise RecordError(f"{self.path}: begin() twice")
         self.header = header_for(scenario, commands)
         try:
-            self._file = open(self.path, "xb")  # noqa: SIM115 (kept open for the whole run)
+            # unbuffered: each frame is one write, so a failed one is known at once and
+            # nothing is left in a buffer to fail again at close
+            self._file = open(self.path, "xb", buffering=0)  # noqa: SIM115 (open for the run)
         except FileExistsError:
             raise RecordError(f"{self.path} exists: a record is never overwritten") from None
         except OSError as exc:
-            raise RecordError(f"cannot create {self.path}: {exc.strerror}") from None
-        self._file.write(MAGIC + _frame(msgpack.packb(self.header.to_msg(), use_bin_type=True)))
+            raise self._failed(exc, 0) from None
+        self._append(MAGIC + _frame(msgpack.packb(self.header.to_msg(), use_bin_type=True)), 0)
         self._lost_before = np.zeros(len(self.header.links), np.int64)  # cumulative, per link
-        self._sync(force=True)
+        self._sync(0, force=True)
 
     def due(self, pending: int) -> bool:
         """Whether `pending` steps not yet written should be written now."""
@@ -264,6 +273,8 @@ class StepRecorder:
 
     def write(self, block: StepBlock) -> None:
         """Append the steps of `block` as one chunk and hand it to the OS."""
+        if self.failure is not None:  # the run is ending on it: nothing more is written
+            return
         if self._file is None:
             raise RecordError(
                 f"{self.path}: write() " + ("after close()" if self.header else "before begin()")
@@ -273,30 +284,70 @@ class StepRecorder:
         header = self.header
         assert header is not None  # set with the file
         fields = _chunk_fields(header, block, self._lost_before)
-        if block.estimate_dropped is not None:
-            self._lost_before = block.estimate_dropped[-1].astype(np.int64)
-        chunk: dict[str, int | bytes] = {"k0": int(block.k[0]), "n": block.n}
+        k0 = int(block.k[0])
+        chunk: dict[str, int | bytes] = {"k0": k0, "n": block.n}
         for f in header.fields:
             chunk[f.name] = np.ascontiguousarray(fields[f.name], f.dtype).tobytes()
-        self._file.write(_frame(msgpack.packb(chunk, use_bin_type=True)))
+        self._append(_frame(msgpack.packb(chunk, use_bin_type=True)), k0)
+        if block.estimate_dropped is not None:
+            self._lost_before = block.estimate_dropped[-1].astype(np.int64)
         self.steps += block.n
-        self._sync()
+        self._sync(k0)
 
-    def _sync(self, force: bool = False) -> None:
+    def _append(self, data: bytes, step: int) -> None:
+        """Write `data` (whole frames) at the end; a short write goes on where it stopped."""
+        assert self._file is not None
+        view = memoryview(data)
+        try:
+            while view:
+                written = self._file.write(view)
+                if not written:  # a raw write of 0 bytes: nothing more fits
+                    raise OSError(28, os.strerror(28))  # ENOSPC
+                view = view[written:]
+        except OSError as exc:
+            raise self._failed(exc, step) from None
+        self._end += len(data)
+
+    def _sync(self, step: int, force: bool = False) -> None:
         if self._file is None:  # closed (or never opened): nothing to hand to the OS
             return
-        self._file.flush()
         now = time.monotonic()
         self._t_flush = now
         if force or now - self._t_fsync >= self.fsync_interval:
-            os.fsync(self._file.fileno())
+            try:
+                os.fsync(self._file.fileno())
+            except OSError as exc:
+                raise self._failed(exc, step) from None
             self._t_fsync = now
+
+    def _failed(self, exc: OSError, step: int) -> RecordWriteError:
+        """Stop recording at `step` (its chunk could not be written): cut the file back to its
+        last complete frame, close it, and the error to raise (kept as `failure`)."""
+        if self._file is not None:
+            try:
+                self._file.truncate(self._end)
+            except OSError:
+                pass  # the reader stops at the torn frame anyway
+            try:
+                self._file.close()
+            except OSError:
+                pass
+            self._file = None
+        held = f"the record holds steps 0-{self.steps - 1}" if self.steps else "no step recorded"
+        self.failure = RecordWriteError(
+            f"cannot write {self.path}: {exc.strerror or exc} at step {step}; {held}"
+        )
+        return self.failure
 
     def close(self) -> None:
         if self._file is None:
             return
-        self._sync(force=True)
-        self._file.close()
+        self._sync(self.steps, force=True)
+        assert self._file is not None  # _sync raises after closing it
+        try:
+            self._file.close()
+        except OSError as exc:
+            raise self._failed(exc, self.steps) from None
         self._file = None
 
     def __enter__(self) -> StepRecorder:

@@ -14,6 +14,7 @@ Default location: runs/<UTC time>-<scenario>-<command>/ under the current direct
 from __future__ import annotations
 
 import json
+import os
 import platform
 import shutil
 import subprocess
@@ -27,7 +28,7 @@ import numpy as np
 import yaml
 
 from coop.core.config import validated
-from coop.core.errors import RecordError
+from coop.core.errors import RecordError, RecordWriteError
 from coop.results.record import PER_ROBOT, RECORD_FILE, RecordHeader, read_record
 from coop.scenario.files import parse_yaml
 from coop.scenario.scenarios import Scenario, ScenarioOptions
@@ -127,7 +128,10 @@ def create_run_dir(path: Path, options: ScenarioOptions, command: str) -> Path:
             + "\n"
         )
     except OSError as exc:
-        raise RecordError(f"cannot write the run directory {path}: {exc}") from None
+        raise RecordError(
+            f"cannot write the run directory {path}: {exc.strerror or exc}"
+            + (f" ({exc.filename})" if exc.filename else "")
+        ) from None
     return path
 
 
@@ -154,8 +158,17 @@ def read_config(path: Path) -> ScenarioOptions:
 
 
 def write_summary(path: Path, summary: dict) -> Path:
+    """Write `summary` as the run directory's summary.json: whole or not at all (through a
+    temporary file; on a full disk no torn summary is left for load_run to choke on).
+    RecordWriteError if it cannot be written."""
     out = Path(path) / SUMMARY_FILE
-    out.write_text(json.dumps(summary, indent=2) + "\n")
+    part = out.with_name(SUMMARY_FILE + ".part")
+    try:
+        part.write_text(json.dumps(summary, indent=2) + "\n")
+        os.replace(part, out)
+    except OSError as exc:
+        part.unlink(missing_ok=True)
+        raise RecordWriteError(f"cannot write {out}: {exc.strerror or exc}") from None
     return out
 
 

@@ -5,7 +5,8 @@
 - load(): one distributed case-2 run watched from the launching process (`coop bench load`,
   `coop bench soak`): steps done against steps expected, every process's resident memory
   sampled from /proc about once a second (peak, early against end, the slope over the second
-  half) and the lockstep step time per wall-clock window (its drift: last window against first).
+  half [MB/min]) and the lockstep step time per wall-clock window (its drift: last window
+  against first); with `wall`, stopped after that much wall time (a soak of a set length).
 
 The statistics (window medians, slopes, the memory figures) are pure functions of the samples,
 below the IO. Memory is in MB = 2**20 bytes, as /proc reports it (kB = 1024 bytes).
@@ -18,7 +19,7 @@ import platform
 import tempfile
 import threading
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,7 +35,6 @@ from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, build_scenari
 SAMPLE_INTERVAL = 1.0  # [s] wall time between memory samples
 STEP_WINDOW = 30.0  # [s] wall time per step-time window
 EARLY_FRACTION = 0.1  # the "early" memory figure is the first sample past this share of steps
-FLOAT_LIST_BYTES = 32  # [B] per entry of a list of Python floats: 8 pointer + 24 float object
 MB = 1024  # [kB]
 
 
@@ -70,6 +70,60 @@ def machine() -> dict[str, object]:
         "load_average_1_5_15": [round(x, 2) for x in os.getloadavg()],
         "python": platform.python_version(),
     }
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time of process `pid` so far [s] (/proc/<pid>/stat), None once gone."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = stat.rsplit(")", 1)[1].split()  # after the command name: field 3 (state) on
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@dataclass
+class CpuPerStep:
+    """The CPU time each process of a distributed run spends per lockstep step: read from /proc
+    at the server's progress reports (every 100 steps), between the first report after the
+    start and the last before the end, so the start-up (imports, compiling) is left out."""
+
+    pids: dict[str, int] = field(default_factory=dict)
+    first: tuple[int, dict[str, float]] | None = None
+    last: tuple[int, dict[str, float]] | None = None
+
+    def watch(self, pids: dict[str, int]) -> None:
+        self.pids = dict(pids)
+
+    def progress(self, k: int, steps: int) -> None:
+        if k <= 0 or k >= steps or not self.pids:
+            return  # the start barrier's report, or the last one (processes may be exiting)
+        cpu = {name: cpu_seconds(pid) for name, pid in self.pids.items()}
+        sample = (k, {name: s for name, s in cpu.items() if s is not None})
+        if self.first is None:
+            self.first = sample
+        else:
+            self.last = sample
+
+    def figures(self, cores: int) -> dict[str, float] | None:
+        """CPU [us] per step of the server, the agents' median and max, all processes together,
+        and the steps/s that total allows on `cores` cores (None: fewer than two reports)."""
+        if self.first is None or self.last is None or self.last[0] <= self.first[0]:
+            return None
+        (k0, cpu0), (k1, cpu1) = self.first, self.last
+        per_step = {
+            name: (cpu1[name] - cpu0[name]) * 1e6 / (k1 - k0) for name in cpu1 if name in cpu0
+        }
+        agents = [us for name, us in per_step.items() if name.startswith("agent")]
+        total = sum(per_step.values())
+        return {
+            "server": per_step.get("server", float("nan")),
+            "agent_median": float(np.median(agents)) if agents else float("nan"),
+            "agent_max": max(agents, default=float("nan")),
+            "total": total,
+            "cores_bound_steps_per_s": cores * 1e6 / total if total > 0 else float("inf"),
+            "steps_timed": float(k1 - k0),
+        }
 
 
 def bench(
@@ -122,7 +176,10 @@ def bench(
         profile_named(profile)
     for opts in chosen:
         local = run_inprocess(build_scenario(opts)).summary
-        dist = run_distributed(opts, zenoh_profile=zenoh_profile)
+        cpu = CpuPerStep()
+        dist = run_distributed(
+            opts, zenoh_profile=zenoh_profile, on_children=cpu.watch, progress=cpu.progress
+        )
         result["backends"][local["backend"]] = {
             "inprocess_steps_per_s": local["steps_per_s"],
             "distributed_steps_per_s": dist["steps_per_s"],
@@ -135,6 +192,9 @@ def bench(
             "distributed_step_us_median": dist["step_us_median"],
             "distributed_step_us_p99": dist["step_us_p99"],
             "same_state_hash": local["state_hash"] == dist["state_hash"],
+            # where the distributed run's time goes: CPU per step of each process, against
+            # what the machine's cores can give (a run is CPU-bound when near that bound)
+            "distributed_cpu_us_per_step": cpu.figures(os.cpu_count() or 1),
         }
     server = server_step_us(ring_topology(agents), seconds, noise)
     result["server_step_us"] = {
@@ -253,17 +313,6 @@ def memory_figures(
     return out
 
 
-def series_bytes_per_step(arrays: Iterable[object], steps: int) -> float:
-    """Bytes per step of the arrays among `arrays` whose first axis runs over the `steps`: the
-    per-step series a process fills as it runs (np.zeros pages become resident when written)."""
-    return (
-        sum(
-            a.nbytes for a in arrays if isinstance(a, np.ndarray) and a.ndim and a.shape[0] == steps
-        )
-        / steps
-    )
-
-
 # ---- the watched run ------------------------------------------------------------------------
 
 
@@ -308,21 +357,31 @@ class MemorySampler:
         self._thread.join()
 
 
+class _WallTimeUp(Exception):
+    """load(wall=...): the watched run has had its wall time (raised in its progress report:
+    the launcher stops its processes on the way out)."""
+
+
 def load(
     options: ScenarioOptions,
     *,
     port: int | None = None,
     interval: float = SAMPLE_INTERVAL,
     window: float = STEP_WINDOW,
+    wall: float | None = None,
 ) -> dict:
     """Run `options` distributed and watch it: steps done against expected (a lost step: the
     run ended short or on an error), steps/s, the lockstep step time median per `window` of
     wall time and its drift (last window / first), the messages that were lost or held, and
-    per process the memory figures (memory_figures) with the growth its per-step series
-    explain (expected_mb_per_min: the server's metrics arrays and step-time list, an agent's
-    step-time list)."""
+    per process the memory figures (memory_figures). `wall` [s]: stop the run once that much
+    wall time has passed since it started (its first progress report, step 0), if it has not
+    ended by then: its steps so far are the run (none is lost; there is no summary, so the
+    step times are the launcher's clock on the progress reports, and no messages are counted).
+
+    expected_mb_per_min is the growth explained by what the processes keep per step: nothing
+    (the distributed server keeps no series, keep_series=False; the server's and the agents'
+    step times are fixed-size histograms, coop.core.stats), so a slope is all excess."""
     from coop.run.launcher import RunFailed, run_distributed
-    from physics_server.metrics import MetricsRecorder
 
     scenario = build_scenario(options)
     steps_expected = options.steps
@@ -330,10 +389,13 @@ def load(
     sampler = MemorySampler(interval)
 
     def progress(k: int, n: int) -> None:
-        progress_log.append((time.monotonic(), k))
+        now = time.monotonic()
+        progress_log.append((now, k))
         sampler.k = k
+        if wall is not None and now - progress_log[0][0] >= wall and k < n:
+            raise _WallTimeUp
 
-    error, logs = None, ""
+    error, logs, stopped = None, "", False
     with sampler:
         try:
             summary = run_distributed(
@@ -341,7 +403,13 @@ def load(
             )
         except RunFailed as exc:
             summary, error, logs = exc.summary or {}, str(exc), exc.logs
+        except _WallTimeUp:
+            summary, stopped = {}, True
     steps = summary.get("steps", 0)
+    if stopped:  # the run is the steps up to the stop
+        steps = steps_expected = progress_log[-1][1]
+        span = progress_log[-1][0] - progress_log[0][0]
+        summary = {"wall_s": span, "steps_per_s": steps / span if span > 0 else 0.0}
     t_block, us_block = step_times(progress_log)
     # The server's own per-step medians where its summary has them; else the launcher's clock
     # on its progress reports (every 100 steps): medians of 100-step means.
@@ -349,13 +417,10 @@ def load(
         t_block, us_block, window, t0=0.0
     )
     steps_per_s = summary.get("steps_per_s") or 0.0
-    server_bytes = (
-        series_bytes_per_step(vars(MetricsRecorder(scenario)).values(), steps_expected)
-        + FLOAT_LIST_BYTES
-    )
+    server_bytes = agent_bytes = 0  # kept per step: nothing (the docstring)
     memory = memory_figures(sampler.samples, steps_expected)
     for name, fig in memory.items():
-        per_step = server_bytes if name == "server" else FLOAT_LIST_BYTES
+        per_step = server_bytes if name == "server" else agent_bytes
         fig["expected_mb_per_min"] = per_step * steps_per_s * 60.0 / 2**20
         fig["excess_mb_per_min"] = (
             None
@@ -366,6 +431,8 @@ def load(
         "topology": scenario.topology.name,
         "agents": scenario.n,
         "seconds": options.duration,
+        "wall_limit_s": wall,
+        "stopped_at_wall_limit": stopped,
         "steps_expected": steps_expected,
         "steps": steps,
         "lost_steps": steps_expected - steps,

@@ -124,12 +124,31 @@ def _close_run_dir(run_dir: Path | None, summary: dict[str, Any] | None) -> None
 @contextmanager
 def _summary_on_fault(run_dir: Path | None, as_json: bool) -> Iterator[None]:
     """A run that ends on a fault still leaves its summary (up to the fault, with `error`) in
-    the run directory, and on stdout with --json, before the error line."""
+    the run directory where there is room, and on stdout with --json, before the error line.
+    A record that could not be written (a full disk: RecordWriteError in process, a server
+    summary's `record_error` distributed) ends in that one line, which says where the summary
+    went, without the processes' log tails; any fault's line says if its summary was not
+    written."""
+    from coop.core.errors import RecordWriteError
+
     try:
         yield
     except CoopError as exc:
         summary = getattr(exc, "summary", None)
-        _close_run_dir(run_dir, summary)
+        note = None
+        try:
+            _close_run_dir(run_dir, summary)
+        except RecordWriteError as failed:
+            note = f"summary not written ({failed})"
+        if isinstance(exc, RecordWriteError) or (summary or {}).get("record_error"):
+            if note is None and run_dir is not None and summary is not None:
+                from coop.results.rundir import SUMMARY_FILE
+
+                note = f"summary written to {run_dir / SUMMARY_FILE}"
+            if getattr(exc, "logs", ""):
+                exc.logs = ""  # type: ignore[attr-defined]  # RunFailed's: not about the disk
+        if note is not None:
+            exc.args = (f"{exc}; {note}",)  # the one line cli.py prints
         if as_json and summary is not None:
             console.echo_json(summary)
         raise
@@ -143,6 +162,8 @@ def _run_distributed_recorded(
     as_json: bool,
     server_args: tuple[str, ...] = (),
     zenoh_profile: str | None = None,
+    tls_dir: Path | None = None,
+    router: bool = False,
 ) -> dict[str, Any]:
     """run_distributed into `run_dir`; on a fault the run dir keeps the partial summary and
     --json still prints it before the error."""
@@ -156,6 +177,8 @@ def _run_distributed_recorded(
             record_dir=run_dir,
             server_args=server_args,
             zenoh_profile=zenoh_profile,
+            tls_dir=tls_dir,
+            router=router,
         )
 
 
@@ -193,10 +216,15 @@ def run(
     hold_steps: int,
     realtime: float,
     zenoh_profile: str | None = None,
+    tls_dir: Path | None = None,
+    router: bool = False,
 ) -> int:
     """`coop run`: the scenario distributed (server and one process per robot), or one point
-    of an experiment file (args.scenario ends in .yaml), in the given mode."""
+    of an experiment file (args.scenario ends in .yaml), in the given mode. `tls_dir`
+    (`--tls`): through a TLS router with certificate-keyed access control (coop.wire.tls)."""
     if _is_experiment(args.scenario):
+        if tls_dir is not None:
+            raise ConfigError("--tls runs a scenario, not an experiment file")
         return _run_experiment(
             Path(args.scenario),
             _experiment_sets(sets, args.topology, args.seconds, args.control),
@@ -212,7 +240,12 @@ def run(
 
     opts = _resolved(args.options())
     check_policy(on_agent_loss, hold_steps, realtime)  # before a run directory is made
-    check_distributed(load_topology(opts.topology), deadline)
+    topology = load_topology(opts.topology)
+    check_distributed(topology, deadline)
+    if tls_dir is not None:
+        from coop.wire.tls import check_tls_dir, run_processes
+
+        check_tls_dir(tls_dir, run_processes(topology))  # before a run directory is made
     run_dir = _open_run_dir(out, opts, "run", record, quiet=as_json)
     server_args = (
         "--on-agent-loss",
@@ -224,7 +257,7 @@ def run(
     )
     with console.progress(f"{args.scenario} distributed", opts.steps, not as_json) as progress:
         summary = _run_distributed_recorded(
-            opts, deadline, progress, run_dir, as_json, server_args, zenoh_profile
+            opts, deadline, progress, run_dir, as_json, server_args, zenoh_profile, tls_dir, router
         )
     _close_run_dir(run_dir, summary)
     console.emit(summary, as_json)
@@ -329,6 +362,7 @@ def server(
     zenoh_config: Path | None,
     zenoh_mode: str | None,
     zenoh_profile: str | None = None,
+    tls_dir: Path | None = None,
     on_agent_loss: str,
     hold_steps: int,
     realtime: float,
@@ -343,12 +377,14 @@ def server(
     into that existing directory. `jsonl`: progress and result as JSON lines (the launcher's)."""
     from coop.results.rundir import resolved_options
     from coop.scenario.scenarios import build_scenario
+    from coop.wire.tls import SERVER, tls_files
     from coop.wire.zenoh_transport import server_settings, settings_from_options
     from physics_server.process import run_server
 
     opts = args.options()
+    tls = tls_files(tls_dir, SERVER) if tls_dir is not None else None
     settings = settings_from_options(
-        server_settings(port), connect, listen, zenoh_config, zenoh_mode, zenoh_profile
+        server_settings(port), connect, listen, zenoh_config, zenoh_mode, zenoh_profile, tls
     )
     if record_dir is not None and (out is not None or not record):
         raise ConfigError("--record-dir excludes --out and --no-record")
@@ -407,6 +443,7 @@ def agent(
     zenoh_config: Path | None,
     zenoh_mode: str | None,
     zenoh_profile: str | None = None,
+    tls_dir: Path | None = None,
     rejoin: bool,
     fail_at_step: int | None,
 ) -> int:
@@ -415,6 +452,7 @@ def agent(
     from agents.process import run_agent
     from coop.scenario.scenarios import agent_config, build_scenario
     from coop.scenario.topology import load_topology
+    from coop.wire.tls import agent_process, tls_files
     from coop.wire.zenoh_transport import agent_settings, settings_from_options
 
     opts = args.options()
@@ -424,6 +462,7 @@ def agent(
             f"agent id {agent_id} is not in topology '{topo.name}' "
             f"(ids: {', '.join(map(str, topo.ids))})"
         )
+    tls = tls_files(tls_dir, agent_process(agent_id)) if tls_dir is not None else None
     settings = settings_from_options(
         agent_settings(agent_id, topo.neighbours(agent_id), port),
         connect,
@@ -431,6 +470,7 @@ def agent(
         zenoh_config,
         zenoh_mode,
         zenoh_profile,
+        tls,
     )
     scenario = build_scenario(opts)
     outcome = run_agent(
@@ -456,9 +496,11 @@ def router(
     write_acl: Path | None,
     print_acl: bool,
     zenoh_profile: str | None = None,
+    tls_dir: Path | None = None,
 ) -> int:
     """`coop router`: a Zenoh router, with access control from a topology (`acl_from`), until
-    Ctrl-C."""
+    Ctrl-C. With `tls_dir` (`--tls`): TLS links only, each process authenticated by its
+    certificate, the access control keyed on the certificates' common names."""
     import time
 
     from coop.wire.zenoh_transport import (
@@ -471,10 +513,37 @@ def router(
 
     endpoints = tuple(listen or [ROUTER_LISTEN])
     extra: tuple[tuple[str, str], ...] = ()
+    tls = None
     if acl_from is None:
         if credentials is not None or write_acl is not None or print_acl:
             raise ConfigError("--credentials, --write-acl and --print-acl need --acl-from")
-    else:
+    if tls_dir is not None:
+        from coop.wire import tls as tls_names
+
+        if credentials is not None:
+            raise ConfigError(
+                "--credentials is the password path: --tls authenticates by certificate"
+            )
+        tls = tls_names.tls_files(tls_dir, tls_names.ROUTER)
+        endpoints = tls_names.tls_endpoints(endpoints)
+    if acl_from is not None and tls is not None:
+        from coop.scenario.topology import load_topology
+        from coop.wire import acl
+
+        topo = load_topology(acl_from)
+        config = acl.tls_router_config(topo, run_name, tls, endpoints)
+        if print_acl:
+            console.echo(json.dumps(config, indent=2))
+            return 0
+        if write_acl is not None:
+            write_acl.write_text(json.dumps(config, indent=2) + "\n")
+        extra = (("access_control", json.dumps(config["access_control"])),)
+        console.echo(
+            f"access control: run '{run_name}', topology '{topo.name}', TLS certificates "
+            f"{', '.join(acl.common_names(topo))} of the CA in {tls.ca}",
+            err=True,
+        )
+    elif acl_from is not None:
         from coop.scenario.topology import load_topology
         from coop.wire import acl
 
@@ -498,6 +567,7 @@ def router(
         mode="router",
         listen=endpoints,
         extra=extra,
+        tls=tls,
         profile=profile_named(zenoh_profile or DEFAULT_PROFILE),
     )
     transport = ZenohTransport(settings)
@@ -519,17 +589,37 @@ def health(
     key: str | None,
     run_name: str,
     timeout: float,
+    tls_dir: Path | None = None,
 ) -> int:
-    """`coop health`: 0 if a router answers (and the liveliness token is alive), else 1."""
+    """`coop health`: 0 if a router answers (and the liveliness token is alive), else 1.
+    `tls_dir`: over TLS, with the monitor's certificate."""
     from coop.wire.keys import liveliness_key
+    from coop.wire.tls import MONITOR, tls_files
     from coop.wire.zenoh_transport import DEFAULT_ROUTER, probe_liveliness
 
     if key is None and agent_id is not None:
         key = liveliness_key(run_name, agent_id)
     endpoints = tuple(connect or (DEFAULT_ROUTER,))
-    ok, detail = probe_liveliness(endpoints, key, timeout)
+    tls = tls_files(tls_dir, MONITOR) if tls_dir is not None else None
+    ok, detail = probe_liveliness(endpoints, key, timeout, tls)
     console.echo(("healthy: " if ok else "unhealthy: ") + detail, err=not ok)
     return 0 if ok else 1
+
+
+def certs(topology: Path, *, out: Path, hosts: Sequence[str], days: int, force: bool) -> int:
+    """`coop certs`: a CA and a key and certificate per process of `topology` into `out`
+    (coop.run.certs)."""
+    from coop.run.certs import make_certs
+    from coop.scenario.topology import load_topology
+    from coop.wire.tls import CA_CERT, processes
+
+    made = make_certs(processes(load_topology(topology)), out, hosts=hosts, days=days, force=force)
+    console.echo(
+        f"certificates in {made.directory}: CA {CA_CERT}, and for {', '.join(made.processes)} "
+        f"(keys 0600; the CA's key ca-key.pem signs more: keep it off the robots)",
+        err=True,
+    )
+    return 0
 
 
 # ---- experiments and results: sweep, plot, export, render, replay -------------------------------
@@ -755,10 +845,17 @@ def bench_load(
 
 
 def bench_soak(
-    topology: Path | None, seconds: float, *, window: float, port: int | None, as_json: bool
+    topology: Path | None,
+    seconds: float,
+    *,
+    window: float,
+    port: int | None,
+    as_json: bool,
+    wall: float | None = None,
 ) -> int:
-    """`coop bench soak`: the demo's run (default ring4) watched for a long time."""
-    return _bench_watched(topology, SOAK_TOPOLOGY, seconds, window, port, as_json)
+    """`coop bench soak`: the demo's run (default ring4) watched for a long time (`wall` [s]:
+    stopped after that much wall time)."""
+    return _bench_watched(topology, SOAK_TOPOLOGY, seconds, window, port, as_json, wall)
 
 
 def _bench_watched(
@@ -768,13 +865,15 @@ def _bench_watched(
     window: float,
     port: int | None,
     as_json: bool,
+    wall: float | None = None,
 ) -> int:
     """One case-2 run watched (coop.run.bench.load); exit code 1 on a lost step."""
     from coop.run.bench import load
     from coop.scenario.scenarios import TOPOLOGY_DIR
 
     topology = topology or TOPOLOGY_DIR / default_topology
-    result = load(ScenarioArgs("case2", topology, seconds).options(), port=port, window=window)
+    options = ScenarioArgs("case2", topology, seconds).options()
+    result = load(options, port=port, window=window, wall=wall)
     if as_json:
         console.echo_json(result)
     else:
@@ -807,8 +906,14 @@ def _print_load(result: dict[str, Any], seconds: float, window: float) -> None:
     from rich.console import Console
     from rich.table import Table
 
+    stopped = (
+        f", stopped at the {result['wall_limit_s']:g} s wall-time limit after "
+        f"{result['steps']} steps"
+        if result["stopped_at_wall_limit"]
+        else ""
+    )
     console.print_figures(
-        f"case 2 distributed, {result['topology']}, {seconds:g} s simulated",
+        f"case 2 distributed, {result['topology']}, {seconds:g} s simulated{stopped}",
         result,
         skip=("memory", "step_us_window_medians", "logs"),
     )
@@ -828,3 +933,38 @@ def _print_load(result: dict[str, Any], seconds: float, window: float) -> None:
             name, *("-" if fig[c] is None else f"{fig[c]:.3g}" for c in _MEMORY_COLUMNS.values())
         )
     Console().print(memory)
+    slopes = {n: f["slope_mb_per_min"] for n, f in result["memory"].items()}
+    agents = [v for n, v in slopes.items() if n.startswith("agent") and v is not None]
+    if slopes.get("server") is not None and agents:
+        console.echo(
+            f"RSS slope over the second half [MB/min]: server {slopes['server']:.3f}, agents "
+            f"max {max(agents):.3f} (median {sorted(agents)[len(agents) // 2]:.3f})"
+        )
+
+
+def bench_chaos(
+    faults: int,
+    *,
+    seed: int,
+    jobs: int,
+    kinds: Sequence[str] | None,
+    backend: str | None,
+    out: Path | None,
+    as_json: bool,
+) -> int:
+    """`coop bench chaos`: the drill (coop.run.chaos); exit code 1 on any failed check."""
+    from coop.run import chaos
+
+    def report(r: dict[str, Any]) -> None:
+        if not as_json:
+            verdict = "ok" if not r["failed"] else "FAILED: " + "; ".join(r["failed"])
+            console.echo(f"#{r['index']:>3} {r['label']:<40} {r['wall_s']:>6.1f} s  {verdict}")
+
+    result = chaos.drill(
+        faults, seed, jobs, tuple(kinds or chaos.KINDS), out, backend, report=report
+    )
+    if as_json:
+        console.echo(json.dumps(result, indent=2))
+    else:
+        console.echo(chaos.table(result))
+    return 0 if not result["failures"] else 1

@@ -123,6 +123,15 @@ def print_bench(result: Mapping[str, Any]) -> None:
     for backend, figures in result["backends"].items():
         table.add_row(backend, *(_figure(figures[key]) for key, _ in _BENCH_COLUMNS))
     console.print(table)
+    for backend, figures in result["backends"].items():
+        cpu = figures.get("distributed_cpu_us_per_step")
+        if cpu:
+            console.print(
+                f"{backend}, distributed, CPU per step: server {cpu['server']:.0f} us, agents "
+                f"{cpu['agent_median']:.0f} us median ({cpu['agent_max']:.0f} max), all "
+                f"{cpu['total']:.0f} us: the cores allow {cpu['cores_bound_steps_per_s']:.0f} "
+                "steps/s"
+            )
     server = result["server_step_us"]
     console.print(
         f"server's own work per step, in-process: median {server['median']:.1f} us, "

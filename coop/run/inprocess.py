@@ -34,11 +34,15 @@ def run_inprocess(
     progress: Callable[[int, int], None] | None = None,
     run: str = "local",
     recorder: StepSink | None = None,
+    keep_series: bool = False,
 ) -> RunResult:
     """Run `scenario` in this process: one ServerNode and N AgentNodes over the in-memory
-    transport, in lockstep. `recorder` (a coop.results.record.StepRecorder) gets every step."""
+    transport, in lockstep. `recorder` (a coop.results.record.StepRecorder) gets every step.
+    `keep_series`: the result's `metrics` also hold every step's errors (MetricsRecorder; for
+    tests that look at them); without, the run's memory does not grow with its length and the
+    summary is the same, bit for bit (the record has the series on disk)."""
     transport = InMemoryTransport()
-    server = ServerNode(scenario, transport, run)
+    server = ServerNode(scenario, transport, run, keep_series=keep_series)
     server.recorder = recorder
     nodes = [
         AgentNode(

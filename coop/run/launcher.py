@@ -28,6 +28,9 @@ Watching. Between the server's reports the launcher looks at its children every 
   a silent server after their 5 s `--server-timeout`), or that is silent for longer than the
   step deadline, its final-state collection and a margin while stopped or without agents, is
   hung: the process group is killed and the run ends naming the server and its last step.
+- the run's own Zenoh router (`router=True`, `coop run --router`) that exits ends the run at
+  once, named with how it ended and the last step reported (the server may have reported
+  first, naming the agents whose tokens vanished with the router: the router is the news).
 After the start an agent's exit is the server's to handle (its team policy: abort or hold).
 """
 
@@ -282,6 +285,8 @@ def run_distributed(
     agent_args: dict[int, Sequence[str]] | None = None,
     on_children: Callable[[dict[str, int]], None] | None = None,
     zenoh_profile: str | None = None,
+    tls_dir: Path | None = None,
+    router: bool = False,
 ) -> dict:
     """Run `options` with one OS process per robot plus the physics server; return the summary
     (the same object as the in-process run's). Raises RunFailed on any fault (ConfigError, before
@@ -291,6 +296,13 @@ def run_distributed(
     go to `coop server` as they are (e.g. the agent-loss policy), `agent_args[i]` to agent i's.
     `port`: the block's first port; None reserves a free block (free_port_block) for the run.
     `zenoh_profile`: `--zenoh-profile` of every process (None: theirs, the default).
+    `tls_dir` (`coop run --tls DIR`, coop.wire.tls): a Zenoh router with the topology's
+    certificate-keyed access control listens on tls/127.0.0.1:<port> (tls_router), and the
+    server and the agents are its clients, each with its own certificate from DIR, listening
+    nowhere.
+    `router` (`coop run --router`): the same through a plain Zenoh router on
+    tcp/127.0.0.1:<port> (plain_router). Either router is watched: its death ends the run at
+    once with one line naming it, and every process is stopped.
 
     on_started({agent_id: pid}) is called once the processes exist (tests use it to inject
     faults); on_children({"server": pid, "agent <id>": pid, ...}) then too (`coop bench load`
@@ -301,6 +313,10 @@ def run_distributed(
         from coop.wire.zenoh_transport import profile_named
 
         profile_named(zenoh_profile)  # a ConfigError naming the valid ones, before any process
+    if tls_dir is not None:
+        from coop.wire.tls import check_tls_dir, run_processes
+
+        check_tls_dir(tls_dir, run_processes(topology))  # a ConfigError naming the file
     if options.backend == "numba":
         # Compile the kernels (or load them from numba's cache) once, here, so that N agents
         # started at once do not each compile them; a backend that cannot load runs numpy.
@@ -308,7 +324,11 @@ def run_distributed(
             options = options.model_copy(update={"backend": compiled.resolve_backend("numba")})
     run = run or f"run{os.getpid()}x{secrets.token_hex(3)}"
     profile = ["--zenoh-profile", zenoh_profile] if zenoh_profile is not None else []
-    with _reserved(port, ports_needed(topology)) as first_port:
+    with (
+        _reserved(port, ports_needed(topology)) as first_port,
+        tls_router(tls_dir, options.topology, run, int(first_port), profile) as tls,
+        plain_router(router and tls_dir is None, run, int(first_port), profile) as plain,
+    ):
         return _launch(
             options,
             topology,
@@ -319,9 +339,96 @@ def run_distributed(
             on_started=on_started,
             on_children=on_children,
             record_dir=record_dir,
-            server_args=[*profile, *server_args],
-            agent_args={i: [*profile, *(agent_args or {}).get(i, ())] for i in topology.ids},
+            server_args=[*profile, *tls.args, *plain.args, *server_args],
+            agent_args={
+                i: [*profile, *tls.args, *plain.args, *(agent_args or {}).get(i, ())]
+                for i in topology.ids
+            },
+            router=plain.child or tls.child,
         )
+
+
+@dataclass
+class RouterChild:
+    """A run's own Zenoh router (plain_router): the options that make a server or an agent
+    its client, and its process (None: no router)."""
+
+    args: list[str]
+    child: Child | None = None
+
+
+@contextmanager
+def plain_router(
+    wanted: bool, run: str, port: int, extra: Sequence[str] = ()
+) -> Iterator[RouterChild]:
+    """With `wanted`: `coop router` on tcp/127.0.0.1:`port` (_router), and the options that make
+    a server or an agent its client; without, nothing and no options."""
+    if not wanted:
+        yield RouterChild([])
+        return
+    with _router("the Zenoh router", f"tcp/127.0.0.1:{port}", ["router"], [], run, extra) as r:
+        yield r
+
+
+@contextmanager
+def tls_router(
+    tls_dir: Path | None, topology: str, run: str, port: int, extra: Sequence[str] = ()
+) -> Iterator[RouterChild]:
+    """With `tls_dir`: `coop router --tls DIR --acl-from TOPOLOGY --run RUN` on
+    tls/127.0.0.1:`port` (_router), and the options that make a server or an agent its TLS
+    client; without, nothing and no options."""
+    if tls_dir is None:
+        yield RouterChild([])
+        return
+    tls = str(Path(tls_dir).resolve())
+    argv = ["router", "--tls", tls, "--acl-from", str(topology), "--run", run]
+    with _router("the TLS router", f"tls/127.0.0.1:{port}", argv, ["--tls", tls], run, extra) as r:
+        yield r
+
+
+ROUTER_STARTUP = 30.0  # [s] longest wait for a run's own router to listen
+
+
+@contextmanager
+def _router(
+    name: str,
+    endpoint: str,
+    argv: list[str],
+    client_args: list[str],
+    run: str,
+    extra: Sequence[str],
+) -> Iterator[RouterChild]:
+    """`coop <argv> --listen ENDPOINT <extra>` in its own process group, killed on leaving,
+    waited for until it says it listens (a Zenoh client cannot open its session before: it
+    fails at once); RunFailed naming it if it exits first or takes longer than
+    ROUTER_STARTUP. Yields the clients' options (`client_args`, --connect ENDPOINT) and the
+    process, which the launcher watches."""
+    log = Path(tempfile.mkdtemp(prefix=f"coop-router-{run}-")) / "router.log"
+    with log.open("w") as err:
+        proc = subprocess.Popen(
+            _cli() + [*argv, "--listen", endpoint, *extra],
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+            stdin=subprocess.DEVNULL,
+            process_group=0,
+        )
+    child = Child("router", proc, log)
+    try:
+        t_end = time.monotonic() + ROUTER_STARTUP
+        while "router listening" not in log.read_text(errors="replace"):
+            code = proc.poll()
+            if code is not None or time.monotonic() > t_end:
+                how = f"exited ({_how(code)})" if code is not None else "did not listen"
+                last = _tail(log, 1)
+                raise RunFailed(
+                    f"{name} {how} on {endpoint}" + (f": {_clip(last)}" if last else ""),
+                    None,
+                    _logs([child]),
+                )
+            time.sleep(WATCH_PERIOD)
+        yield RouterChild([*client_args, "--connect", endpoint], child)
+    finally:
+        _kill_group(proc.pid, [child])
 
 
 def _launch(
@@ -337,6 +444,7 @@ def _launch(
     record_dir: Path | None,
     server_args: Sequence[str],
     agent_args: dict[int, Sequence[str]],
+    router: Child | None = None,
 ) -> dict:
     logdir = Path(tempfile.mkdtemp(prefix="coop-run-"))
     common = _common_args(options, run, port)
@@ -378,14 +486,17 @@ def _launch(
         if on_started is not None:
             on_started({int(c.name.split()[1]): c.proc.pid for c in children[1:]})
         if on_children is not None:
-            on_children({c.name: c.proc.pid for c in children})
+            on_children({c.name: c.proc.pid for c in [*children, *([router] if router else [])]})
         gap = progress_gap(options, server_args)
-        watch = _Watch(children, progress, options.steps, deadline + gap, deadline + gap)
+        watch = _Watch(children, progress, options.steps, deadline + gap, deadline + gap, router)
         summary, error = watch.follow()
         try:
             server.wait(AGENT_EXIT_GRACE)  # its output closed: it is exiting
         except subprocess.TimeoutExpired:
             pass
+        if router is not None and router.proc.poll() is not None and (summary is None or error):
+            # the server saw every agent's token vanish with the router: the router is the news
+            raise RunFailed(watch.router_ended(), summary, _logs([*children, router]))
         if summary is None:
             raise RunFailed(watch.server_ended(server.returncode, error), None, _logs(children))
         _wait_all(children[1:], AGENT_EXIT_GRACE)
@@ -433,8 +544,10 @@ class _Watch:
         steps: int,
         answer_time: float,
         step_time: float,
+        router: Child | None = None,
     ):
         self.server, self.agents = children[0], children[1:]
+        self.router = router
         self.children = children
         self.progress = progress
         self.steps = steps
@@ -472,7 +585,10 @@ class _Watch:
                     self._look(time.monotonic(), heard)
 
     def _look(self, now: float, heard: float) -> None:
-        """RunFailed if an agent died before the start or the server hung (module docstring)."""
+        """RunFailed if the run's router died, an agent died before the start or the server
+        hung (module docstring)."""
+        if self.router is not None and self.router.proc.poll() is not None:
+            raise RunFailed(self.router_ended(), None, _logs([*self.children, self.router]))
         if self.last_step is None:
             for agent in self.agents:
                 code = agent.proc.poll()
@@ -504,6 +620,16 @@ class _Watch:
                 None,
                 _logs(self.children),
             )
+
+    def router_ended(self) -> str:
+        """The message for the run's router that exited (every client lost the others)."""
+        assert self.router is not None
+        code = self.router.proc.returncode
+        return (
+            f"the Zenoh router (pid {self.router.proc.pid}) "
+            f"{'died' if code < 0 else 'exited'} ({_how(code)}) {self._at()}; "
+            "every process of the run was stopped"
+        )
 
     def server_ended(self, code: int | None, error: str | None) -> str:
         """The message for a server whose output closed without a result."""

@@ -12,6 +12,13 @@ receiver may get it (egress). Everything not allowed is denied.
 The user names are `server`, `agent<i>` and `monitor` (liveliness queries only: `coop health`).
 Passwords live in a Zenoh dictionary file (`user:password` lines), generated once per run.
 Only traffic through the router is governed: the embedded peer-to-peer layout has no router.
+
+The password path is the weaker one: usrpwd runs over plain TCP, so the password and every
+message cross the network in clear, and a peer that listens accepts links the router never sees.
+With TLS (`auth="tls"`, coop.wire.tls) the same grants key on the subject common name of each
+process's certificate (`coop-server`, `coop-agent-<i>`, `coop-monitor`), which Zenoh's TLS
+transport has verified against the run's CA on both ends of the link; every process is the
+router's client and listens nowhere. No password exists in that mode.
 """
 
 from __future__ import annotations
@@ -26,12 +33,13 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from coop.core.errors import ConfigError
-from coop.wire import keys
+from coop.wire import keys, tls
 from coop.wire.messages import SERVER_ID
 
 SERVER_USER = "server"
 MONITOR_USER = "monitor"  # may only look at liveliness tokens (`coop health`)
 PASSWORD_BYTES = 18  # of randomness per generated password (24 URL-safe characters)
+AUTHS = ("usrpwd", "tls")  # what identifies a process to the router: a password, a certificate
 _USER_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
 
 
@@ -54,6 +62,7 @@ class Grant:
     """What one process may do through the router, as key expressions."""
 
     user: str
+    process: str  # its name in coop.wire.tls: its certificate's common name
     publish: tuple[str, ...] = ()  # put on these
     subscribe: tuple[str, ...] = ()  # declare subscribers on these, and receive their puts
     tokens: tuple[str, ...] = ()  # declare liveliness tokens on these
@@ -75,6 +84,7 @@ def grants(topology: Topology, run: str) -> tuple[Grant, ...]:
     ids = topology.ids
     server = Grant(
         user=SERVER_USER,
+        process=tls.SERVER,
         publish=tuple(keys.sensing_key(run, i) for i in ids) + (keys.control_key(run),),
         subscribe=tuple(
             k for i in ids for k in _agent_publishes(run, i) if k != keys.estimate_key(run, i)
@@ -85,6 +95,7 @@ def grants(topology: Topology, run: str) -> tuple[Grant, ...]:
     agents = tuple(
         Grant(
             user=agent_user(i),
+            process=tls.agent_process(i),
             publish=_agent_publishes(run, i),
             subscribe=(keys.sensing_key(run, i),)
             + tuple(keys.estimate_key(run, j) for j in topology.neighbours(i))
@@ -94,7 +105,7 @@ def grants(topology: Topology, run: str) -> tuple[Grant, ...]:
         )
         for i in ids
     )
-    monitor = Grant(user=MONITOR_USER, watch=(keys.liveliness_key(run, "*"),))
+    monitor = Grant(user=MONITOR_USER, process=tls.MONITOR, watch=(keys.liveliness_key(run, "*"),))
     return (server, *agents, monitor)
 
 
@@ -145,16 +156,25 @@ def _rules(grant: Grant) -> list[dict[str, Any]]:
     return rules
 
 
-def access_control(topology: Topology, run: str) -> dict[str, Any]:
+def _subject(grant: Grant, auth: str) -> dict[str, Any]:
+    if auth == "tls":
+        return {"id": grant.user, "cert_common_names": [tls.common_name(grant.process)]}
+    return {"id": grant.user, "usernames": [grant.user]}
+
+
+def access_control(topology: Topology, run: str, auth: str = "usrpwd") -> dict[str, Any]:
     """The `access_control` section of the router's Zenoh config: deny by default, one subject
-    per user name, one policy per subject."""
+    per process (its user name, or with `auth="tls"` its certificate's common name), one
+    policy per subject."""
+    if auth not in AUTHS:
+        raise ConfigError(f"ACL authentication '{auth}' (valid: {', '.join(AUTHS)})")
     all_grants = grants(topology, run)
     rules = [rule for g in all_grants for rule in _rules(g)]
     return {
         "enabled": True,
         "default_permission": "deny",
         "rules": rules,
-        "subjects": [{"id": g.user, "usernames": [g.user]} for g in all_grants],
+        "subjects": [_subject(g, auth) for g in all_grants],
         "policies": [
             {"id": g.user, "subjects": [g.user], "rules": [r["id"] for r in _rules(g)]}
             for g in all_grants
@@ -176,6 +196,27 @@ def router_config(
         },
         "access_control": access_control(topology, run),
     }
+
+
+def tls_router_config(
+    topology: Topology, run: str, files: tls.TlsFiles, listen: Sequence[str]
+) -> dict[str, Any]:
+    """A whole Zenoh router config with TLS (`coop router --tls DIR --acl-from`, or `zenohd
+    -c`): TLS-only listen endpoints, mutual authentication with the router's `files`, no
+    scouting, the access control keyed on certificate common names."""
+    return {
+        "mode": "router",
+        "listen": {"endpoints": list(tls.tls_endpoints(listen))},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"link": files.link()},
+        "access_control": access_control(topology, run, auth="tls"),
+    }
+
+
+def common_names(topology: Topology) -> tuple[str, ...]:
+    """Every certificate common name the TLS access-control list of `topology` knows."""
+    names = (tls.SERVER, *(tls.agent_process(i) for i in topology.ids), tls.MONITOR)
+    return tuple(tls.common_name(name) for name in names)
 
 
 def router_entries(

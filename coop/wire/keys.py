@@ -8,6 +8,9 @@ under an `@` chunk, which no wildcard `*`/`**` over data keys can match.
 
 from __future__ import annotations
 
+import os
+import secrets
+
 from coop.core.errors import ConfigError
 
 PREFIX = "coop"
@@ -62,6 +65,23 @@ def control_key(run: str) -> str:
     return f"{PREFIX}/{_check_run(run)}/@/control"
 
 
-def liveliness_key(run: str, agent_id: int | str) -> str:
-    """Liveliness token of a process: agent id, 0 for the server, or "*" to watch them all."""
-    return f"{PREFIX}/{_check_run(run)}/@/alive/{agent_id}"
+def liveliness_key(run: str, agent_id: int | str, incarnation: str | None = None) -> str:
+    """Liveliness token of one process: agent id (0 for the server, "*": every agent) and the
+    process's `incarnation` (new_incarnation()); without one, the pattern that matches every
+    incarnation of that id (to watch, query, or grant). A token per process, not per id: the
+    late lease lapse of a dead or stopped process then names that process, never the healthy
+    one that replaced it under the same id (physics_server.team)."""
+    return f"{PREFIX}/{_check_run(run)}/@/alive/{agent_id}/{incarnation or '*'}"
+
+
+def new_incarnation() -> str:
+    """A key chunk unique to this process and this call: its pid and a random nonce."""
+    return f"p{os.getpid()}x{secrets.token_hex(4)}"
+
+
+def liveliness_owner(key: str) -> tuple[int, str] | None:
+    """(agent id, incarnation) of a liveliness token's key; None for another key."""
+    parts = str(key).split("/")
+    if len(parts) < 3 or parts[-3] != "alive" or not parts[-2].isdigit():
+        return None
+    return int(parts[-2]), parts[-1]

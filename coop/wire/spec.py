@@ -246,9 +246,10 @@ KEYS: tuple[KeyDoc, ...] = (
     ),
     KeyDoc(
         "liveliness_key",
-        (_RUN, _I),
+        (_RUN, _I, "<incarnation>"),
         "",
-        "a liveliness token of agent i (the server: i = 0)",
+        "a liveliness token of one process of agent i (the server: i = 0), `<incarnation>` "
+        "unique to that process (its pid and a nonce): watch `@/alive/*/*`",
         "server (all), agents (the server's)",
     ),
 )
@@ -264,7 +265,9 @@ MESSAGES: dict[str, str] = {
 }
 
 PROTOCOL: tuple[str, ...] = (
-    "Every process declares its liveliness token (`@/alive/<i>`, the server's is 0). Each agent "
+    "Every process declares its liveliness token (`@/alive/<i>/<incarnation>`, the server's i "
+    "is 0; one incarnation per process, so that a replaced process's late lease lapse names "
+    "only that process). Each agent "
     "subscribes to its own sensing key, each neighbour's estimate key and the control key.",
     "Start barrier: each agent publishes its priors, `estimate` with step -1, again and again "
     "until it holds every neighbour's, then `ready` (step -1), also repeated. The server sends "

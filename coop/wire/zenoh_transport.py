@@ -8,6 +8,9 @@ listens on <port + i>, connects to the server and to each neighbour with a small
 edge of the topology is one TCP link). Across hosts, point every process at a Zenoh router
 instead (`--connect tcp/<router>:7447`, or a config file / ZENOH_CONFIG), which routes for them;
 a router with access control (coop.wire.acl) wants each process's user and password (usrpwd).
+With `--tls DIR` (coop.wire.tls) every link is Zenoh's TLS transport with mutual certificate
+authentication, and every process but the router is its client: none listens, so no process
+accepts a link the router's access control does not see.
 
 Lockstep traffic is published reliable with congestion control BLOCK: the default DROP lost
 half the messages at high rate on these machines. Subscriptions deliver through a callback that
@@ -42,6 +45,7 @@ import json
 import os
 import queue
 import threading
+import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -50,6 +54,7 @@ from functools import partial
 import zenoh
 
 from coop.core.errors import ConfigError, SchemaError
+from coop.wire.tls import TlsFiles, tls_endpoints
 
 DEFAULT_PORT = 7650  # server endpoint of the embedded configuration; agent i uses PORT + i
 LOOPBACK = "127.0.0.1"
@@ -76,6 +81,15 @@ class ZenohProfile:
     # Run subscription callbacks on Zenoh's receiving thread (zenoh.handlers.Callback with
     # indirect=False) instead of zenoh-python's default hand-over to a Python thread
     direct_callbacks: bool = False
+    # Zenoh's thread pools ($ZENOH_RUNTIME, RON; None: Zenoh's own): read once per process,
+    # when its first session opens; a ZENOH_RUNTIME the user set wins (apply_runtime)
+    runtime: str | None = None
+
+    def apply_runtime(self) -> None:
+        """Set $ZENOH_RUNTIME to this profile's pools, unless it is set: call before the
+        process's first Zenoh session opens (later, Zenoh's pools exist and it is not read)."""
+        if self.runtime is not None:
+            os.environ.setdefault(ZENOH_RUNTIME_ENV, self.runtime)
 
     def apply(self, config: zenoh.Config) -> None:
         """Write this profile's entries into `config`."""
@@ -90,9 +104,20 @@ class ZenohProfile:
 
 
 WAKES = ("event", "queue")
+ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
+# One worker thread for Zenoh's application and transmit pools, the receive, accept and network
+# tasks handed over to the application pool: a process here has 2 of Zenoh's threads, not 4-6.
+# On 2 cores shared by 1 + N processes fewer threads mean fewer wake-ups and switches: the floor
+# (1 server + 4 agents, no compute) measured 851 -> 1060 steps/s, ~20 % less CPU per step.
+ONE_POOL_RUNTIME = (
+    "(rx: (handover: app), net: (handover: app), acc: (handover: app), "
+    "app: (worker_threads: 1), tx: (worker_threads: 1))"
+)
 PROFILES = {
     "default": ZenohProfile("default", wake="event"),  # Zenoh's configuration, as before
-    "tuned": ZenohProfile("tuned", shared_memory=False, lowlatency=True, wake="queue"),
+    "tuned": ZenohProfile(
+        "tuned", shared_memory=False, lowlatency=True, wake="queue", runtime=ONE_POOL_RUNTIME
+    ),
 }
 DEFAULT_PROFILE = "tuned"  # measured faster (coop.wire.floor)
 
@@ -126,6 +151,9 @@ class ZenohSettings:
     user: str | None = None
     password: str | None = field(default=None, repr=False)
     extra: tuple[tuple[str, str], ...] = ()  # (config path, JSON value) inserted after the file
+    # TLS with mutual authentication (coop.wire.tls): only tls/ links, with these files;
+    # tcp/ endpoints become tls/ ones. Excludes user/password.
+    tls: TlsFiles | None = None
     # Applied after a config file too, so that every process of a run has the same profile
     profile: ZenohProfile = PROFILES[DEFAULT_PROFILE]
 
@@ -144,17 +172,26 @@ class ZenohSettings:
             raise ConfigError(
                 f"Zenoh credentials need both a user and a password ({USER_ENV} and {PASSWORD_ENV})"
             )
+        if self.user and self.tls is not None:
+            raise ConfigError(
+                f"--tls authenticates by certificate: unset {USER_ENV} and {PASSWORD_ENV}"
+            )
         if self.user:
             config.insert_json5("transport/auth/usrpwd/user", json.dumps(self.user))
             config.insert_json5("transport/auth/usrpwd/password", json.dumps(self.password))
+        listen, connect = self.listen, self.connect
+        if self.tls is not None:
+            for key, value in self.tls.entries():
+                config.insert_json5(key, value)
+            listen, connect = tls_endpoints(listen), tls_endpoints(connect)
         config.insert_json5("mode", json.dumps(self.mode))
         self.profile.apply(config)
         config.insert_json5("scouting/multicast/enabled", "false")
         config.insert_json5("scouting/gossip/enabled", json.dumps(self.gossip))
-        if self.listen:
-            config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
-        if self.connect:
-            config.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        if listen:
+            config.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        if connect:
+            config.insert_json5("connect/endpoints", json.dumps(list(connect)))
             # Processes start in any order: retry a missing listener quickly (default 1 s).
             config.insert_json5(
                 "connect/retry",
@@ -192,9 +229,10 @@ def settings_from_options(
     config_file: str | os.PathLike[str] | None,
     mode: str | None = None,
     profile: str | None = None,
+    tls: TlsFiles | None = None,
 ) -> ZenohSettings:
     """The settings a process's options ask for (`--connect`, `--listen`, `--zenoh-config`,
-    `--zenoh-mode`, `--zenoh-profile`): explicit endpoints or a config file replace
+    `--zenoh-mode`, `--zenoh-profile`, `--tls`): explicit endpoints or a config file replace
     `role_settings`, the process's place in the embedded loopback layout (server_settings,
     agent_settings). `profile` (a PROFILES name; None: DEFAULT_PROFILE) applies to either.
 
@@ -205,13 +243,38 @@ def settings_from_options(
     process to a router with access control (`coop router --acl-from`); the embedded layout
     has no router and ignores them.
 
+    With `tls` (`--tls DIR`: this process's files, coop.wire.tls) the process is a client of
+    the router at `--connect` over TLS with its certificate (tcp/ endpoints become tls/), and
+    listens nowhere: no process accepts a direct link, so all traffic passes the router's
+    access control; COOP_ZENOH_USER / COOP_ZENOH_PASSWORD are not used.
+
     Raises:
         ConfigError: `mode` not peer or client, or a mode other than the layout's without
-            endpoints or a config file; `profile` not in PROFILES.
+            endpoints or a config file; `profile` not in PROFILES; with `tls`, `listen`, a
+            mode other than client, or neither `connect` nor a config file.
     """
     if mode is not None and mode not in ("peer", "client"):
         raise ConfigError(f"--zenoh-mode '{mode}' (valid: peer, client)")
     chosen = profile_named(profile or DEFAULT_PROFILE)
+    if tls is not None:
+        if listen:
+            raise ConfigError(
+                "--tls: a process is a client of the router and accepts no links "
+                "(--listen is the router's: `coop router --tls DIR --listen EP`)"
+            )
+        if mode not in (None, "client"):
+            raise ConfigError(f"--tls: --zenoh-mode '{mode}' (valid with --tls: client)")
+        if not connect and not config_file:
+            raise ConfigError(
+                "--tls needs --connect ROUTER, e.g. tls/127.0.0.1:7447 (`coop router --tls DIR`)"
+            )
+        return ZenohSettings(
+            mode="client",
+            connect=tls_endpoints(connect or ()),
+            config_file=os.fspath(config_file) if config_file else None,
+            tls=tls,
+            profile=chosen,
+        )
     if connect or listen or config_file:
         if mode is None:
             mode = "client" if connect and not listen else "peer"
@@ -233,14 +296,20 @@ def settings_from_options(
     return replace(role_settings, profile=chosen)
 
 
-def probe_liveliness(connect: Sequence[str], key: str | None, timeout: float) -> tuple[bool, str]:
+def probe_liveliness(
+    connect: Sequence[str], key: str | None, timeout: float, tls: TlsFiles | None = None
+) -> tuple[bool, str]:
     """Open a short-lived client session to the router(s) at `connect` and report
     (healthy, why): healthy when a router answers and, if `key` is given, at least one
     liveliness token matching `key` is alive in the network it routes for. `timeout` [s]
-    bounds the connection and the query each. Never raises for an unreachable router."""
-    user, password = credentials_from_env()
+    bounds the connection and the query each. `tls`: over TLS with these files (the
+    monitor's), else with the credentials of the environment, if any. Never raises for an
+    unreachable router."""
+    user, password = credentials_from_env() if tls is None else (None, None)
+    if tls is not None:
+        connect = tls_endpoints(connect)
     config = ZenohSettings(
-        mode="client", connect=tuple(connect), user=user, password=password
+        mode="client", connect=tuple(connect), user=user, password=password, tls=tls
     ).to_config()
     # A client that cannot reach its router fails the open after `timeout` instead of
     # retrying for ever (the default for sessions that wait for a router to appear).
@@ -291,6 +360,7 @@ class ZenohTransport:
 
     def __init__(self, settings: ZenohSettings):
         profile = settings.profile
+        profile.apply_runtime()
         try:
             self.session = zenoh.open(settings.to_config())
         except ConfigError:
@@ -397,3 +467,28 @@ class ZenohTransport:
             self.session.close()
         except Exception:  # closing twice or after the peer vanished is not an error
             pass
+
+
+ROUTER_LOSS_GRACE = 0.5  # [s] the tokens of a dead router's clients vanish before its link
+
+
+def router_lost(
+    transport: ZenohTransport, settings: ZenohSettings, grace: float = ROUTER_LOSS_GRACE
+) -> bool:
+    """Whether this Zenoh client has lost its router(s) (a router's death: every other process
+    of the run then looks lost too, their tokens vanishing with it, so the router is what to
+    name). The session may still list the router for a moment after the others' tokens went
+    with it: asked again until `grace` [s] has passed. False for a peer or router, or a
+    closed session."""
+    if settings.mode != "client":
+        return False
+    t_end = time.monotonic() + grace
+    while True:
+        try:
+            if not list(transport.session.info.routers_zid()):
+                return True
+        except Exception:  # closed: not the router's doing
+            return False
+        if time.monotonic() >= t_end:
+            return False
+        time.sleep(0.02)

@@ -1,14 +1,19 @@
-"""The statistics of `coop bench load` / `soak`: window medians, slopes, step times from progress
-reports, memory figures and /proc parsing, on synthetic data."""
+"""The statistics of `coop bench`, `load` and `soak`: window medians, slopes, step times from
+progress reports, memory figures and /proc parsing, on synthetic data; CPU per step on this
+process."""
+
+import os
+import time
 
 import numpy as np
 import pytest
 
 from coop.run.bench import (
+    CpuPerStep,
     MemorySample,
+    cpu_seconds,
     memory_figures,
     parse_status,
-    series_bytes_per_step,
     slope,
     step_times,
     step_windows,
@@ -122,13 +127,54 @@ def test_parse_status_reads_rss_and_peak_in_kb():
     assert parse_status("Name:\tpython\nState:\tZ (zombie)\n") == {}
 
 
-def test_series_bytes_per_step_counts_only_arrays_over_the_steps():
-    steps = 500
-    arrays = [np.zeros(steps), np.zeros((steps, 4, 6)), np.zeros(7), 3.0, np.zeros((2, steps))]
-    assert series_bytes_per_step(arrays, steps) == 8 * (1 + 24)
-
-
 def test_step_windows_lay_the_windows_on_the_running_sum_of_the_step_times():
     us = np.r_[np.full(10_000, 3000.0), np.full(10_000, 6000.0)]  # 30 s at 3 ms, 60 s at 6 ms
     assert step_windows(us, 30.0) == [3000.0, 6000.0, 6000.0]
     assert step_windows([], 30.0) == []
+
+
+@pytest.mark.slow
+def test_a_soak_with_a_wall_limit_stops_there_and_reports_every_process_s_slope():
+    """`coop bench soak --wall S`: a run far longer than S stopped after S s of wall time: its
+    steps so far are the run (none lost), with an RSS slope for the server and every agent."""
+    from coop.run.bench import load
+    from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions
+
+    topology = str(TOPOLOGY_DIR / "ring4.yaml")
+    options = ScenarioOptions(scenario="case2", topology=topology, seconds=1000.0)
+    result = load(options, wall=8.0, interval=0.25)
+    assert result["stopped_at_wall_limit"] and result["error"] is None, result["logs"]
+    assert 0 < result["steps"] == result["steps_expected"] < 1_000_000
+    assert result["lost_steps"] == 0 and result["wall_s"] >= 8.0
+    assert list(result["memory"]) == ["server", "agent 1", "agent 2", "agent 3", "agent 4"]
+    for name, fig in result["memory"].items():
+        assert fig["slope_mb_per_min"] is not None, name
+        assert fig["expected_mb_per_min"] == 0.0  # nothing kept per step
+
+
+def test_cpu_per_step_is_the_cpu_time_between_the_first_and_last_progress_reports():
+    """CpuPerStep on this process under two names: the CPU it burns between two reports,
+    divided by the steps between them; the start and end reports are left out; one report
+    gives no figure."""
+    cpu = CpuPerStep()
+    cpu.watch({"server": os.getpid(), "agent 1": os.getpid()})
+    cpu.progress(0, 1000)  # the start barrier's report: ignored
+    cpu.progress(100, 1000)
+    assert cpu.figures(2) is None
+    before = cpu_seconds(os.getpid())
+    deadline = time.process_time() + 0.2
+    while time.process_time() < deadline:  # burn CPU: 0.2 s of it
+        pass
+    cpu.progress(300, 1000)
+    after = cpu_seconds(os.getpid())
+    cpu.progress(1000, 1000)  # the last report: ignored
+    figures = cpu.figures(2)
+    assert figures is not None and figures["steps_timed"] == 200
+    assert before is not None and after is not None
+    tick = 1.0 / os.sysconf("SC_CLK_TCK")
+    assert abs(figures["server"] - (after - before) * 1e6 / 200) <= 2 * tick * 1e6 / 200
+    assert figures["server"] >= (0.2 - 2 * tick) * 1e6 / 200
+    assert figures["agent_median"] == figures["agent_max"] == figures["server"]
+    assert figures["total"] == pytest.approx(2 * figures["server"])
+    assert figures["cores_bound_steps_per_s"] == pytest.approx(2 * 1e6 / figures["total"])
+    assert cpu_seconds(2**22 + 12345) is None  # no such process

@@ -38,7 +38,7 @@ def _run(
         gains=gains,
         seed=seed,
     )
-    return run_inprocess(build_scenario(opts))
+    return run_inprocess(build_scenario(opts), keep_series=True)  # the tests read the series
 
 
 @pytest.mark.slow

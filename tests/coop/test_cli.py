@@ -132,7 +132,7 @@ def test_bench_json_reports_each_backend_the_server_and_the_zenoh_floor(tmp_path
     run has the in-process run's state hash."""
     monkeypatch.chdir(tmp_path)
     result = runner.invoke(
-        app, ["bench", "--agents", "2", "--seconds", "0.2", "--floor-seconds", "0.5", "--json"]
+        app, ["bench", "--agents", "2", "--seconds", "0.5", "--floor-seconds", "0.5", "--json"]
     )
     assert result.exit_code == 0, result.output
     out = json.loads(result.output)
@@ -147,6 +147,9 @@ def test_bench_json_reports_each_backend_the_server_and_the_zenoh_floor(tmp_path
         assert figures["realtime_factor"] == pytest.approx(
             figures["distributed_steps_per_s"] * 1e-3
         )
+        cpu = figures["distributed_cpu_us_per_step"]  # 100-step reports: 300 steps timed
+        assert cpu["server"] > 0 and cpu["agent_median"] > 0
+        assert cpu["total"] >= cpu["server"] + cpu["agent_median"]
     assert out["server_step_us"]["median"] > 0
     assert set(out["zenoh_floor_steps_per_s"]) == {"default", "tuned"}
     assert all(v > 0 for v in out["zenoh_floor_steps_per_s"].values())

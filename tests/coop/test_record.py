@@ -40,7 +40,7 @@ def recorded(tmp_path_factory):
     path = tmp_path_factory.mktemp("rec") / RECORD_FILE
     scenario = build_scenario(ScenarioOptions(scenario="case2", seconds=0.2))
     with StepRecorder(path, block_steps=10, flush_interval=1e9) as recorder:
-        result = run_inprocess(scenario, recorder=recorder)
+        result = run_inprocess(scenario, recorder=recorder, keep_series=True)
     return scenario, result, path
 
 

@@ -13,7 +13,10 @@ until SIGTERM, then prints {"forged": n, "future": m} as JSON.
 `probe`: clients of an access-controlled router (`coop router --acl-from`), one per user of a
 ring4 run, that try forged and unauthorised publications and subscriptions, order every check
 behind a later allowed message on the same links (so a message that is not there is not merely
-late), and print what each received as JSON.
+late), and print what each received as JSON. With `--credentials` the clients log in with
+their passwords, with `--tls DIR` (`coop router --tls DIR --acl-from`) with their certificates;
+then it tries clients the router must refuse: a wrong password and none, or a certificate of
+another CA (`--other-ca DIR`), none, and plain TCP.
 """
 
 from __future__ import annotations
@@ -25,11 +28,12 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import replace
 
 import zenoh
 
-from coop.wire import keys
+from coop.wire import keys, tls
 from coop.wire.acl import MONITOR_USER, SERVER_USER, agent_user, read_credentials
 from coop.wire.messages import SERVER_ID, Estimate, Sensing
 from coop.wire.zenoh_transport import ZenohSettings
@@ -121,13 +125,54 @@ class _Inbox:
                 raise SystemExit(f"probe: {what}: '{item}' did not arrive within {WAIT:g} s")
 
 
-def _client(connect: str, user: str | None, password: str | None) -> zenoh.Session:
-    config = ZenohSettings(
-        mode="client", connect=(connect,), user=user, password=password
-    ).to_config()
+def _open(config: zenoh.Config) -> zenoh.Session:
     config.insert_json5("connect/timeout_ms", "3000")
     config.insert_json5("connect/exit_on_failure", "true")
     return zenoh.open(config)
+
+
+def _client(connect: str, user: str | None, password: str | None) -> zenoh.Session:
+    return _open(
+        ZenohSettings(mode="client", connect=(connect,), user=user, password=password).to_config()
+    )
+
+
+TLS_PROCESS = {SERVER_USER: tls.SERVER, MONITOR_USER: tls.MONITOR} | {
+    agent_user(i): tls.agent_process(i) for i in (1, 2, 3, 4)
+}
+
+
+def _tls_client(connect: str, files: tls.TlsFiles) -> zenoh.Session:
+    return _open(ZenohSettings(mode="client", connect=(connect,), tls=files).to_config())
+
+
+def _refused(label: str, open_session: Callable[[], zenoh.Session], refused: dict) -> None:
+    try:
+        open_session().close()
+        refused[label] = False
+    except Exception:  # zenoh.ZError: the router closed the handshake
+        refused[label] = True
+
+
+def _tls_refusals(connect: str, tls_dir: str, other_ca: str) -> dict:
+    """A certificate of another CA (trusting the run's CA: only the router can refuse it),
+    no certificate at all (mTLS off on the client's side), and a plain TCP client."""
+    own = tls.tls_files(tls_dir, tls.agent_process(1))
+    foreign = tls.tls_files(other_ca, tls.agent_process(1))
+    refused: dict = {}
+    _refused("other_ca", lambda: _tls_client(connect, replace(foreign, ca=own.ca)), refused)
+
+    def no_certificate() -> zenoh.Session:
+        config = ZenohSettings(mode="client", connect=(connect,), tls=own).to_config()
+        for key in ("connect_certificate", "connect_private_key"):
+            config.insert_json5(f"transport/link/tls/{key}", "null")
+        config.insert_json5("transport/link/tls/enable_mtls", "false")
+        return _open(config)
+
+    _refused("no_certificate", no_certificate, refused)
+    plain = connect.replace("tls/", "tcp/", 1)
+    _refused("plain_tcp", lambda: _client(plain, None, None), refused)
+    return refused
 
 
 def _wait_matching(publisher: zenoh.Publisher, what: str) -> None:
@@ -138,10 +183,27 @@ def _wait_matching(publisher: zenoh.Publisher, what: str) -> None:
         time.sleep(0.02)
 
 
-def probe(run: str, connect: str, credentials_file: str) -> dict:
-    creds = read_credentials(credentials_file)
-    srv = _client(connect, SERVER_USER, creds[SERVER_USER])
-    a = {i: _client(connect, agent_user(i), creds[agent_user(i)]) for i in (1, 2, 3, 4)}
+def probe(
+    run: str,
+    connect: str,
+    credentials_file: str | None = None,
+    tls_dir: str | None = None,
+    other_ca: str | None = None,
+) -> dict:
+    if tls_dir is not None:
+        assert other_ca is not None, "--tls needs --other-ca"
+
+        def login(user: str) -> zenoh.Session:
+            return _tls_client(connect, tls.tls_files(tls_dir, TLS_PROCESS[user]))
+    else:
+        assert credentials_file is not None, "--credentials or --tls"
+        creds = read_credentials(credentials_file)
+
+        def login(user: str) -> zenoh.Session:
+            return _client(connect, user, creds[user])
+
+    srv = login(SERVER_USER)
+    a = {i: login(agent_user(i)) for i in (1, 2, 3, 4)}
     e, s = keys.estimate_key, keys.sensing_key
     inbox = {name: _Inbox() for name in ("a4_e1", "a1_s1", "a3_e1", "a3_s1", "a3_e2", "a3_e4")}
     subs = [
@@ -204,7 +266,7 @@ def probe(run: str, connect: str, credentials_file: str) -> dict:
     with alive_cond:
         if not alive_cond.wait_for(lambda: keys.liveliness_key(run, 2) in alive, WAIT):
             raise SystemExit("probe: agent 2's own token never reached the server")
-    monitor = _client(connect, MONITOR_USER, creds[MONITOR_USER])
+    monitor = login(MONITOR_USER)
     monitored = sorted(
         str(r.ok.key_expr)
         for r in monitor.liveliness().get(keys.liveliness_key(run, "*"), timeout=5.0)
@@ -215,17 +277,17 @@ def probe(run: str, connect: str, credentials_file: str) -> dict:
         server_saw_alive=alive,
         monitor_saw_alive=monitored,
     )
-    refused = {}
-    for label, user, password in (
-        ("wrong_password", agent_user(1), "not-the-password"),
-        ("no_credentials", None, None),
-    ):
-        try:
-            _client(connect, user, password).close()
-            refused[label] = False
-        except Exception:  # zenoh.ZError: the router closed the handshake
-            refused[label] = True
-    result["refused"] = refused
+    if tls_dir is not None:
+        assert other_ca is not None
+        result["refused"] = _tls_refusals(connect, tls_dir, other_ca)
+    else:
+        refused: dict = {}
+        for label, user, password in (
+            ("wrong_password", agent_user(1), "not-the-password"),
+            ("no_credentials", None, None),
+        ):
+            _refused(label, lambda u=user, pw=password: _client(connect, u, pw), refused)
+        result["refused"] = refused
     for token in tokens:
         token.undeclare()
     del subs, watch
@@ -244,12 +306,14 @@ def main() -> None:
     q = sub.add_parser("probe")
     q.add_argument("--run", required=True)
     q.add_argument("--connect", required=True)
-    q.add_argument("--credentials", required=True)
+    q.add_argument("--credentials")
+    q.add_argument("--tls")
+    q.add_argument("--other-ca")
     args = parser.parse_args()
     if args.command == "intrude":
         out = intrude(args.run, args.connect, args.ids)
     else:
-        out = probe(args.run, args.connect, args.credentials)
+        out = probe(args.run, args.connect, args.credentials, args.tls, args.other_ca)
     print(json.dumps(out), flush=True)
 
 

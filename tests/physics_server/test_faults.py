@@ -124,6 +124,119 @@ def test_a_killed_agent_restarted_with_rejoin_takes_its_robot_back_and_the_team_
     assert not any(_alive(p) for p in pids.values())
 
 
+def _rejoiner(opts, agent_id: int, run: str, port: int, *endpoints: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        agent_argv(opts, agent_id, run, port, rejoin=True) + list(endpoints),
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+
+
+def test_two_neighbouring_agents_killed_at_once_both_rejoin_and_the_team_converges():
+    """Agents 1 (the leader) and 2, neighbours, SIGKILLed at the same observed step (t >= 2 s)
+    and both restarted with --rejoin: each is told by the server's Sensing that the other is
+    held, so neither waits for the other's estimate (agents.node: the absent neighbour's edge
+    adds nothing until its first estimate); both take their robots back and the team
+    converges with the one-loss test's thresholds (same options, numpy step: its docstring)."""
+    opts = _options(10.0, gains=Gains(k_pi=1.0), noise=NoiseConfig(enabled=False), backend="numpy")
+    port = free_port_block(5, start=7900)
+    run = f"rejoin2x{os.getpid()}"
+    pids: dict[int, int] = {}
+    restarted: dict[int, subprocess.Popen] = {}
+
+    def kill_two_and_restart(k: int, _n: int) -> None:
+        if k >= 2000 and not restarted:
+            os.kill(pids[1], signal.SIGKILL)
+            os.kill(pids[2], signal.SIGKILL)
+            restarted.update({i: _rejoiner(opts, i, run, port) for i in (1, 2)})
+
+    try:
+        summary = run_distributed(
+            opts,
+            port=port,
+            run=run,
+            on_started=pids.update,
+            progress=kill_two_and_restart,
+            server_args=["--on-agent-loss", "hold", "--hold-steps", "8000"],
+        )
+    finally:
+        for proc in restarted.values():
+            proc.wait(timeout=20)
+    assert [p.returncode for p in restarted.values()] == [0, 0]  # both finished with the team
+    holds = {h["agent"]: h for h in summary["agent_holds"]}
+    assert sorted(holds) == [1, 2] and len(summary["agent_holds"]) == 2
+    for h in holds.values():
+        assert 2000 <= h["from_step"] < h["to_step"] < 10000, h
+    assert summary["steps"] == 10000 and summary["state_hash"] is not None
+    held = sum(h["to_step"] - h["from_step"] for h in holds.values())
+    # a robot's Command of its first held step may have come before its death was seen: used
+    assert held - 2 <= summary["torque_reused"] <= held
+    print(
+        {h["agent"]: (h["from_step"], h["to_step"]) for h in holds.values()},
+        {k: summary[k] for k in ("observer_error_final", "task_error_final")},
+        summary["internal_force_error_final"],
+    )
+    assert summary["observer_error_final"] < 3e-2
+    assert summary["task_error_final"] < 5e-3
+    assert summary["internal_force_error_final"] < 1.0
+    assert not any(_alive(p) for p in pids.values())
+
+
+def _stderr_path(pid: int) -> str:
+    """The file a child writes its stderr to (the launcher's log of the server)."""
+    return os.readlink(f"/proc/{pid}/fd/2")
+
+
+def test_a_stopped_agents_token_vanishing_after_its_rejoiner_was_admitted_holds_nothing():
+    """Per-process liveliness tokens: agent 3 is stopped (SIGSTOP: it keeps its token) and held
+    on the step deadline; a rejoiner takes robot 3 back; then the stopped process is SIGKILLed,
+    its token vanishes: the server counts the rejoiner's token, so nothing is held again and
+    the run ends normally with one hold (before, the same key: the rejoiner was held and told
+    to leave)."""
+    opts = _options(5.0, backend="numpy")
+    port = free_port_block(5, start=7900)
+    run = f"stopped{os.getpid()}"
+    pids: dict[str, int] = {}
+    state: dict[str, object] = {}
+
+    def stop_rejoin_kill(k: int, _n: int) -> None:
+        if k >= 500 and "rejoiner" not in state:
+            os.kill(pids["agent 3"], signal.SIGSTOP)
+            # the stopped process still listens on agent 3's port (port + 3): the rejoiner
+            # listens on another and connects to the server and both its neighbours itself
+            links = [a for j in (0, 2, 4) for a in ("--connect", f"tcp/127.0.0.1:{port + j}")]
+            listen = f"tcp/127.0.0.1:{free_port_block(1, start=port + 5)}"
+            state["rejoiner"] = _rejoiner(opts, 3, run, port, "--listen", listen, *links)
+            state["log"] = _stderr_path(pids["server"])
+        elif "rejoiner" in state and "killed" not in state:
+            with open(str(state["log"])) as log:
+                if "agent 3 rejoined at step" in log.read():
+                    os.kill(pids["agent 3"], signal.SIGKILL)
+                    state["killed"] = k
+
+    try:
+        summary = run_distributed(
+            opts,
+            port=port,
+            run=run,
+            deadline=1.0,
+            on_children=pids.update,
+            progress=stop_rejoin_kill,
+            server_args=["--on-agent-loss", "hold", "--hold-steps", "8000"],
+        )
+    finally:
+        if "rejoiner" in state:
+            state["rejoiner"].wait(timeout=20)  # type: ignore[attr-defined]
+    assert "killed" in state, "the rejoiner was not admitted before the run ended"
+    assert state["rejoiner"].returncode == 0  # type: ignore[attr-defined]
+    (hold,) = summary["agent_holds"]
+    assert hold["agent"] == 3 and hold["to_step"] is not None
+    assert hold["to_step"] <= state["killed"]  # type: ignore[operator]
+    assert summary["steps"] == 5000 and "error" not in summary
+    assert not any(_alive(p) for p in pids.values())
+
+
 def test_realtime_mode_paces_the_steps_and_reports_latency_per_link():
     """--realtime 0.25: 0.5 s simulated in no less than 2 s of wall time (the server's own
     clock, from the first step's end); every server <-> agent link has its measured latency;

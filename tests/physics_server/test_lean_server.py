@@ -20,6 +20,7 @@ from agents.kinematics import analytic_map, shift_wrench
 from agents.node import AgentNode
 from coop.core.errors import NumericalFault, PhysicsError
 from coop.core.rotations import euler_zyx_from_matrix
+from coop.core.stats import BINS_PER_DECADE, LogHistogram
 from coop.run.inprocess import run_inprocess
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, agent_config, build_scenario
 from coop.wire.transport import InMemoryTransport
@@ -34,7 +35,7 @@ from physics_server.metrics import (
     _internal_wrenches,
 )
 from physics_server.node import ServerNode
-from physics_server.stats import BINS_PER_DECADE, FinalWindow, LogHistogram
+from physics_server.stats import FinalWindow
 from physics_server.summary import finish_summary
 
 
@@ -198,7 +199,7 @@ def test_the_on_line_summary_equals_the_formulas_over_the_full_series(monkeypatc
     values, summed in the same order)."""
     monkeypatch.setattr(metrics_module, "FINAL_WINDOW", 0.1)
     scenario = dataclasses.replace(_scenario(seconds=0.35), carry_window=(0.05, 0.25))
-    result = run_inprocess(scenario)
+    result = run_inprocess(scenario, keep_series=True)
     m = result.metrics
     assert m.count == scenario.options.steps == 350
     expected = _summary_from_the_series(m)
@@ -278,6 +279,47 @@ def test_nothing_the_lean_server_keeps_grows_with_the_run():
     assert lean[0] == lean[1], lean
     kept = [kept_after(n, keep_series=True) for n in (100, 300)]
     assert kept[1] - kept[0] == 200 * 584, kept  # [bytes]: 73 float64 a step
+
+
+def _agents_run(steps: int) -> tuple[list[AgentNode], dict[int, list[float]]]:
+    """A ring4 case-2 run of `steps` in process; each agent's step times also kept exactly."""
+    scenario = _scenario(seconds=steps * 1e-3)
+    transport = InMemoryTransport()
+    server = ServerNode(scenario, transport, "a")
+    nodes = [AgentNode(Agent(agent_config(scenario, i)), transport, "a") for i in server.ids]
+    exact: dict[int, list[float]] = {node.id: [] for node in nodes}
+    for node in nodes:
+        add = node.step_us.add
+        node.step_us.add = lambda v, add=add, out=exact[node.id]: (out.append(v), add(v))[1]
+        node.announce()
+    for _ in range(steps):
+        server.publish_sensing()
+        for node in nodes:
+            node.poll()
+        assert server.try_advance()
+    return nodes, exact
+
+
+def test_the_agents_step_time_figures_are_the_exact_ones_to_half_a_bin():
+    """An agent's step times go to a LogHistogram (coop.core.stats: 500 bins a decade, each
+    1.0046 wide): its Final's median and p99 are numpy's over the exact times to within half
+    a bin, 10**(1/1000) - 1 = 0.23 %; steps_done counts them."""
+    nodes, exact = _agents_run(300)
+    half_bin = 10.0 ** (0.5 / BINS_PER_DECADE) - 1.0
+    for node in nodes:
+        final, times = node.final(), np.array(exact[node.id])
+        assert node.steps_done == times.size == 300 and final.step == 299
+        for got, q in ((final.step_us_median, 50), (final.step_us_p99, 99)):
+            want = float(np.percentile(times, q))
+            assert abs(got - want) <= half_bin * want, (q, got, want)
+
+
+def test_nothing_an_agent_node_keeps_grows_with_the_run():
+    """After 300 steps an agent node keeps as much as after 100 (its step times were a list
+    of 32 B a step)."""
+    kept = [[_kept_bytes(vars(node)) for node in _agents_run(n)[0]] for n in (100, 300)]
+    assert kept[0] == kept[1], kept
+    assert min(kept[0]) > 36_000  # the histogram's counts are among what was looked at
 
 
 def test_the_final_window_keeps_the_last_rows_oldest_first():

@@ -40,8 +40,9 @@ def team(policy="abort", hold_steps=10, **node_kw):
     return Team(transport, node, RUN, policy, hold_steps), node, transport
 
 
-def token(i):
-    return keys.liveliness_key(RUN, i)
+def token(i, incarnation="first"):
+    """The key of agent i's liveliness token, of one process (`incarnation`)."""
+    return keys.liveliness_key(RUN, i, incarnation)
 
 
 def test_a_vanished_token_is_a_death_named_with_the_step():
@@ -118,13 +119,53 @@ def test_a_held_agent_rejoins_when_alive_and_ready_and_only_then():
     transport.publish(keys.ready_key(RUN, 2), ready)
     t.admit_rejoined()  # ready, but its new token is not alive yet
     assert node.held == {2}
+    t.on_liveliness(token(2), True)  # the lost process's token again: not a new process
+    transport.publish(keys.ready_key(RUN, 2), ready)
+    t.admit_rejoined()
+    assert node.held == {2}
     node.k = 80
-    t.on_liveliness(token(2), True)
+    t.on_liveliness(token(2, "rejoiner"), True)
     transport.publish(keys.ready_key(RUN, 2), ready)
     t.admit_rejoined()
     assert node.held == set()
     assert t.holds[0].to_step == 80
     assert 2 in node.last_heard
+    assert t.incarnation[2] == "rejoiner" and t.alive[2]
+
+
+def test_the_late_lease_of_a_stopped_process_does_not_hold_its_healthy_rejoiner():
+    """Agent 2's process is stopped (SIGSTOP: it keeps its token for Zenoh's lease) and held on
+    the step deadline; its rejoiner is admitted; then the stopped process's lease lapses (or it
+    is killed): that token vanishing is no loss, the rejoiner's is."""
+    t, node, transport = team("hold", k=10)
+    for i in node.ids:
+        t.on_liveliness(token(i), True)
+    node.waiting = (2,)
+    t.missed_deadline(5.0)  # hung: held, its token still alive
+    assert node.held == {2} and not t.alive[2]
+    t.on_liveliness(token(2, "rejoiner"), True)
+    transport.publish(keys.ready_key(RUN, 2), Ready(sender=2, step=-1).encode())
+    node.k = 40
+    t.admit_rejoined()
+    assert node.held == set() and t.alive[2]
+    node.k = 60
+    t.on_liveliness(token(2), False)  # the stopped process's lease lapses
+    assert t.faults() == [] and t.alive[2]
+    t.lose_faulted()
+    assert node.held == set() and len(t.holds) == 1
+    t.on_liveliness(token(2, "rejoiner"), False)  # the rejoiner itself dies: a loss
+    assert t.faults() == [(2, "agent 2 died at step 60 (its liveliness token vanished)")]
+
+
+def test_another_agents_or_an_unknown_processs_token_vanishing_is_no_loss():
+    t, node, _ = team()
+    for i in node.ids:
+        t.on_liveliness(token(i), True)
+    t.on_liveliness(token(3, "duplicate"), True)  # a second process under id 3
+    t.on_liveliness(token(3, "duplicate"), False)
+    t.on_liveliness(token(1, "never-seen"), False)
+    t.on_liveliness("coop/t/@/ready/1", False)  # not a token key
+    assert t.faults() == [] and all(t.alive[i] for i in node.ids)
 
 
 def test_a_bad_ready_is_counted_not_admitted():
