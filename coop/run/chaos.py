@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from coop.core.errors import ConfigError
+from coop.run.launcher import process_alive
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions
 
 KINDS = (
@@ -221,15 +222,6 @@ def _completed_checks(
 
 
 # ---- one run ---------------------------------------------------------------------------------
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except (ProcessLookupError, OSError):
-        return False
-    return stat.rpartition(")")[2].split()[0] != "Z"
-
-
 def _group_alive(pgid: int) -> bool:
     try:
         os.killpg(pgid, 0)
@@ -344,8 +336,8 @@ def run_one(
     except Exception:  # any failure to read back is the finding
         recorded = None
     groups = [pids[name] for name in ("server", "router") if name in pids]
-    left = [name for name, pid in pids.items() if _alive(pid)]
-    left += [f"restarted/garbage pid {p.pid}" for p in extra if _alive(p.pid)]
+    left = [name for name, pid in pids.items() if process_alive(pid)]
+    left += [f"restarted/garbage pid {p.pid}" for p in extra if process_alive(p.pid)]
     groups += [p.pid for p in extra]  # each restarted agent's, the garbage peer's
     left += [f"process group {g}" for g in groups if _group_alive(g)]
     outcome = Outcome(

@@ -130,6 +130,17 @@ class PortBlock(int):
         self.release()
 
 
+def process_alive(pid: int) -> bool:
+    """Whether process `pid` exists and has not exited (a zombie has exited: it only waits for
+    its parent to read its status)."""
+    try:
+        os.kill(pid, 0)
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except (ProcessLookupError, PermissionError, OSError):
+        return False
+    return stat.rpartition(")")[2].split()[0] != "Z"
+
+
 def free_port_block(count: int, start: int = PORT_START, stop: int | None = None) -> PortBlock:
     """The first block of `count` consecutive ports p .. p + count - 1 in [start, stop) that no
     other coop run holds and nothing listens on, reserved (PortBlock) for as long as the

@@ -21,15 +21,17 @@ Profiles (PROFILES, `--zenoh-profile`): "tuned", the default, turns Zenoh's shar
 (1.10 uses it only for payloads above 3 KB, larger than any lockstep message, yet pays for it
 on every put), uses the lowlatency unicast transport (no batching, no QoS priorities: the
 project sets none) and wakes the loop through a queue.SimpleQueue (no lock per message unless
-the loop is blocked waiting). "default" is Zenoh's own configuration with a threading.Event
-per message (a lock and a notify each), as before. Measured with coop.wire.floor (1 server + 4
-agents, no compute, shared 2-core machine): tuned ~20-40 % more steps/s and ~25 % less CPU per
-step in every process. Processes of the two profiles exchange messages (measured, both ways),
-so a router or a monitor with the other profile still serves the run; the ACL router, TLS
-links and the distributed tests pass under "tuned". Its cost: the lowlatency transport drops a
-put larger than ~48 KB silently (measured in 1.10: 49 144 bytes arrive, 49 145 do not), so
-`publish` refuses payloads above LOWLATENCY_MAX_PAYLOAD under it (the largest message of a
-16-robot team, its Final, is ~2.4 KB).
+the loop is blocked waiting) and runs Zenoh's tasks on one thread pool ($ZENOH_RUNTIME,
+ONE_POOL_RUNTIME, unless the user set it). "default" is Zenoh's own configuration with a
+threading.Event per message (a lock and a notify each), as before. Measured with
+coop.wire.floor (1 server + 4 agents, no compute, shared 2-core machine): tuned ~20-40 % more
+steps/s and ~25 % less CPU per step in every process (the one pool: ~20 % of that). Processes
+of the two profiles exchange messages (measured, both ways), so a router or a monitor with the
+other profile still serves the run; the ACL router, TLS links and the distributed tests pass
+under "tuned". Its cost: the lowlatency transport drops a put larger than ~48 KB silently
+(measured in 1.10: 49 144 bytes arrive, 49 145 do not), so `publish` refuses payloads above
+LOWLATENCY_MAX_PAYLOAD under it (the largest message of a 16-robot team, its Final, is ~2.4
+KB).
 
 Subscriptions use zenoh-python's default callback handler, which hands each sample to a Python
 thread of its own per subscriber. Zenoh's FIFO channel handler (the loop itself receives, no
@@ -360,7 +362,8 @@ class ZenohTransport:
 
     def __init__(self, settings: ZenohSettings):
         profile = settings.profile
-        profile.apply_runtime()
+        if settings.mode != "router":  # a router serves every session: it keeps Zenoh's pools
+            profile.apply_runtime()
         try:
             self.session = zenoh.open(settings.to_config())
         except ConfigError:

@@ -10,28 +10,15 @@ import os
 import signal
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
 from coop.core.config import Gains, NoiseConfig
 from coop.run.inprocess import run_inprocess
-from coop.run.launcher import RunFailed, free_port_block, run_distributed
+from coop.run.launcher import RunFailed, free_port_block, process_alive, run_distributed
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, build_scenario
 
 pytestmark = pytest.mark.slow
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    # a zombie has exited: it is only waiting for its parent to read its status
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
-    except OSError:
-        return False
 
 
 def _options(topology: str = "ring4", seconds: float = 2.0, **kw) -> ScenarioOptions:
@@ -56,7 +43,7 @@ def test_distributed_run_is_bit_identical_to_the_inprocess_run(topology, backend
     for key in ("observer_error_final", "task_error_final", "internal_force_error_final"):
         assert distributed[key] == inprocess[key], key
     assert distributed["messages_dropped_nonneighbour"] == 0
-    assert not any(_alive(p) for p in pids.values()), "an agent process outlived the run"
+    assert not any(process_alive(p) for p in pids.values()), "an agent process outlived the run"
 
 
 def test_distributed_run_with_impairments_is_bit_identical_to_the_inprocess_run():
@@ -162,7 +149,7 @@ def test_killed_agent_ends_the_run_naming_it_with_the_record_up_to_the_fault():
     assert inprocess["steps"] == s["steps"]
     for key in ("observer_error_final", "task_error_final", "internal_force_error_final"):
         assert s[key] == inprocess[key], key
-    assert not any(_alive(p) for p in pids.values())
+    assert not any(process_alive(p) for p in pids.values())
 
 
 def test_hung_agent_ends_the_run_within_the_deadline():
@@ -170,7 +157,7 @@ def test_hung_agent_ends_the_run_within_the_deadline():
     assert f"agent {victim} did not answer step" in str(exc)
     assert "2 s deadline" in str(exc)
     assert exc.summary is not None and exc.summary["steps"] > 0
-    assert not any(_alive(p) for p in pids.values())
+    assert not any(process_alive(p) for p in pids.values())
 
 
 @pytest.mark.parametrize(
@@ -224,7 +211,7 @@ def test_agents_exit_when_the_server_goes_away(sig, message, tmp_path):
         for i, a in enumerate(agents, start=1):
             err = logs[str(i)].read_text()
             assert a.returncode != 0 and message in err and err.count("\n") == 1, output()
-        assert not any(_alive(a.pid) for a in agents)
+        assert not any(process_alive(a.pid) for a in agents)
     finally:  # the whole group, whatever happened (SIGKILL also ends a stopped server)
         try:
             os.killpg(server.pid, signal.SIGKILL)

@@ -31,6 +31,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from coop.run.launcher import process_alive
 from coop.scenario.topology import load_topology
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -395,14 +396,6 @@ def _wait_healthy(
     pytest.fail(f"never healthy: {check.stderr}\n" + logs())
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
-    except (ProcessLookupError, OSError):
-        return False
-
-
 @pytest.mark.slow
 def test_compose_command_lines_run_through_a_router_on_loopback(tmp_path):
     """router, server and ring4's four agents with exactly the compose commands and
@@ -481,7 +474,7 @@ def test_compose_command_lines_run_through_a_router_on_loopback(tmp_path):
                         proc.wait(5)
                     except subprocess.TimeoutExpired:
                         pass
-    assert not any(_alive(p.pid) for p in procs.values()), "a process outlived the test"
+    assert not any(process_alive(p.pid) for p in procs.values()), "a process outlived the test"
     simulate = subprocess.run(
         [
             sys.executable,

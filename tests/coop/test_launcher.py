@@ -15,6 +15,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -26,6 +27,7 @@ from coop.run.launcher import (
     RunFailed,
     check_distributed,
     free_port_block,
+    process_alive,
     run_distributed,
     search_stop,
 )
@@ -34,17 +36,6 @@ from coop.scenario.topology import parse_topology
 
 HANG_GUARD = 300.0  # [s] a run that should end and has not by then failed the test
 PORTS = 21000  # the fast tests' search start: away from the distributed runs' 7650
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    try:  # a zombie has exited: it is only waiting for its parent to read its status
-        return Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] != "Z"
-    except OSError:
-        return False
 
 
 def _options(seconds: float, topology: str = "ring4", **kw) -> ScenarioOptions:
@@ -209,7 +200,7 @@ class _Run:
         return self.error
 
     def left(self) -> list[str]:
-        return [name for name, pid in self.pids.items() if _alive(pid)]
+        return [name for name, pid in self.pids.items() if process_alive(pid)]
 
 
 @pytest.mark.slow
@@ -287,3 +278,15 @@ def test_an_agent_dead_before_the_start_is_named_not_left_to_the_start_timeout(h
     if how == "bad argument":
         assert "--no-such-option" in message and "--- agent 3" in exc.logs
     assert run.left() == []
+
+
+def test_process_alive_is_false_for_a_zombie_and_a_reaped_process():
+    """A child that has exited but not been waited for (a zombie) has exited; so has one that
+    was reaped; this process is alive."""
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    while Path(f"/proc/{child.pid}/stat").read_text().rpartition(")")[2].split()[0] != "Z":
+        time.sleep(0.01)  # readiness: the child's own state, not a fixed wait
+    assert not process_alive(child.pid)
+    child.wait()
+    assert not process_alive(child.pid)
+    assert process_alive(os.getpid())

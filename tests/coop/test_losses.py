@@ -14,28 +14,16 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import pytest
 
-from coop.run.launcher import RunFailed, free_port_block, run_distributed
+from coop.run.launcher import RunFailed, free_port_block, process_alive, run_distributed
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions
 
 pytestmark = pytest.mark.slow
 
 HANG_GUARD = 300.0  # [s] a run that should end and has not by then failed the test
 PORTS = 9300  # this file's search start
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    try:  # a zombie has exited: it is only waiting for its parent to read its status
-        return Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] != "Z"
-    except OSError:
-        return False
 
 
 def _options(seconds: float) -> ScenarioOptions:
@@ -82,7 +70,7 @@ def test_the_routers_death_ends_a_router_mode_run_with_one_line_naming_it():
     ), message
     assert "every process of the run was stopped" in message and "\n" not in message
     assert set(pids) == {"server", "router", "agent 1", "agent 2", "agent 3", "agent 4"}
-    assert [name for name, pid in pids.items() if _alive(pid)] == []
+    assert [name for name, pid in pids.items() if process_alive(pid)] == []
 
 
 def test_an_agent_killed_before_the_start_is_named_by_a_standalone_server(tmp_path):
@@ -154,4 +142,4 @@ def test_an_agent_killed_before_the_start_is_named_by_a_standalone_server(tmp_pa
                 pass
         for proc in procs:
             proc.wait(timeout=30)
-    assert not any(_alive(p.pid) for p in procs)
+    assert not any(process_alive(p.pid) for p in procs)

@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from coop.core.errors import ConfigError
+from coop.run.launcher import process_alive
 from coop.wire import floor
 from coop.wire.floor import codec_costs, lockstep_messages, ring_neighbours, zenoh_floor
 from coop.wire.messages import MAX_PAYLOAD
@@ -29,17 +30,6 @@ from coop.wire.zenoh_transport import (
 )
 
 CHECKS = Path(__file__).with_name("zenoh_transport_checks.py")
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
-    except OSError:
-        return False
 
 
 # ---- profiles and settings ---------------------------------------------------------------------
@@ -135,4 +125,19 @@ def test_the_zenoh_floor_runs_its_processes_to_the_end_and_leaves_none(profile, 
     assert out["profile"] == profile and out["fifo"] is fifo and out["n_agents"] == 3
     assert out["steps"] > 0 and out["steps_per_s"] > 0
     assert out["payload_bytes"] == {k: len(m.encode()) for k, m in lockstep_messages(3).items()}
-    assert not any(_alive(p) for p in pids.values()), "a floor process outlived the run"
+    assert not any(process_alive(p) for p in pids.values()), "a floor process outlived the run"
+
+
+def test_the_tuned_profile_sets_zenohs_thread_pools_unless_the_user_did(monkeypatch):
+    """apply_runtime: $ZENOH_RUNTIME becomes the tuned profile's one pool when unset, a value the
+    user set stays, and the default profile leaves it alone."""
+    from coop.wire.zenoh_transport import ONE_POOL_RUNTIME, PROFILES, ZENOH_RUNTIME_ENV
+
+    monkeypatch.delenv(ZENOH_RUNTIME_ENV, raising=False)
+    PROFILES["default"].apply_runtime()
+    assert ZENOH_RUNTIME_ENV not in os.environ
+    PROFILES["tuned"].apply_runtime()
+    assert os.environ[ZENOH_RUNTIME_ENV] == ONE_POOL_RUNTIME
+    monkeypatch.setenv(ZENOH_RUNTIME_ENV, "(app: (worker_threads: 2))")
+    PROFILES["tuned"].apply_runtime()
+    assert os.environ[ZENOH_RUNTIME_ENV] == "(app: (worker_threads: 2))"

@@ -13,19 +13,16 @@ import subprocess
 import pytest
 
 from coop.core.config import Gains, NoiseConfig
-from coop.run.launcher import RunFailed, agent_argv, free_port_block, run_distributed
+from coop.run.launcher import (
+    RunFailed,
+    agent_argv,
+    free_port_block,
+    process_alive,
+    run_distributed,
+)
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions
 
 pytestmark = pytest.mark.slow
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().split()[2] != "Z"
-    except (ProcessLookupError, OSError):
-        return False
 
 
 def _options(seconds: float, **kw) -> ScenarioOptions:
@@ -43,14 +40,14 @@ def test_an_exception_in_an_agent_step_aborts_the_run_naming_agent_step_and_erro
     message = str(info.value)
     assert "agent 2 failed at step 300" in message and "injected fault" in message, message
     assert info.value.summary["steps"] == 300  # everything up to the fault is in the summary
-    assert not any(_alive(p) for p in pids.values())
+    assert not any(process_alive(p) for p in pids.values())
 
 
 def test_hold_without_rejoin_aborts_after_the_hold_steps():
     pids = {}
 
     def kill_agent_3(k: int, _n: int) -> None:
-        if k >= 400 and _alive(pids[3]):
+        if k >= 400 and process_alive(pids[3]):
             os.kill(pids[3], signal.SIGKILL)
 
     with pytest.raises(RunFailed) as info:
@@ -67,7 +64,7 @@ def test_hold_without_rejoin_aborts_after_the_hold_steps():
     assert hold["agent"] == 3 and hold["to_step"] is None
     assert summary["steps"] == hold["from_step"] + 301  # held 300 steps, aborted at the next
     assert summary["torque_reused"] >= 300
-    assert not any(_alive(p) for p in pids.values())
+    assert not any(process_alive(p) for p in pids.values())
 
 
 def test_a_killed_agent_restarted_with_rejoin_takes_its_robot_back_and_the_team_converges():
@@ -121,7 +118,7 @@ def test_a_killed_agent_restarted_with_rejoin_takes_its_robot_back_and_the_team_
     assert summary["observer_error_final"] < 3e-2
     assert summary["task_error_final"] < 5e-3
     assert summary["internal_force_error_final"] < 1.0
-    assert not any(_alive(p) for p in pids.values())
+    assert not any(process_alive(p) for p in pids.values())
 
 
 def _rejoiner(opts, agent_id: int, run: str, port: int, *endpoints: str) -> subprocess.Popen:
@@ -180,7 +177,7 @@ def test_two_neighbouring_agents_killed_at_once_both_rejoin_and_the_team_converg
     assert summary["observer_error_final"] < 3e-2
     assert summary["task_error_final"] < 5e-3
     assert summary["internal_force_error_final"] < 1.0
-    assert not any(_alive(p) for p in pids.values())
+    assert not any(process_alive(p) for p in pids.values())
 
 
 def _stderr_path(pid: int) -> str:
@@ -234,7 +231,7 @@ def test_a_stopped_agents_token_vanishing_after_its_rejoiner_was_admitted_holds_
     assert hold["agent"] == 3 and hold["to_step"] is not None
     assert hold["to_step"] <= state["killed"]  # type: ignore[operator]
     assert summary["steps"] == 5000 and "error" not in summary
-    assert not any(_alive(p) for p in pids.values())
+    assert not any(process_alive(p) for p in pids.values())
 
 
 def test_realtime_mode_paces_the_steps_and_reports_latency_per_link():
