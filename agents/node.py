@@ -266,10 +266,11 @@ class AgentNode:
                 estimate_step=used,
                 estimate_dropped=dropped,
             )
-            # The command first: the server waits for it to step the physics, while the
-            # neighbours need the estimate only after the next sensing (the critical path).
-            self.transport.publish(self._command_key, cmd.encode())
+            # The estimate before the command: a server that used Command(k) may then count on
+            # Estimate(k) having been sent (a robot killed between the two is silent at k + 1,
+            # and its neighbours do not wait for an estimate that never comes).
             self._publish_estimate(k, estimate)
+            self.transport.publish(self._command_key, cmd.encode())
             done += 1
         return done
 

@@ -75,10 +75,10 @@ def test_the_routers_death_ends_a_router_mode_run_with_one_line_naming_it():
 
 def test_an_agent_killed_before_the_start_is_named_by_a_standalone_server(tmp_path):
     """`coop server` and its agents started on their own, as clients of a `coop router` (no
-    launcher to watch them): agent 3 is SIGKILLed as soon as `coop health --id 3` sees its
-    token (declared before its controller's start-up), before the run starts. The server
-    names it at once ("agent 3 died ... before the run started"), not at its 60 s start
-    timeout, and exits 1; the others leave."""
+    launcher to watch them): once the server's token is up, agent 3 is started (alone: it
+    cannot be ready without its neighbours) and SIGKILLed as soon as `coop health --id 3`
+    sees its token (declared before its controller's start-up). The server names it at once
+    ("agent 3 died ... before the run started"), not at its 60 s start timeout, and exits 1."""
     opts = _options(2.0)
     port = free_port_block(5, start=PORTS)
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -108,22 +108,25 @@ def test_an_agent_killed_before_the_start_is_named_by_a_standalone_server(tmp_pa
             process_group=0,
         )
         procs.append(server)
-        agents = {
-            i: subprocess.Popen(
-                cli + ["agent", "--id", str(i), *common, "--connect", endpoint],
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
-                stdin=subprocess.DEVNULL,
-                process_group=server.pid,
-            )
-            for i in (1, 2, 3, 4)
-        }
-        procs += agents.values()
-        health = cli + ["health", "--connect", endpoint, "--run", run, "--id", "3"]
-        while subprocess.run(health, capture_output=True).returncode != 0:  # its token
-            assert time.monotonic() < t_end and agents[3].poll() is None
+        health = cli + ["health", "--connect", endpoint, "--run", run, "--id"]
+        # The server's token first: it watches the agents' tokens from before it declares its
+        # own (a token that came and went before it watched would be no agent it knows of).
+        # Agent 3 alone then: without its neighbours it can never be ready, so its kill is
+        # before the run starts whatever the machine's load.
+        while subprocess.run([*health, "0"], capture_output=True).returncode != 0:
+            assert time.monotonic() < t_end and server.poll() is None, "no token of the server"
+        agent = subprocess.Popen(
+            cli + ["agent", "--id", "3", *common, "--connect", endpoint],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            stdin=subprocess.DEVNULL,
+            process_group=server.pid,
+        )
+        procs.append(agent)
+        while subprocess.run([*health, "3"], capture_output=True).returncode != 0:
+            assert time.monotonic() < t_end and agent.poll() is None, "no token of agent 3"
         killed_at = time.monotonic()
-        agents[3].kill()
+        agent.kill()
         assert server.stdout is not None
         line = next(s for s in server.stdout if '"summary"' in s)  # its result, or EOF
         named_after = time.monotonic() - killed_at
@@ -132,8 +135,6 @@ def test_an_agent_killed_before_the_start_is_named_by_a_standalone_server(tmp_pa
         assert result["error"].endswith("before the run started"), result["error"]
         assert server.wait(timeout=HANG_GUARD) == 1
         print(f"named {named_after:.2f} s after the kill")
-        for i in (1, 2, 4):
-            agents[i].wait(timeout=60)  # they leave the server that went away
     finally:
         for proc in procs:
             try:
