@@ -36,6 +36,9 @@ SAMPLE_INTERVAL = 1.0  # [s] wall time between memory samples
 STEP_WINDOW = 30.0  # [s] wall time per step-time window
 EARLY_FRACTION = 0.1  # the "early" memory figure is the first sample past this share of steps
 MB = 1024  # [kB]
+# the sweep whose wall time the native floor bounds, and its jobs (README, issue 13)
+ROBUSTNESS_SWEEP = Path(__file__).resolve().parents[2] / "experiments" / "robustness_case2.yaml"
+SWEEP_JOBS = 2
 
 
 def ring_topology(n: int) -> Path:
@@ -138,11 +141,15 @@ def bench(
     """Case 2 on a ring of `agents`, per backend: steps/s in-process and distributed, their
     ratio, the agents' control-step time (median, p99), the server's step, the real-time factor
     (distributed steps/s x dt); and the Zenoh floor (coop.wire.floor: the same exchange with no
-    compute) per Zenoh profile, and the server's own work per step in-process
-    (physics_server.profile). All in one invocation, so that every figure comes from the same
-    machine under the same load (`machine`, before and after)."""
+    compute) per Zenoh profile, the server's own work per step in-process
+    (physics_server.profile), and the native floor (coop.run.native: the compiled libraries'
+    calls of a step alone, the bound they put on any design that keeps them). All in one
+    invocation, so that every figure comes from the same machine under the same load
+    (`machine`, before and after)."""
     from coop.run.inprocess import run_inprocess
     from coop.run.launcher import run_distributed
+    from coop.run.native import native_floor
+    from coop.scenario.experiment import load_experiment
     from coop.wire.floor import zenoh_floor
     from coop.wire.zenoh_transport import profile_named
     from physics_server.profile import server_step_us
@@ -202,6 +209,12 @@ def bench(
         "p90": server["server_us_p90"],
         "cpu_median": server["server_cpu_us_median"],
     }
+    sweep = load_experiment(ROBUSTNESS_SWEEP)
+    sweep_steps = sum(point.options.steps for point in sweep.points())
+    result["native_floor"] = native_floor(
+        ring_topology(agents), seconds, noise, sweep_steps=sweep_steps, jobs=SWEEP_JOBS
+    )
+    result["native_floor"]["sweep"] = f"{ROBUSTNESS_SWEEP.parent.name}/{ROBUSTNESS_SWEEP.name}"
     result["zenoh_floor_steps_per_s"] = {
         profile: zenoh_floor(agents, profile, floor_seconds)["steps_per_s"]
         for profile in floor_profiles

@@ -222,31 +222,9 @@ def run(
     """`coop run`: the scenario distributed (server and one process per robot), or one point
     of an experiment file (args.scenario ends in .yaml), in the given mode. `tls_dir`
     (`--tls`): through a TLS router with certificate-keyed access control (coop.wire.tls)."""
-    if _is_experiment(args.scenario):
-        if tls_dir is not None:
-            raise ConfigError("--tls runs a scenario, not an experiment file")
-        return _run_experiment(
-            Path(args.scenario),
-            _experiment_sets(sets, args.topology, args.seconds, args.control),
-            mode,
-            as_json=as_json,
-            deadline=deadline,
-            out=out,
-            record=record,
-        )
-    from coop.run.launcher import check_distributed
-    from coop.scenario.topology import load_topology
     from physics_server.team import check_policy
 
-    opts = _resolved(args.options())
     check_policy(on_agent_loss, hold_steps, realtime)  # before a run directory is made
-    topology = load_topology(opts.topology)
-    check_distributed(topology, deadline)
-    if tls_dir is not None:
-        from coop.wire.tls import check_tls_dir, run_processes
-
-        check_tls_dir(tls_dir, run_processes(topology))  # before a run directory is made
-    run_dir = _open_run_dir(out, opts, "run", record, quiet=as_json)
     server_args = (
         "--on-agent-loss",
         on_agent_loss,
@@ -255,6 +233,47 @@ def run(
         "--realtime",
         str(realtime),
     )
+    if _is_experiment(args.scenario):
+        if tls_dir is not None:
+            raise ConfigError("--tls runs a scenario, not an experiment file")
+        distributed_only = {
+            "--on-agent-loss": on_agent_loss != "abort",
+            "--hold-steps": hold_steps != 1000,
+            "--realtime": realtime != 0.0,
+            "--zenoh-profile": zenoh_profile is not None,
+            "--router": router,
+        }
+        given = [name for name, set_ in distributed_only.items() if set_]
+        if mode == "inprocess" and given:
+            raise ConfigError(
+                f"{', '.join(given)}: options of a distributed run, not --mode inprocess"
+            )
+        return _run_experiment(
+            Path(args.scenario),
+            _experiment_sets(sets, args),
+            mode,
+            as_json=as_json,
+            deadline=deadline,
+            out=out,
+            record=record,
+            distributed=(server_args, zenoh_profile, router),
+        )
+    if mode != "distributed":
+        raise ConfigError(
+            f"--mode {mode}: `coop run` runs a scenario distributed (--mode chooses for an "
+            f"experiment file); `coop simulate {args.scenario}` runs it in this process"
+        )
+    from coop.run.launcher import check_distributed
+    from coop.scenario.topology import load_topology
+
+    opts = _resolved(args.options())
+    topology = load_topology(opts.topology)
+    check_distributed(topology, deadline)
+    if tls_dir is not None:
+        from coop.wire.tls import check_tls_dir, run_processes
+
+        check_tls_dir(tls_dir, run_processes(topology))  # before a run directory is made
+    run_dir = _open_run_dir(out, opts, "run", record, quiet=as_json)
     with console.progress(f"{args.scenario} distributed", opts.steps, not as_json) as progress:
         summary = _run_distributed_recorded(
             opts, deadline, progress, run_dir, as_json, server_args, zenoh_profile, tls_dir, router
@@ -268,20 +287,29 @@ def _is_experiment(arg: str | None) -> TypeGuard[str]:
     return arg is not None and arg.endswith((".yaml", ".yml"))
 
 
-def _experiment_sets(
-    sets: Sequence[str] | None,
-    topology: Path | None,
-    seconds: float | None,
-    control: str | None,
-) -> list[str]:
+def _experiment_sets(sets: Sequence[str] | None, args: ScenarioArgs) -> list[str]:
     """--set options, plus the scenario options given the usual way (they win)."""
     out = list(sets or [])
-    if topology is not None:
-        out.append(f"topology={topology.resolve()}")
-    if seconds is not None:
-        out.append(f"seconds={seconds}")
-    if control is not None:
-        out.append(f"control={control}")
+    if args.topology is not None:
+        out.append(f"topology={args.topology.resolve()}")
+    if args.seconds is not None:
+        out.append(f"seconds={args.seconds}")
+    if args.control is not None:
+        out.append(f"control={args.control}")
+    if args.estimator is not None:
+        out.append(f"estimator.kind={args.estimator}")
+    if args.backend is not None:
+        out.append(f"backend={args.backend}")
+    if not args.noise:
+        out.append("noise=false")
+    if args.geometry_error:
+        out.append(f"geometry_error={args.geometry_error}")
+    if args.gains != "default":
+        from coop.core.config import GAIN_SETS
+
+        if args.gains not in GAIN_SETS:
+            raise ConfigError(f"--gains '{args.gains}' (valid: {', '.join(GAIN_SETS)})")
+        out += [f"gains.{name}={value}" for name, value in GAIN_SETS[args.gains].items()]
     return out
 
 
@@ -294,8 +322,11 @@ def _run_experiment(
     deadline: float,
     out: Path | None,
     record: bool,
+    distributed: tuple[tuple[str, ...], str | None, bool] = ((), None, False),
 ) -> int:
-    """`coop run EXPERIMENT.yaml`: one run of the experiment (its first seed, no sweep)."""
+    """`coop run EXPERIMENT.yaml`: one run of the experiment (its first seed, no sweep).
+    `distributed`: the server's policy options, the Zenoh profile and whether through a router
+    of the run's own, for --mode distributed."""
     from coop.run.sweep import MODES, run_options
     from coop.scenario.experiment import load_experiment
 
@@ -319,7 +350,10 @@ def _run_experiment(
             with _recorder(run_dir) as recorder, _summary_on_fault(run_dir, as_json):
                 summary = run_options(opts, mode, progress=progress, recorder=recorder)
         else:
-            summary = _run_distributed_recorded(opts, deadline, progress, run_dir, as_json)
+            server_args, zenoh_profile, router = distributed
+            summary = _run_distributed_recorded(
+                opts, deadline, progress, run_dir, as_json, server_args, zenoh_profile, None, router
+            )
     summary = {"experiment": exp.name, **summary}
     _close_run_dir(run_dir, summary)
     console.emit(summary, as_json)

@@ -29,6 +29,26 @@ class RunResult:
     metrics: MetricsRecorder = field(repr=False)
 
 
+def team(
+    scenario: Scenario, run: str = "local", keep_series: bool = False
+) -> tuple[ServerNode, list[AgentNode]]:
+    """The ServerNode and the AgentNodes (topology order) of `scenario` over one in-memory
+    transport, before the priors are announced."""
+    transport = InMemoryTransport()
+    server = ServerNode(scenario, transport, run, keep_series=keep_series)
+    nodes = [
+        AgentNode(
+            Agent(agent_config(scenario, i)),
+            transport,
+            run,
+            scenario.impairments,
+            scenario.options.seed,
+        )
+        for i in server.ids
+    ]
+    return server, nodes
+
+
 def run_inprocess(
     scenario: Scenario,
     progress: Callable[[int, int], None] | None = None,
@@ -41,19 +61,8 @@ def run_inprocess(
     `keep_series`: the result's `metrics` also hold every step's errors (MetricsRecorder; for
     tests that look at them); without, the run's memory does not grow with its length and the
     summary is the same, bit for bit (the record has the series on disk)."""
-    transport = InMemoryTransport()
-    server = ServerNode(scenario, transport, run, keep_series=keep_series)
+    server, nodes = team(scenario, run, keep_series)
     server.recorder = recorder
-    nodes = [
-        AgentNode(
-            Agent(agent_config(scenario, i)),
-            transport,
-            run,
-            scenario.impairments,
-            scenario.options.seed,
-        )
-        for i in server.ids
-    ]
     for node in nodes:
         node.announce()
     steps = server.steps

@@ -16,17 +16,17 @@ import signal
 import stat
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 import zenoh
+from procs import kill_group
 from typer.testing import CliRunner
 
 from cli import app
 from coop.core.errors import ConfigError
 from coop.run.inprocess import run_inprocess
-from coop.run.launcher import free_port_block, run_distributed
+from coop.run.launcher import _router, free_port_block, run_distributed
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, build_scenario
 from coop.scenario.topology import load_topology
 from coop.wire import acl, keys
@@ -36,7 +36,6 @@ RUN = "aclt"
 RING4 = TOPOLOGY_DIR / "ring4.yaml"
 HELPER = Path(__file__).with_name("zenoh_intruder.py")
 PORTS = (7400, 7500)  # this file's port range
-STARTUP = 30.0  # [s] longest wait for a router to listen
 
 
 # ---- the generated list, read as Zenoh applies it --------------------------------------------
@@ -240,54 +239,18 @@ def test_cli_router_prints_the_acl_and_rejects_acl_options_without_a_topology(tm
 
 
 # ---- real processes -----------------------------------------------------------------------------
-def _kill(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(5.0)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-
-
 @pytest.fixture(scope="module")
 def acl_router(tmp_path_factory):
     """`coop router --acl-from ring4` on loopback: (endpoint, credentials file, config)."""
     tmp = tmp_path_factory.mktemp("acl")
-    port = free_port_block(1, *PORTS)
-    endpoint = f"tcp/127.0.0.1:{port}"
-    creds, written, log = tmp / "creds.txt", tmp / "router.json", tmp / "router.log"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "cli",
-            "router",
-            "--acl-from",
-            str(RING4),
-            "--run",
-            RUN,
-            "--credentials",
-            str(creds),
-            "--write-acl",
-            str(written),
-            "--listen",
-            endpoint,
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=log.open("w"),
-        stdin=subprocess.DEVNULL,
-        process_group=0,
-    )
-    try:
-        t_end = time.monotonic() + STARTUP
-        while "router listening" not in log.read_text():
-            assert proc.poll() is None, f"router exited: {log.read_text()}"
-            assert time.monotonic() < t_end, f"router not listening: {log.read_text()}"
-            time.sleep(0.05)
-        yield endpoint, creds, json.loads(written.read_text())
-    finally:
-        _kill(proc)
+    creds, written = tmp / "creds.txt", tmp / "router.json"
+    argv = ["router", "--acl-from", str(RING4), "--run", RUN]
+    argv += ["--credentials", str(creds), "--write-acl", str(written)]
+    with free_port_block(1, *PORTS) as port:
+        endpoint = f"tcp/127.0.0.1:{port}"
+        # coop.run.launcher's router start-up: RunFailed if it does not listen
+        with _router("the ACL router", endpoint, argv, [], RUN, []):
+            yield endpoint, creds, json.loads(written.read_text())
 
 
 @pytest.mark.slow
@@ -376,7 +339,7 @@ def test_a_run_through_the_acl_router_is_bit_identical_to_the_inprocess_run(acl_
         assert result and result[-1]["error"] is None, logs
         summary = result[-1]["summary"]
     finally:
-        _kill(server)
+        kill_group(server)
     inprocess = run_inprocess(build_scenario(opts)).summary
     assert summary["steps"] == inprocess["steps"] == 200
     assert summary["state_hash"] == inprocess["state_hash"]
@@ -429,7 +392,7 @@ def test_an_intruder_without_acl_changes_nothing_and_its_forgeries_are_counted(t
         assert proc.returncode == 0, log.read_text()[-3000:]
     finally:
         for proc in intruder:
-            _kill(proc)
+            kill_group(proc)
     sent = json.loads(out)
     inprocess = run_inprocess(build_scenario(opts)).summary
     assert sent["forged"] > 0 and sent["future"] > 0

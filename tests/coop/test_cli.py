@@ -151,6 +151,10 @@ def test_bench_json_reports_each_backend_the_server_and_the_zenoh_floor(tmp_path
         assert cpu["server"] > 0 and cpu["agent_median"] > 0
         assert cpu["total"] >= cpu["server"] + cpu["agent_median"]
     assert out["server_step_us"]["median"] > 0
+    native = out["native_floor"]
+    assert native["native_us"] == pytest.approx(native["mujoco_us"] + native["pinocchio_us"])
+    assert native["compiled_us"] == pytest.approx(native["native_us"] + native["kernels_us"])
+    assert native["sweep_steps"] == 108 * 20_000  # experiments/robustness_case2.yaml
     assert set(out["zenoh_floor_steps_per_s"]) == {"default", "tuned"}
     assert all(v > 0 for v in out["zenoh_floor_steps_per_s"].values())
     assert out["machine_before"]["cores"] == os.cpu_count()

@@ -219,6 +219,16 @@ DISCONNECTED = (
             {"exp.yaml": EXPERIMENT},
             "field 'h_int_d': the desired wrenches are not internal",
         ),
+        (
+            ["run", "exp.yaml", "--mode", "inprocess", "--realtime", "0.5", "--router"],
+            {"exp.yaml": EXPERIMENT},
+            "--realtime, --router: options of a distributed run, not --mode inprocess",
+        ),
+        (
+            ["run", "case2", "--mode", "inprocess"],
+            {},
+            "--mode inprocess: `coop run` runs a scenario distributed",
+        ),
         (["simulate", "case2", "--seconds", "0.0004"], {}, "field 'seconds'"),
         (
             ["simulate", "case2", "--topology", "split.yaml"],

@@ -215,3 +215,24 @@ def test_a_distributed_sweep_gives_the_inprocess_bits():
     assert not any(r["error"] for r in dist.rows), [r["error"] for r in dist.rows]
     assert [r["state_hash"] for r in dist.rows] == [r["state_hash"] for r in inproc.rows]
     assert dist.rows[1]["messages_dropped"] > 0
+
+
+def test_cli_run_of_an_experiment_keeps_the_scenario_options_given(tmp_path):
+    """--backend, --no-noise and --gains given beside an experiment file are set on its run
+    (they were once dropped without a word)."""
+    from coop.core.config import GAIN_SETS, Gains
+
+    assert Gains().k_pi != GAIN_SETS["paper"]["k_pi"]  # else --gains paper changes nothing
+    exp = tmp_path / "e.yaml"
+    exp.write_text(yaml.safe_dump({**BASE, "seconds": 0.02, "noise": True}))
+    out = tmp_path / "run"
+    run = subprocess.run(
+        [sys.executable, "-m", "cli", "run", str(exp), "--mode", "inprocess", "--backend",
+         "numpy", "--no-noise", "--gains", "paper", "--out", str(out), "--json"],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    summary = json.loads(run.stdout)
+    assert summary["backend"] == "numpy" and summary["noise"] is False
+    config = yaml.safe_load((out / "config.yaml").read_text())
+    assert config["gains"]["k_pi"] == GAIN_SETS["paper"]["k_pi"]

@@ -17,7 +17,13 @@ import time
 
 import pytest
 
-from coop.run.launcher import RunFailed, free_port_block, process_alive, run_distributed
+from coop.run.launcher import (
+    RunFailed,
+    free_port_block,
+    plain_router,
+    process_alive,
+    run_distributed,
+)
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions
 
 pytestmark = pytest.mark.slow
@@ -73,7 +79,7 @@ def test_the_routers_death_ends_a_router_mode_run_with_one_line_naming_it():
     assert [name for name, pid in pids.items() if process_alive(pid)] == []
 
 
-def test_an_agent_killed_before_the_start_is_named_by_a_standalone_server(tmp_path):
+def test_an_agent_killed_before_the_start_is_named_by_a_standalone_server():
     """`coop server` and its agents started on their own, as clients of a `coop router` (no
     launcher to watch them): once the server's token is up, agent 3 is started (alone: it
     cannot be ready without its neighbours) and SIGKILLed as soon as `coop health --id 3`
@@ -85,62 +91,54 @@ def test_an_agent_killed_before_the_start_is_named_by_a_standalone_server(tmp_pa
     run = f"prestart{os.getpid()}"
     cli = [sys.executable, "-m", "cli"]
     common = ["--options-json", opts.model_dump_json(exclude_unset=True), "--run", run]
-    log = tmp_path / "router.log"
-    router = subprocess.Popen(
-        cli + ["router", "--listen", endpoint],
-        stdout=subprocess.DEVNULL,
-        stderr=log.open("w"),
-        stdin=subprocess.DEVNULL,
-        process_group=0,
-    )
-    procs: list[subprocess.Popen] = [router]
-    try:
-        t_end = time.monotonic() + HANG_GUARD
-        while "router listening" not in log.read_text():  # its clients cannot start before
-            assert router.poll() is None and time.monotonic() < t_end, log.read_text()
-            time.sleep(0.05)
-        server = subprocess.Popen(
-            cli + ["server", *common, "--connect", endpoint, "--jsonl", "--no-record"],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
-            stdin=subprocess.DEVNULL,
-            text=True,
-            process_group=0,
-        )
-        procs.append(server)
-        health = cli + ["health", "--connect", endpoint, "--run", run, "--id"]
-        # The server's token first: it watches the agents' tokens from before it declares its
-        # own (a token that came and went before it watched would be no agent it knows of).
-        # Agent 3 alone then: without its neighbours it can never be ready, so its kill is
-        # before the run starts whatever the machine's load.
-        while subprocess.run([*health, "0"], capture_output=True).returncode != 0:
-            assert time.monotonic() < t_end and server.poll() is None, "no token of the server"
-        agent = subprocess.Popen(
-            cli + ["agent", "--id", "3", *common, "--connect", endpoint],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-            stdin=subprocess.DEVNULL,
-            process_group=server.pid,
-        )
-        procs.append(agent)
-        while subprocess.run([*health, "3"], capture_output=True).returncode != 0:
-            assert time.monotonic() < t_end and agent.poll() is None, "no token of agent 3"
-        killed_at = time.monotonic()
-        agent.kill()
-        assert server.stdout is not None
-        line = next(s for s in server.stdout if '"summary"' in s)  # its result, or EOF
-        named_after = time.monotonic() - killed_at
-        result = json.loads(line)
-        assert result["error"].startswith("agent 3 died"), result["error"]
-        assert result["error"].endswith("before the run started"), result["error"]
-        assert server.wait(timeout=HANG_GUARD) == 1
-        print(f"named {named_after:.2f} s after the kill")
-    finally:
-        for proc in procs:
-            try:
-                os.killpg(proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-        for proc in procs:
-            proc.wait(timeout=30)
+    # `coop router --listen ENDPOINT`, once it listens (its clients cannot start before)
+    with plain_router(True, run, int(port)) as router:
+        assert router.child is not None and router.args[-1] == endpoint
+        procs: list[subprocess.Popen] = [router.child.proc]
+        try:
+            t_end = time.monotonic() + HANG_GUARD
+            server = subprocess.Popen(
+                cli + ["server", *common, "--connect", endpoint, "--jsonl", "--no-record"],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.DEVNULL,
+                stdin=subprocess.DEVNULL,
+                text=True,
+                process_group=0,
+            )
+            procs.append(server)
+            health = cli + ["health", "--connect", endpoint, "--run", run, "--id"]
+            # The server's token first: it watches the agents' tokens from before it declares its
+            # own (a token that came and went before it watched would be no agent it knows of).
+            # Agent 3 alone then: without its neighbours it can never be ready, so its kill is
+            # before the run starts whatever the machine's load.
+            while subprocess.run([*health, "0"], capture_output=True).returncode != 0:
+                assert time.monotonic() < t_end and server.poll() is None, "no token of the server"
+            agent = subprocess.Popen(
+                cli + ["agent", "--id", "3", *common, "--connect", endpoint],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                stdin=subprocess.DEVNULL,
+                process_group=server.pid,
+            )
+            procs.append(agent)
+            while subprocess.run([*health, "3"], capture_output=True).returncode != 0:
+                assert time.monotonic() < t_end and agent.poll() is None, "no token of agent 3"
+            killed_at = time.monotonic()
+            agent.kill()
+            assert server.stdout is not None
+            line = next(s for s in server.stdout if '"summary"' in s)  # its result, or EOF
+            named_after = time.monotonic() - killed_at
+            result = json.loads(line)
+            assert result["error"].startswith("agent 3 died"), result["error"]
+            assert result["error"].endswith("before the run started"), result["error"]
+            assert server.wait(timeout=HANG_GUARD) == 1
+            print(f"named {named_after:.2f} s after the kill")
+        finally:
+            for proc in procs:
+                try:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+            for proc in procs:
+                proc.wait(timeout=30)
     assert not any(process_alive(p.pid) for p in procs)

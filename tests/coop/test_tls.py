@@ -14,12 +14,10 @@ from __future__ import annotations
 import datetime as dt
 import json
 import os
-import signal
 import socket
 import stat
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -30,6 +28,7 @@ from typer.testing import CliRunner
 
 from cli import app
 from coop.core.errors import ConfigError
+from coop.run import launcher
 from coop.run.certs import make_certs
 from coop.run.inprocess import run_inprocess
 from coop.run.launcher import free_port_block, ports_needed, run_distributed
@@ -42,7 +41,6 @@ RUN = "tlst"
 RING4 = TOPOLOGY_DIR / "ring4.yaml"
 HELPER = Path(__file__).with_name("zenoh_intruder.py")
 PORTS = (7300, 7400)  # this file's port range
-STARTUP = 30.0  # [s] longest wait for a router to listen
 RING4_PROCESSES = {"server", "router", "agent-1", "agent-2", "agent-3", "agent-4", "monitor"}
 
 
@@ -290,16 +288,6 @@ def test_the_tls_router_prints_its_config_with_certificate_subjects(certs):
 
 
 # ---- real processes -----------------------------------------------------------------------------
-def _kill(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(5.0)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-
-
 def _listening_inodes() -> dict[int, int]:
     """{socket inode: local port} of every TCP socket in LISTEN state on this host."""
     found = {}
@@ -368,30 +356,14 @@ def test_a_tls_run_of_ring4_is_the_inprocess_run_and_only_the_router_listens(cer
 
 
 @pytest.fixture(scope="module")
-def tls_router(certs, tmp_path_factory):
-    """`coop router --tls certs --acl-from ring4` on loopback: its endpoint."""
-    tmp = tmp_path_factory.mktemp("tlsrouter")
-    port = free_port_block(1, *PORTS)
-    endpoint = f"tls/127.0.0.1:{port}"
-    log = tmp / "router.log"
-    argv = ["router", "--tls", str(certs), "--acl-from", str(RING4), "--run", RUN]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "cli", *argv, "--listen", endpoint],
-        stdout=subprocess.DEVNULL,
-        stderr=log.open("w"),
-        stdin=subprocess.DEVNULL,
-        process_group=0,
-    )
-    try:
-        t_end = time.monotonic() + STARTUP
-        while "router listening" not in log.read_text():
-            assert proc.poll() is None, f"router exited: {log.read_text()}"
-            assert time.monotonic() < t_end, f"router not listening: {log.read_text()}"
-            time.sleep(0.05)
-        yield endpoint
-    finally:
-        _kill(proc)
-        port.release()
+def tls_router(certs):
+    """`coop router --tls certs --acl-from ring4` on loopback (coop.run.launcher.tls_router:
+    RunFailed if it does not listen): its endpoint."""
+    with (
+        free_port_block(1, *PORTS) as port,
+        launcher.tls_router(certs, str(RING4), RUN, int(port)),
+    ):
+        yield f"tls/127.0.0.1:{port}"
 
 
 @pytest.mark.slow

@@ -18,7 +18,6 @@ import json
 import os
 import queue
 import re
-import signal
 import subprocess
 import sys
 from collections import Counter, defaultdict
@@ -28,10 +27,11 @@ import jsonschema
 import msgpack
 import numpy as np
 import pytest
+from procs import kill_group
 
 from coop.core.robots import get_robot_type
 from coop.run import inprocess
-from coop.run.launcher import free_port_block
+from coop.run.launcher import free_port_block, plain_router
 from coop.scenario.scenarios import ScenarioOptions, build_scenario
 from coop.wire import keys, spec
 from coop.wire.messages import DROP_REASONS, MESSAGE_TYPES, Control, Final, Ready
@@ -246,16 +246,6 @@ def test_the_schema_rejects_what_decode_rejects(validator):
 
 
 # ---- examples/listen.py against a router-mode run ------------------------------------------------
-def _kill(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(5.0)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-
-
 def _wait_for_line(proc: subprocess.Popen, log: Path, text: str, timeout: float = 60.0) -> None:
     """Readiness: wait until `text` appears in the process's log (or it exits)."""
     import time
@@ -308,53 +298,57 @@ def test_listen_decodes_every_message_of_a_router_mode_ring4_run(tmp_path, valid
         procs.append(proc)
         return proc
 
-    def logs() -> str:
-        return "\n".join(f"--- {p.name}\n{p.read_text()[-2000:]}" for p in tmp_path.glob("*.log"))
-
     cli = [sys.executable, "-m", "cli"]
     inbox: queue.Queue = queue.Queue()
     session = None
-    try:
-        router = start([*cli, "router", "--listen", endpoint], "router")
-        _wait_for_line(router, tmp_path / "router.log", "router listening")
-        out = (tmp_path / "listen.jsonl").open("w")
-        listen = start(
-            [sys.executable, str(LISTEN), "--connect", endpoint, "--run", run, "--json"]
-            + ["--finals", "4"],
-            "listen",
-            stdout=out,
-        )
-        config = zenoh.Config()
-        config.insert_json5("mode", '"client"')
-        config.insert_json5("connect/endpoints", json.dumps([endpoint]))
-        config.insert_json5("scouting/multicast/enabled", "false")
-        session = zenoh.open(config)
-        subs = [
-            session.declare_subscriber(
-                key, lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))
+    # `coop router --listen ENDPOINT`, once it listens (coop.run.launcher), killed on leaving
+    with plain_router(True, run, int(port)) as router:
+        assert router.child is not None and router.args[-1] == endpoint
+        router_log = router.child.log
+
+        def logs() -> str:
+            files = [router_log, *tmp_path.glob("*.log")]
+            return "\n".join(f"--- {p.name}\n{p.read_text()[-2000:]}" for p in files)
+
+        try:
+            out = (tmp_path / "listen.jsonl").open("w")
+            listen = start(
+                [sys.executable, str(LISTEN), "--connect", endpoint, "--run", run, "--json"]
+                + ["--finals", "4"],
+                "listen",
+                stdout=out,
             )
-            for key in (f"coop/{run}/**", f"coop/{run}/@/**")
-        ]
-        _wait_for_line(listen, tmp_path / "listen.log", "listening on")
-        common = ["case2", "--run", run, "--connect", endpoint, "--seconds", str(seconds)]
-        server = start([*cli, "server", *common, "--no-record", "--json"], "server")
-        for i in (1, 2, 3, 4):
-            start([*cli, "agent", "--id", str(i), *common], f"agent{i}")
-        assert listen.wait(timeout=600) == 0, logs()
-        assert server.wait(timeout=120) == 0, logs()
-        captured: list[tuple[str, bytes]] = []
-        finals = 0
-        while finals < 4:  # this subscriber has every Final too (they came last)
-            key, payload = inbox.get(timeout=60)
-            captured.append((key, payload))
-            finals += key.endswith("/final")
-        for sub in subs:
-            sub.undeclare()
-    finally:
-        if session is not None:
-            session.close()
-        for proc in procs:
-            _kill(proc)
+            config = zenoh.Config()
+            config.insert_json5("mode", '"client"')
+            config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+            config.insert_json5("scouting/multicast/enabled", "false")
+            session = zenoh.open(config)
+            subs = [
+                session.declare_subscriber(
+                    key, lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))
+                )
+                for key in (f"coop/{run}/**", f"coop/{run}/@/**")
+            ]
+            _wait_for_line(listen, tmp_path / "listen.log", "listening on")
+            common = ["case2", "--run", run, "--connect", endpoint, "--seconds", str(seconds)]
+            server = start([*cli, "server", *common, "--no-record", "--json"], "server")
+            for i in (1, 2, 3, 4):
+                start([*cli, "agent", "--id", str(i), *common], f"agent{i}")
+            assert listen.wait(timeout=600) == 0, logs()
+            assert server.wait(timeout=120) == 0, logs()
+            captured: list[tuple[str, bytes]] = []
+            finals = 0
+            while finals < 4:  # this subscriber has every Final too (they came last)
+                key, payload = inbox.get(timeout=60)
+                captured.append((key, payload))
+                finals += key.endswith("/final")
+            for sub in subs:
+                sub.undeclare()
+        finally:
+            if session is not None:
+                session.close()
+            for proc in procs:
+                kill_group(proc)
     lines = [json.loads(line) for line in (tmp_path / "listen.jsonl").read_text().splitlines()]
     summary = lines[-1]["summary"]
     heard = lines[:-1]

@@ -1,0 +1,218 @@
+"""The native floor of a lockstep step (`coop bench`): the time of the calls into compiled
+libraries that one in-process step of case 2 makes, timed alone, with none of the Python around
+them. No design that keeps these libraries, however lean its Python, steps faster than that.
+
+A real in-process run (numba backend) is watched: each agent's Pinocchio calls (agents.
+controller's module functions, recorded with their arguments) and its numba kernels (those of
+its compiled step, recorded likewise), and the work-cell's MuJoCo step (WorkCell.step: MuJoCo's
+forward dynamics, implicit integration and forward kinematics; the state before each, recorded).
+The recorded calls are then replayed, each agent's calls of one step back to back, and each
+MuJoCo step from its recorded state, and timed per step (the best of `repeat` passes: warm
+caches, nothing else in between). Reported per step, as medians over the steps:
+
+    mujoco_us            the server's physics (a lower bound of the server's own work), and
+                         mujoco_in_run_us the same step timed where it ran (colder caches)
+    pinocchio_us         the Pinocchio calls of all agents together, and per agent
+    kernels_us           the numba kernels of all agents (their dispatch from Python included)
+    native_us            mujoco + pinocchio: the floor of a step with the kernels free
+    compiled_us          native + kernels: the floor of this design with all its glue free
+
+and the rates those allow (1e6 / floor steps/s, in-process on one core), and the robustness
+sweep's wall time at the compiled floor on `jobs` cores. Pinocchio's and MuJoCo's cost does
+not depend on the values (the same work for any state of this work-cell: no contacts, four
+welds), so a replay times what the run did.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from coop.core.config import NoiseConfig
+from coop.scenario.scenarios import ScenarioOptions, build_scenario
+from physics_server.workcell import WorkCell
+
+# The Pinocchio functions the compiled step calls, by their names in agents.controller.
+PIN_CALLS = ("_frame_jacobian", "_frame_jacobian_dot", "_regressor")
+PIN_MODULE_CALLS = ("computeJointJacobiansTimeVariation", "updateFramePlacement", "aba")
+KERNEL_CALLS = ("_piecewise_zeta", "_prior_torque", "_kalman_correct", "_control", "_finish")
+
+
+class _Recorder:
+    """Calls of step k per agent: (function, copied arguments), appended while a step runs."""
+
+    def __init__(self) -> None:
+        self.agent: int | None = None  # the agent whose step runs (None: no step runs)
+        self.pin: dict[int, list[list[tuple[Callable[..., Any], tuple]]]] = {}
+        self.kernels: dict[int, list[list[tuple[Callable[..., Any], tuple]]]] = {}
+
+    def begin(self, agent: int | None) -> None:
+        self.agent = agent
+        if agent is not None:
+            self.pin.setdefault(agent, []).append([])
+            self.kernels.setdefault(agent, []).append([])
+
+    def wrap(self, f: Callable[..., Any], into: str) -> Callable[..., Any]:
+        def recorded(*args: Any) -> Any:
+            if self.agent is not None:
+                getattr(self, into)[self.agent][-1].append((f, _copied(args)))
+            return f(*args)
+
+        return recorded
+
+
+def _copied(args: tuple) -> tuple:
+    return tuple(a.copy() if isinstance(a, np.ndarray) else a for a in args)
+
+
+class _PinProxy:
+    """agents.controller's `pin` with the step's module calls recorded."""
+
+    def __init__(self, pin: Any, recorder: _Recorder) -> None:
+        self._pin = pin
+        self._calls = {name: recorder.wrap(getattr(pin, name), "pin") for name in PIN_MODULE_CALLS}
+
+    def __getattr__(self, name: str) -> Any:
+        return self._calls.get(name) or getattr(self._pin, name)
+
+
+def _replay_us(steps: list[list[tuple[Callable[..., Any], tuple]]], repeat: int) -> np.ndarray:
+    """[us] each step's calls back to back, the best of `repeat` passes over the steps."""
+    clock = time.perf_counter
+    best = np.full(len(steps), np.inf)
+    for _ in range(repeat):
+        for n, calls in enumerate(steps):
+            t0 = clock()
+            for f, args in calls:
+                f(*args)
+            best[n] = min(best[n], clock() - t0)
+    return best * 1e6
+
+
+def _replay_cell_us(cell: WorkCell, states: list[np.ndarray], repeat: int) -> np.ndarray:
+    """[us] WorkCell.step from each recorded state (set, and its derived quantities computed,
+    untimed), the best of `repeat` passes."""
+    model, data = cell.model, cell.data
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    clock = time.perf_counter
+    best = np.full(len(states), np.inf)
+    for _ in range(repeat):
+        for n, state in enumerate(states):
+            mujoco.mj_setState(model, data, state, spec)
+            mujoco.mj_forward(model, data)  # as the step before left it: derived quantities fresh
+            t0 = clock()
+            cell.step()
+            best[n] = min(best[n], clock() - t0)
+    return best * 1e6
+
+
+def native_floor(
+    topology: str | Path,
+    seconds: float = 1.0,
+    noise: bool = True,
+    sweep_steps: int = 0,
+    jobs: int = 2,
+    repeat: int = 3,
+) -> dict[str, Any]:
+    """The native floor of case 2 on `topology` (module docstring). `sweep_steps`: the lockstep
+    steps of a sweep, for its wall time at the compiled floor on `jobs` cores (0: not given)."""
+    import agents.controller as controller
+    from coop.run.inprocess import team
+
+    opts = ScenarioOptions(
+        scenario="case2",
+        topology=str(topology),
+        seconds=seconds,
+        noise=NoiseConfig(enabled=noise),
+        backend="numba",
+    )
+    scenario = build_scenario(opts)
+    recorder = _Recorder()
+    server, nodes = team(scenario, "native-floor")
+    if any(node.agent.cfg.backend != "numba" for node in nodes):
+        raise RuntimeError("the native floor needs the numba backend (it did not load)")
+    for node in nodes:  # the kernels each compiled step calls, recorded as they are called
+        compiled_step = node.agent._compiled
+        for name in KERNEL_CALLS:
+            setattr(compiled_step, name, recorder.wrap(getattr(compiled_step, name), "kernels"))
+        agent, step, i = node.agent, node.agent.step, node.id
+
+        def recorded_step(*args: Any, step: Callable[..., Any] = step, i: int = i) -> Any:
+            recorder.begin(i)
+            try:
+                return step(*args)
+            finally:
+                recorder.begin(None)
+
+        agent.step = recorded_step  # type: ignore[method-assign,assignment]
+    cell = server.core.cell
+    model, data = cell.model, cell.data
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    states: list[np.ndarray] = []  # the work-cell's state before each MuJoCo step
+    in_run_s: list[float] = []
+    cell_step = cell.step
+
+    def timed_cell_step() -> None:
+        state = np.empty(mujoco.mj_stateSize(model, spec))
+        mujoco.mj_getState(model, data, state, spec)
+        states.append(state)
+        t0 = time.perf_counter()
+        cell_step()
+        in_run_s.append(time.perf_counter() - t0)
+
+    cell.step = timed_cell_step  # type: ignore[method-assign]
+    saved = {name: getattr(controller, name) for name in (*PIN_CALLS, "pin")}
+    try:  # the compiled step's Pinocchio calls, recorded (module globals: swapped for the run)
+        for name in PIN_CALLS:
+            setattr(controller, name, recorder.wrap(saved[name], "pin"))
+        controller.pin = _PinProxy(saved["pin"], recorder)  # type: ignore[attr-defined]
+        for node in nodes:
+            node.announce()
+        for _ in range(server.steps):
+            server.publish_sensing()
+            for node in nodes:
+                node.poll()
+            if not server.try_advance():
+                raise RuntimeError(f"step {server.k}: the lockstep stalled")
+    finally:
+        for name, f in saved.items():
+            setattr(controller, name, f)
+    del cell.step  # the class's again, for the replay
+    skip = min(10, server.steps // 10)  # the first steps (first-call effects, the estimator)
+    substeps = scenario.options.substeps
+    per_step = np.arange(0, len(states), substeps)
+    mujoco_alone = np.add.reduceat(_replay_cell_us(cell, states, repeat), per_step)
+    mujoco_in_run = np.add.reduceat(np.array(in_run_s) * 1e6, per_step)
+    pin_per_agent = {i: _replay_us(recorder.pin[i][skip:], repeat) for i in recorder.pin}
+    kernel_per_agent = {i: _replay_us(recorder.kernels[i][skip:], repeat) for i in recorder.kernels}
+    pin_us = float(np.median(sum(pin_per_agent.values())))
+    kernels_us = float(np.median(sum(kernel_per_agent.values())))
+    mujoco_us = float(np.median(mujoco_alone[skip:]))
+    native_us = mujoco_us + pin_us
+    compiled_us = native_us + kernels_us
+    out: dict[str, Any] = {
+        "agents": scenario.n,
+        "steps": server.steps,
+        "mujoco_us": mujoco_us,
+        "mujoco_in_run_us": float(np.median(mujoco_in_run[skip:])),
+        "pinocchio_us": pin_us,
+        "pinocchio_us_per_agent": {str(i): float(np.median(v)) for i, v in pin_per_agent.items()},
+        "pinocchio_calls_per_agent_step": {
+            str(i): len(steps[-1]) for i, steps in recorder.pin.items()
+        },
+        "kernels_us": kernels_us,
+        "native_us": native_us,
+        "compiled_us": compiled_us,
+        "native_bound_steps_per_s": 1e6 / native_us,
+        "compiled_bound_steps_per_s": 1e6 / compiled_us,
+    }
+    if sweep_steps:
+        out["sweep_steps"] = sweep_steps
+        out["sweep_jobs"] = jobs
+        out["sweep_bound_min"] = sweep_steps * compiled_us / jobs / 60e6
+    return out
