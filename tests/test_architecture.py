@@ -260,9 +260,10 @@ def test_an_agent_process_never_imports_the_physics(tmp_path):
     """A run of ring4 with every process under -X importtime (which logs each module the
     interpreter imports, for its whole life): the run starts and ends, and no agent process
     ever imported mujoco or physics_server, while the server (the positive control) did."""
-    from coop.run.launcher import agent_argv, free_port_block
+    from coop.run.launcher import agent_argv
     from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions
     from coop.scenario.topology import load_topology
+    from coop.wire.ports import free_port_block
 
     opts = ScenarioOptions(
         scenario="case2", topology=str(TOPOLOGY_DIR / "ring4.yaml"), seconds=0.05

@@ -241,8 +241,9 @@ def run_one(
 ) -> dict[str, Any]:
     """Run `fault`'s distributed run, inject it, and judge it (verdict)."""
     from coop.results.record import read_record
-    from coop.run.launcher import RunFailed, agent_argv, free_port_block, run_distributed
+    from coop.run.launcher import RunFailed, agent_argv, run_distributed
     from coop.scenario.topology import load_topology
+    from coop.wire.ports import free_port_block
 
     ids = load_topology(options.topology).ids
     opts = options.model_copy(update={"seconds": fault.seconds})

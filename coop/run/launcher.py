@@ -7,14 +7,8 @@ server reports progress and its result as JSON lines on its stdout; the agents' 
 log files whose tails are shown when something fails.
 
 Ports. The embedded loopback layout gives a run a block of consecutive ports (the server on the
-first, agent i on the first + i: coop.wire.zenoh_transport). `free_port_block` reserves one: a
-lock file per port (<tmp>/coop-port-<p>.lock, flock), taken before the port is probed and held
-until the run ends, so that any number of runs started at once on one machine (`coop run`,
-`coop sweep --mode distributed`, tests in threads) never pick the same port: a lock per port
-rather than per block, because blocks of different sizes overlap. The kernel drops a lock when
-its holder exits, however it exits, so a lock is never stale. Probing (a bind) keeps off ports
-that other programs listen on, and the search stays below the kernel's ephemeral range, where
-any outgoing connection (another run's agents connecting, say) may take a port at any time.
+first, agent i on the first + i: coop.wire.zenoh_transport), reserved for the run by
+coop.wire.ports.free_port_block (a lock file per port, held until the run ends).
 
 Watching. Between the server's reports the launcher looks at its children every WATCH_PERIOD:
 - an agent that exits before the run has started (before the server's first progress report)
@@ -36,14 +30,12 @@ After the start an agent's exit is the server's to handle (its team policy: abor
 
 from __future__ import annotations
 
-import fcntl
 import json
 import math
 import os
 import secrets
 import selectors
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -59,6 +51,14 @@ from agents import compiled
 from coop.core.errors import ConfigError, CoopError
 from coop.scenario.scenarios import ScenarioOptions
 from coop.scenario.topology import Topology, load_topology
+from coop.wire.ports import (
+    MAX_PORT,
+    PORT_START,
+    PortBlock,
+    free_port_block,
+    lock_port,
+    search_stop,
+)
 
 AGENT_EXIT_GRACE = 5.0  # [s] agents get this long to exit after the server is done
 LOG_TAIL = 20  # lines of each failing child's log shown in the error report
@@ -68,11 +68,6 @@ WATCH_PERIOD = 0.1  # [s] longest time between two looks at the children
 SERVER_FINALS_TIMEOUT = 5.0  # [s]
 SERVER_SILENCE_MARGIN = 2.0  # [s]
 SERVER_PROGRESS_STEPS = 100  # the server reports its progress every this many steps
-PORT_START = 7650  # first port of the search for a free block
-MAX_PORT = 65535
-EPHEMERAL_FALLBACK = 32768  # Linux's default first ephemeral port, where /proc does not say
-LEGACY_STOP = 40000  # the search's end where the ephemeral range leaves no room below it
-LOCK_DIR = Path(tempfile.gettempdir())
 # numba's kernels are compiled (or loaded from its cache) once per process; two threads that
 # start runs at once must not do it at the same time (agents.compiled is not thread-safe).
 _COMPILE_LOCK = threading.Lock()
@@ -94,42 +89,7 @@ class Child:
     log: Path
 
 
-# ---- ports ------------------------------------------------------------------------------------
-class PortBlock(int):
-    """The first port of a block of `count` consecutive loopback ports reserved for one run.
-    It is an int (use it as the port), and it holds one lock file per port until `release()`,
-    the end of a `with` block, or until it is garbage-collected: as long as the caller keeps
-    it, no other coop launcher on this machine picks any of these ports."""
-
-    count: int
-    _fds: list[int]
-
-    def __new__(cls, port: int, count: int, fds: list[int]) -> PortBlock:
-        block = super().__new__(cls, port)
-        block.count = count
-        block._fds = fds
-        return block
-
-    @property
-    def ports(self) -> range:
-        return range(int(self), int(self) + self.count)
-
-    def release(self) -> None:
-        """Give the ports back (idempotent)."""
-        fds, self._fds = getattr(self, "_fds", []), []
-        for fd in fds:
-            os.close(fd)
-
-    def __enter__(self) -> PortBlock:
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.release()
-
-    def __del__(self) -> None:
-        self.release()
-
-
+# ---- ports (coop.wire.ports) and processes -----------------------------------------------
 def process_alive(pid: int) -> bool:
     """Whether process `pid` exists and has not exited (a zombie has exited: it only waits for
     its parent to read its status)."""
@@ -139,75 +99,6 @@ def process_alive(pid: int) -> bool:
     except (ProcessLookupError, PermissionError, OSError):
         return False
     return stat.rpartition(")")[2].split()[0] != "Z"
-
-
-def free_port_block(count: int, start: int = PORT_START, stop: int | None = None) -> PortBlock:
-    """The first block of `count` consecutive ports p .. p + count - 1 in [start, stop) that no
-    other coop run holds and nothing listens on, reserved (PortBlock) for as long as the
-    caller keeps the result. `stop`: search_stop(), below the kernel's ephemeral range."""
-    stop = search_stop() if stop is None else stop
-    port = start
-    while port + count <= stop:
-        fds: list[int] = []
-        for p in range(port, port + count):
-            fd = _lock_port(p)
-            if fd is None or not _bindable(p):
-                if fd is not None:
-                    os.close(fd)
-                break
-            fds.append(fd)
-        else:
-            return PortBlock(port, count, fds)
-        for fd in fds:
-            os.close(fd)
-        port = p + 1
-    raise CoopError(
-        f"no block of {count} free TCP ports on 127.0.0.1 in [{start}, {stop}) "
-        "(held by other coop runs or in use)"
-    )
-
-
-def search_stop() -> int:
-    """The end (exclusive) of the search for a free block: the first port of the kernel's
-    ephemeral range (where outgoing connections take theirs at any time), or LEGACY_STOP where
-    that range starts below PORT_START."""
-    try:
-        low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
-    except (OSError, ValueError, IndexError):
-        low = EPHEMERAL_FALLBACK
-    return low if low > PORT_START else LEGACY_STOP
-
-
-def _lock_port(port: int) -> int | None:
-    """A file descriptor holding the lock of `port`, or None if another process holds it."""
-    path = LOCK_DIR / f"coop-port-{port}.lock"
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)  # flock needs no write access
-    except FileNotFoundError:
-        try:
-            fd = os.open(path, os.O_RDONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
-        except FileExistsError:  # created by another launcher meanwhile
-            return _lock_port(port)
-        except OSError:
-            return None
-    except OSError:  # e.g. another user's file, unreadable: keep off that port
-        return None
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        os.close(fd)
-        return None
-    return fd
-
-
-def _bindable(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as Zenoh's listener binds
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
 
 
 def ports_needed(topology: Topology) -> int:
@@ -265,7 +156,7 @@ def _reserved(port: int | None, count: int) -> Iterator[int]:
             )
         yield port
         return
-    fds = [fd for fd in (_lock_port(p) for p in range(port, port + count)) if fd is not None]
+    fds = [fd for fd in (lock_port(p) for p in range(port, port + count)) if fd is not None]
     with PortBlock(port, count, fds):
         yield port
 

@@ -85,8 +85,9 @@ def run_options(
 
         return run_inprocess(build_scenario(options), progress=progress, recorder=recorder).summary
     if mode == "distributed":
-        from coop.run.launcher import free_port_block, run_distributed
+        from coop.run.launcher import run_distributed
         from coop.scenario.topology import load_topology
+        from coop.wire.ports import free_port_block
 
         n = max(load_topology(options.topology).ids) + 1
         port = free_port_block(n, start=port_start)

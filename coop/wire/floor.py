@@ -30,7 +30,6 @@ import json
 import os
 import secrets
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -49,6 +48,7 @@ import zenoh
 from coop.core.errors import CoopError, LockstepTimeout
 from coop.wire import keys
 from coop.wire.messages import SERVER_ID, Command, Control, Estimate, Ready, Sensing, _Message
+from coop.wire.ports import free_port_block
 from coop.wire.zenoh_transport import (
     ZenohProfile,
     ZenohTransport,
@@ -151,7 +151,8 @@ def zenoh_floor(
     on_started({"server": pid, "agent <i>": pid, ...}) is called once the processes exist.
     Raises CoopError if a process fails or the run does not end within `timeout` [s]."""
     chosen = profile_named(profile) if isinstance(profile, str) else profile
-    port = port if port is not None else free_port_block(n_agents + 1)
+    block = free_port_block(n_agents + 1) if port is None else None  # held until the end
+    port = block if block is not None else port
     run = f"floor{os.getpid()}x{secrets.token_hex(3)}"
     common = [
         "--agents", str(n_agents),
@@ -191,11 +192,14 @@ def zenoh_floor(
         reports = [_report(log) for _, _, log in children]
     finally:
         _kill_group(children)
+        if block is not None:
+            block.release()
     server, agents = reports[0], reports[1:]
     agent_cpu = [a["cpu_s"] / a["steps"] * 1e6 for a in agents]
     return {
         "profile": chosen.name,
         "fifo": fifo,
+        "port": int(port),
         "n_agents": n_agents,
         "seconds": server["wall_s"],
         "steps": server["steps"],
@@ -206,22 +210,6 @@ def zenoh_floor(
         "payload_bytes": server["payload_bytes"],
         "load_average_1min": [load_before[0], os.getloadavg()[0]],
     }
-
-
-def free_port_block(count: int, start: int = 17650, stop: int = 40000) -> int:
-    """The first port p >= start such that p .. p + count - 1 are all free on loopback."""
-    port = start
-    while port + count < stop:
-        for p in range(port, port + count):
-            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-                try:
-                    s.bind(("127.0.0.1", p))
-                except OSError:
-                    port = p + 1
-                    break
-        else:
-            return port
-    raise CoopError(f"no block of {count} free TCP ports on 127.0.0.1 in [{start}, {stop})")
 
 
 def _report(log: Path) -> dict[str, Any]:

@@ -26,10 +26,11 @@ from typer.testing import CliRunner
 from cli import app
 from coop.core.errors import ConfigError
 from coop.run.inprocess import run_inprocess
-from coop.run.launcher import _router, free_port_block, run_distributed
+from coop.run.launcher import _router, run_distributed
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, build_scenario
 from coop.scenario.topology import load_topology
 from coop.wire import acl, keys
+from coop.wire.ports import free_port_block
 from coop.wire.zenoh_transport import ZenohSettings
 
 RUN = "aclt"

@@ -107,7 +107,7 @@ def test_bench_lists_its_load_and_soak_commands_and_keeps_its_own_options():
 
 @pytest.mark.slow
 def test_bench_soak_json_reports_steps_memory_per_process_and_step_windows(tmp_path, monkeypatch):
-    from coop.run.launcher import free_port_block
+    from coop.wire.ports import free_port_block
 
     monkeypatch.chdir(tmp_path)  # where a server making its own run directory would put it
 

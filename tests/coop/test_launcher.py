@@ -22,17 +22,10 @@ import pytest
 
 from coop.core.errors import ConfigError
 from coop.run.inprocess import run_inprocess
-from coop.run.launcher import (
-    PortBlock,
-    RunFailed,
-    check_distributed,
-    free_port_block,
-    process_alive,
-    run_distributed,
-    search_stop,
-)
+from coop.run.launcher import RunFailed, check_distributed, process_alive, run_distributed
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, build_scenario
 from coop.scenario.topology import parse_topology
+from coop.wire.ports import PortBlock, free_port_block, search_stop
 
 HANG_GUARD = 300.0  # [s] a run that should end and has not by then failed the test
 PORTS = 21000  # the fast tests' search start: away from the distributed runs' 7650
@@ -87,7 +80,7 @@ def test_a_block_held_by_another_process_is_skipped_until_that_process_exits():
         [
             sys.executable,
             "-c",
-            "import sys\nfrom coop.run.launcher import free_port_block\n"
+            "import sys\nfrom coop.wire.ports import free_port_block\n"
             f"block = free_port_block(1, start={port}, stop={port + 1})\n"
             "print(int(block), flush=True)\nsys.stdin.read()\n",
         ],

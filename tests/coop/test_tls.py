@@ -31,10 +31,11 @@ from coop.core.errors import ConfigError
 from coop.run import launcher
 from coop.run.certs import make_certs
 from coop.run.inprocess import run_inprocess
-from coop.run.launcher import free_port_block, ports_needed, run_distributed
+from coop.run.launcher import ports_needed, run_distributed
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, build_scenario
 from coop.scenario.topology import load_topology
 from coop.wire import acl, keys, tls
+from coop.wire.ports import free_port_block
 from coop.wire.zenoh_transport import agent_settings, server_settings, settings_from_options
 
 RUN = "tlst"

@@ -31,10 +31,11 @@ from procs import kill_group
 
 from coop.core.robots import get_robot_type
 from coop.run import inprocess
-from coop.run.launcher import free_port_block, plain_router
+from coop.run.launcher import plain_router
 from coop.scenario.scenarios import ScenarioOptions, build_scenario
 from coop.wire import keys, spec
 from coop.wire.messages import DROP_REASONS, MESSAGE_TYPES, Control, Final, Ready
+from coop.wire.ports import free_port_block
 from coop.wire.transport import InMemoryTransport
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -119,9 +119,21 @@ def test_codec_costs_reports_every_lockstep_type():
     ("profile", "fifo"), [("default", False), ("tuned", False), ("tuned", True)]
 )
 def test_the_zenoh_floor_runs_its_processes_to_the_end_and_leaves_none(profile, fifo):
+    """... and holds its ports' locks while it runs: a block searched for once its processes
+    are started (before they listen) is another."""
+    from coop.wire.ports import free_port_block
+
     pids: dict[str, int] = {}
-    out = zenoh_floor(3, profile, 0.2, fifo=fifo, on_started=pids.update)
+    others: list[int] = []
+
+    def started(p: dict[str, int]) -> None:
+        pids.update(p)
+        with free_port_block(4) as other:
+            others.append(int(other))
+
+    out = zenoh_floor(3, profile, 0.2, fifo=fifo, on_started=started)
     assert set(pids) == {"server", "agent 1", "agent 2", "agent 3"}
+    assert abs(others[0] - out["port"]) >= 4, (others, out["port"])  # the blocks do not overlap
     assert out["profile"] == profile and out["fifo"] is fifo and out["n_agents"] == 3
     assert out["steps"] > 0 and out["steps_per_s"] > 0
     assert out["payload_bytes"] == {k: len(m.encode()) for k, m in lockstep_messages(3).items()}
