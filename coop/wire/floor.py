@@ -151,8 +151,9 @@ def zenoh_floor(
     on_started({"server": pid, "agent <i>": pid, ...}) is called once the processes exist.
     Raises CoopError if a process fails or the run does not end within `timeout` [s]."""
     chosen = profile_named(profile) if isinstance(profile, str) else profile
-    block = free_port_block(n_agents + 1) if port is None else None  # held until the end
-    port = block if block is not None else port
+    block = None
+    if port is None:
+        port = block = free_port_block(n_agents + 1)  # its locks held until the end
     run = f"floor{os.getpid()}x{secrets.token_hex(3)}"
     common = [
         "--agents", str(n_agents),
