@@ -39,6 +39,7 @@ MB = 1024  # [kB]
 # the sweep whose wall time the native floor bounds, and its jobs (README, issue 13)
 ROBUSTNESS_SWEEP = Path(__file__).resolve().parents[2] / "experiments" / "robustness_case2.yaml"
 SWEEP_JOBS = 2
+NATIVE_SECONDS = 1.0  # [s] simulated, at most, of the native floor's run (coop.run.native)
 
 
 def ring_topology(n: int) -> Path:
@@ -211,8 +212,12 @@ def bench(
     }
     sweep = load_experiment(ROBUSTNESS_SWEEP)
     sweep_steps = sum(point.options.steps for point in sweep.points())
-    result["native_floor"] = native_floor(
-        ring_topology(agents), seconds, noise, sweep_steps=sweep_steps, jobs=SWEEP_JOBS
+    result["native_floor"] = native_floor(  # its replay: ~1 ms per step (3 passes)
+        ring_topology(agents),
+        min(seconds, NATIVE_SECONDS),
+        noise,
+        sweep_steps=sweep_steps,
+        jobs=SWEEP_JOBS,
     )
     result["native_floor"]["sweep"] = f"{ROBUSTNESS_SWEEP.parent.name}/{ROBUSTNESS_SWEEP.name}"
     result["zenoh_floor_steps_per_s"] = {

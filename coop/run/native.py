@@ -20,7 +20,9 @@ caches, nothing else in between). Reported per step, as medians over the steps:
 and the rates those allow (1e6 / floor steps/s, in-process on one core), and the robustness
 sweep's wall time at the compiled floor on `jobs` cores. Pinocchio's and MuJoCo's cost does
 not depend on the values (the same work for any state of this work-cell: no contacts, four
-welds), so a replay times what the run did.
+welds), so a replay times what the run did. Each agent's calls are recorded for RECORDED_STEPS
+steps after the first SKIP_STEPS (in memory: ~50 kB per agent step), the work-cell's state for
+every step.
 """
 
 from __future__ import annotations
@@ -40,34 +42,57 @@ from physics_server.workcell import WorkCell
 # The Pinocchio functions the compiled step calls, by their names in agents.controller.
 PIN_CALLS = ("_frame_jacobian", "_frame_jacobian_dot", "_regressor")
 PIN_MODULE_CALLS = ("computeJointJacobiansTimeVariation", "updateFramePlacement", "aba")
+SKIP_STEPS = 10  # the first steps, not recorded
+RECORDED_STEPS = 200  # each agent's steps recorded and replayed (MuJoCo: every step)
+SHARED_SIZE = 256  # elements: an argument this large is copied once while it stays unchanged
 KERNEL_CALLS = ("_piecewise_zeta", "_prior_torque", "_kalman_correct", "_control", "_finish")
 
 
 class _Recorder:
-    """Calls of step k per agent: (function, copied arguments), appended while a step runs."""
+    """Calls of the steps in `window` (each agent's step count) per agent: (function, copied
+    arguments), appended while such a step runs."""
 
-    def __init__(self) -> None:
-        self.agent: int | None = None  # the agent whose step runs (None: no step runs)
+    def __init__(self, window: range) -> None:
+        self.window = window
+        self.agent: int | None = None  # the agent whose step is recorded (None: none is)
+        self.steps: dict[int, int] = {}  # the steps each agent has begun
         self.pin: dict[int, list[list[tuple[Callable[..., Any], tuple]]]] = {}
         self.kernels: dict[int, list[list[tuple[Callable[..., Any], tuple]]]] = {}
+        self._large: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # id -> (array, its copy)
 
     def begin(self, agent: int | None) -> None:
-        self.agent = agent
+        """Agent `agent` begins a step (None: its step has ended)."""
+        self.agent = None
         if agent is not None:
-            self.pin.setdefault(agent, []).append([])
-            self.kernels.setdefault(agent, []).append([])
+            n = self.steps[agent] = self.steps.get(agent, -1) + 1
+            if n in self.window:
+                self.agent = agent
+                self.pin.setdefault(agent, []).append([])
+                self.kernels.setdefault(agent, []).append([])
 
     def wrap(self, f: Callable[..., Any], into: str) -> Callable[..., Any]:
         def recorded(*args: Any) -> Any:
             if self.agent is not None:
-                getattr(self, into)[self.agent][-1].append((f, _copied(args)))
+                getattr(self, into)[self.agent][-1].append((f, self._copied(args)))
             return f(*args)
 
         return recorded
 
-
-def _copied(args: tuple) -> tuple:
-    return tuple(a.copy() if isinstance(a, np.ndarray) else a for a in args)
+    def _copied(self, args: tuple) -> tuple:
+        """The arguments, arrays copied; a large array passed again unchanged (a constant: the
+        identifiable basis, J_sigma, ...) is copied once and shared."""
+        out = []
+        for a in args:
+            if isinstance(a, np.ndarray):
+                if a.size >= SHARED_SIZE:
+                    seen = self._large.get(id(a))
+                    if seen is None or not np.array_equal(seen[1], a):
+                        seen = self._large[id(a)] = (a, a.copy())  # `a` kept: its id stays its
+                    a = seen[1]
+                else:
+                    a = a.copy()
+            out.append(a)
+        return tuple(out)
 
 
 class _PinProxy:
@@ -132,7 +157,8 @@ def native_floor(
         backend="numba",
     )
     scenario = build_scenario(opts)
-    recorder = _Recorder()
+    skip = min(SKIP_STEPS, scenario.options.steps // 10)  # first-call effects, the estimator
+    recorder = _Recorder(range(skip, skip + RECORDED_STEPS))
     server, nodes = team(scenario, "native-floor")
     if any(node.agent.cfg.backend != "numba" for node in nodes):
         raise RuntimeError("the native floor needs the numba backend (it did not load)")
@@ -183,13 +209,12 @@ def native_floor(
         for name, f in saved.items():
             setattr(controller, name, f)
     del cell.step  # the class's again, for the replay
-    skip = min(10, server.steps // 10)  # the first steps (first-call effects, the estimator)
     substeps = scenario.options.substeps
     per_step = np.arange(0, len(states), substeps)
     mujoco_alone = np.add.reduceat(_replay_cell_us(cell, states, repeat), per_step)
     mujoco_in_run = np.add.reduceat(np.array(in_run_s) * 1e6, per_step)
-    pin_per_agent = {i: _replay_us(recorder.pin[i][skip:], repeat) for i in recorder.pin}
-    kernel_per_agent = {i: _replay_us(recorder.kernels[i][skip:], repeat) for i in recorder.kernels}
+    pin_per_agent = {i: _replay_us(steps, repeat) for i, steps in recorder.pin.items()}
+    kernel_per_agent = {i: _replay_us(steps, repeat) for i, steps in recorder.kernels.items()}
     pin_us = float(np.median(sum(pin_per_agent.values())))
     kernels_us = float(np.median(sum(kernel_per_agent.values())))
     mujoco_us = float(np.median(mujoco_alone[skip:]))
