@@ -35,6 +35,7 @@ import math
 import os
 import secrets
 import selectors
+import shutil
 import signal
 import subprocess
 import sys
@@ -331,6 +332,7 @@ def _router(
         yield RouterChild([*client_args, "--connect", endpoint], child)
     finally:
         _kill_group(proc.pid, [child])
+        shutil.rmtree(log.parent, ignore_errors=True)
 
 
 def _launch(
@@ -409,6 +411,7 @@ def _launch(
         raise RunFailed("interrupted (Ctrl-C): all processes stopped") from None
     finally:
         _kill_group(pgid, children)
+        shutil.rmtree(logdir, ignore_errors=True)  # a failure's tails are in its RunFailed
 
 
 def progress_gap(options: ScenarioOptions, server_args: Sequence[str]) -> float:

@@ -29,6 +29,7 @@ import argparse
 import json
 import os
 import secrets
+import shutil
 import signal
 import statistics
 import subprocess
@@ -193,6 +194,7 @@ def zenoh_floor(
         reports = [_report(log) for _, _, log in children]
     finally:
         _kill_group(children)
+        shutil.rmtree(logdir, ignore_errors=True)  # a failure's tail is in its error
         if block is not None:
             block.release()
     server, agents = reports[0], reports[1:]

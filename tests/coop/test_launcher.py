@@ -14,6 +14,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -162,11 +163,19 @@ def test_run_distributed_refuses_bad_input_before_any_process(tmp_path):
 
 
 # ---- the multi-process runs -------------------------------------------------------------------
+def _log_dirs() -> set[Path]:
+    """The launcher's temporary log directories (run and router) that exist now."""
+    tmp = Path(tempfile.gettempdir())
+    return {*tmp.glob("coop-run-*"), *tmp.glob("coop-router-*")}
+
+
 class _Run:
     """run_distributed in a thread, with the children's pids; `join` fails the test if the run
-    has not ended by HANG_GUARD (and then kills what is left)."""
+    has not ended by HANG_GUARD (and then kills what is left). `left()`: the children still
+    alive and the log directories made since (the launcher removes them, whatever the end)."""
 
     def __init__(self, options: ScenarioOptions, pids: dict[str, int] | None = None, **kw):
+        self._dirs = _log_dirs()
         self.pids: dict[str, int] = {} if pids is None else pids
         self.result: dict | None = None
         self.error: BaseException | None = None
@@ -193,7 +202,8 @@ class _Run:
         return self.error
 
     def left(self) -> list[str]:
-        return [name for name, pid in self.pids.items() if process_alive(pid)]
+        alive = [name for name, pid in self.pids.items() if process_alive(pid)]
+        return alive + sorted(str(d) for d in _log_dirs() - self._dirs)
 
 
 @pytest.mark.slow
@@ -207,6 +217,7 @@ def test_three_runs_started_at_once_all_finish_with_the_inprocess_state_hash():
     runs = [_Run(opts) for _ in range(3)]
     for run in runs:
         run.join()
+    for run in runs:  # all ended: none has a process or a log directory left
         assert run.error is None, f"{run.error}\n{getattr(run.error, 'logs', '')}"
         assert run.result["steps"] == 500
         assert run.result["state_hash"] == inprocess["state_hash"]
