@@ -4,7 +4,8 @@ the result, and leave no process behind whatever happens.
 All children are started with subprocess (fork + exec, before any Zenoh session exists in this
 process) into one process group, which is killed on Ctrl-C, on any failure and at the end. The
 server reports progress and its result as JSON lines on its stdout; the agents' output goes to
-log files whose tails are shown when something fails.
+log files whose tails are shown when something fails (in a temporary directory, removed when
+the run ends, however it ends).
 
 Ports. The embedded loopback layout gives a run a block of consecutive ports (the server on the
 first, agent i on the first + i: coop.wire.zenoh_transport), reserved for the run by
