@@ -72,6 +72,15 @@ def _call(ctx: typer.Context, command: Callable[P, int], *args: P.args, **kwargs
         raise typer.Exit(code)
 
 
+def _sources(ctx: typer.Context) -> dict[str, str]:
+    """Where each parameter's value came from: COMMANDLINE, ENVIRONMENT, DEFAULT, ..."""
+    out = {}
+    for name in ctx.params:
+        source = ctx.get_parameter_source(name)
+        out[name] = source.name if source is not None else "DEFAULT"
+    return out
+
+
 # ---- options shared by simulate / run / server / agent ---------------------------------------
 ScenarioArg = Annotated[str, typer.Argument(help="case1 (pick and place) or case2 (squeeze)")]
 ProcessScenarioArg = Annotated[str | None, typer.Argument(help="case1 or case2")]
@@ -343,6 +352,7 @@ def run(
         zenoh_profile=zenoh_profile,
         tls_dir=tls,
         router=router,
+        given=_sources(ctx),
     )
 
 

@@ -27,6 +27,7 @@ import numpy as np
 import yaml
 from numpy.typing import ArrayLike
 
+from agents import compiled
 from agents.compiled import BACKENDS
 from coop.core.config import validated
 from coop.core.errors import ConfigError
@@ -180,6 +181,8 @@ def bench(
     ]  # every option checked before anything runs
     if zenoh_profile is not None:
         profile_named(zenoh_profile)
+    sweep_points = load_experiment(ROBUSTNESS_SWEEP).points()
+    numba_ok, why_not = compiled.available()  # the native floor times the numba kernels
     for profile in floor_profiles:
         profile_named(profile)
     for opts in chosen:
@@ -210,16 +213,18 @@ def bench(
         "p90": server["server_us_p90"],
         "cpu_median": server["server_cpu_us_median"],
     }
-    sweep = load_experiment(ROBUSTNESS_SWEEP)
-    sweep_steps = sum(point.options.steps for point in sweep.points())
-    result["native_floor"] = native_floor(  # its replay: ~1 ms per step (3 passes)
-        ring_topology(agents),
-        min(seconds, NATIVE_SECONDS),
-        noise,
-        sweep_steps=sweep_steps,
-        jobs=SWEEP_JOBS,
-    )
-    result["native_floor"]["sweep"] = f"{ROBUSTNESS_SWEEP.parent.name}/{ROBUSTNESS_SWEEP.name}"
+    if numba_ok:  # the sweep's wall time at the floor: for a team of the sweep's size only
+        same_team = build_scenario(sweep_points[0].options).n == agents
+        result["native_floor"] = native_floor(
+            ring_topology(agents),
+            min(seconds, NATIVE_SECONDS),
+            noise,
+            sweep_steps=sum(p.options.steps for p in sweep_points) if same_team else 0,
+            jobs=SWEEP_JOBS,
+        )
+        result["native_floor"]["sweep"] = f"{ROBUSTNESS_SWEEP.parent.name}/{ROBUSTNESS_SWEEP.name}"
+    else:
+        result["native_floor"] = {"skipped": why_not}
     result["zenoh_floor_steps_per_s"] = {
         profile: zenoh_floor(agents, profile, floor_seconds)["steps_per_s"]
         for profile in floor_profiles

@@ -12,7 +12,7 @@ them: `coop agent` runs `agent` below, and an agent process never loads mujoco
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -218,10 +218,15 @@ def run(
     zenoh_profile: str | None = None,
     tls_dir: Path | None = None,
     router: bool = False,
+    given: Mapping[str, str] | None = None,
 ) -> int:
     """`coop run`: the scenario distributed (server and one process per robot), or one point
     of an experiment file (args.scenario ends in .yaml), in the given mode. `tls_dir`
-    (`--tls`): through a TLS router with certificate-keyed access control (coop.wire.tls)."""
+    (`--tls`): through a TLS router with certificate-keyed access control (coop.wire.tls).
+    `given`: where each option's value came from ("COMMANDLINE", "ENVIRONMENT", "DEFAULT"):
+    an experiment takes the options given, and refuses the distributed ones typed with
+    --mode inprocess."""
+    given = given or {}
     from physics_server.team import check_policy
 
     check_policy(on_agent_loss, hold_steps, realtime)  # before a run directory is made
@@ -236,22 +241,16 @@ def run(
     if _is_experiment(args.scenario):
         if tls_dir is not None:
             raise ConfigError("--tls runs a scenario, not an experiment file")
-        distributed_only = {
-            "--on-agent-loss": on_agent_loss != "abort",
-            "--hold-steps": hold_steps != 1000,
-            "--realtime": realtime != 0.0,
-            "--zenoh-profile": zenoh_profile is not None,
-            "--router": router,
-        }
-        given = [name for name, set_ in distributed_only.items() if set_]
-        if mode == "inprocess" and given:
+        typed = [_flag(name) for name in DISTRIBUTED_OPTIONS if given.get(name) == "COMMANDLINE"]
+        if mode == "inprocess" and typed:
             raise ConfigError(
-                f"{', '.join(given)}: options of a distributed run, not --mode inprocess"
+                f"{', '.join(typed)}: options of a distributed run, not --mode inprocess"
             )
         return _run_experiment(
             Path(args.scenario),
-            _experiment_sets(sets, args),
+            _experiment_sets(sets, args, given),
             mode,
+            seed=args.seed if given.get("seed", "DEFAULT") != "DEFAULT" else None,
             as_json=as_json,
             deadline=deadline,
             out=out,
@@ -262,6 +261,11 @@ def run(
         raise ConfigError(
             f"--mode {mode}: `coop run` runs a scenario distributed (--mode chooses for an "
             f"experiment file); `coop simulate {args.scenario}` runs it in this process"
+        )
+    if sets:
+        raise ConfigError(
+            f"--set {sets[0]}: --set overrides an experiment file's options; a scenario takes "
+            "its options as flags (coop run --help)"
         )
     from coop.run.launcher import check_distributed
     from coop.scenario.topology import load_topology
@@ -287,29 +291,47 @@ def _is_experiment(arg: str | None) -> TypeGuard[str]:
     return arg is not None and arg.endswith((".yaml", ".yml"))
 
 
-def _experiment_sets(sets: Sequence[str] | None, args: ScenarioArgs) -> list[str]:
-    """--set options, plus the scenario options given the usual way (they win)."""
-    out = list(sets or [])
-    if args.topology is not None:
-        out.append(f"topology={args.topology.resolve()}")
-    if args.seconds is not None:
-        out.append(f"seconds={args.seconds}")
-    if args.control is not None:
-        out.append(f"control={args.control}")
-    if args.estimator is not None:
-        out.append(f"estimator.kind={args.estimator}")
-    if args.backend is not None:
-        out.append(f"backend={args.backend}")
-    if not args.noise:
-        out.append("noise=false")
-    if args.geometry_error:
-        out.append(f"geometry_error={args.geometry_error}")
-    if args.gains != "default":
-        from coop.core.config import GAIN_SETS
+# `coop run`'s options that only a distributed run uses (cli.py's parameter names)
+DISTRIBUTED_OPTIONS = ("on_agent_loss", "hold_steps", "realtime", "zenoh_profile", "router")
 
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _experiment_sets(
+    sets: Sequence[str] | None, args: ScenarioArgs, given: Mapping[str, str]
+) -> list[str]:
+    """--set options, plus the scenario options given the usual way (they win): each option
+    given (`given`: its source, "COMMANDLINE" or "ENVIRONMENT"; not "DEFAULT"), whatever its
+    value (--noise, --gains default: back to the defaults the experiment changed)."""
+    from coop.core.config import GAIN_SETS, Gains
+
+    def is_given(name: str) -> bool:
+        return given.get(name, "DEFAULT") != "DEFAULT"
+
+    out = list(sets or [])
+    if is_given("topology") and args.topology is not None:
+        out.append(f"topology={args.topology.resolve()}")
+    if is_given("seconds") and args.seconds is not None:
+        out.append(f"seconds={args.seconds}")
+    if is_given("control") and args.control is not None:
+        out.append(f"control={args.control}")
+    if is_given("estimator") and args.estimator is not None:
+        out.append(f"estimator.kind={args.estimator}")
+    if is_given("backend") and args.backend is not None:
+        out.append(f"backend={args.backend}")
+    if is_given("noise"):
+        out.append(f"noise={'true' if args.noise else 'false'}")
+    if is_given("geometry_error"):
+        out.append(f"geometry_error={args.geometry_error}")
+    if is_given("gains"):
         if args.gains not in GAIN_SETS:
             raise ConfigError(f"--gains '{args.gains}' (valid: {', '.join(GAIN_SETS)})")
-        out += [f"gains.{name}={value}" for name, value in GAIN_SETS[args.gains].items()]
+        # every gain some set names: this set's value, else the default
+        named = dict.fromkeys(name for values in GAIN_SETS.values() for name in values)
+        chosen = GAIN_SETS[args.gains]
+        out += [f"gains.{n}={chosen.get(n, getattr(Gains(), n))}" for n in named]
     return out
 
 
@@ -322,11 +344,12 @@ def _run_experiment(
     deadline: float,
     out: Path | None,
     record: bool,
-    distributed: tuple[tuple[str, ...], str | None, bool] = ((), None, False),
+    distributed: tuple[tuple[str, ...], str | None, bool],
+    seed: int | None = None,
 ) -> int:
-    """`coop run EXPERIMENT.yaml`: one run of the experiment (its first seed, no sweep).
-    `distributed`: the server's policy options, the Zenoh profile and whether through a router
-    of the run's own, for --mode distributed."""
+    """`coop run EXPERIMENT.yaml`: one run of the experiment (its first seed, or `seed`; no
+    sweep). `distributed`: the server's policy options, the Zenoh profile and whether through
+    a router of the run's own, for --mode distributed."""
     from coop.run.sweep import MODES, run_options
     from coop.scenario.experiment import load_experiment
 
@@ -338,7 +361,7 @@ def _run_experiment(
             f"note: {path} has a sweep; running its base point (coop sweep runs the grid)",
             err=True,
         )
-    opts = _resolved(exp.options())
+    opts = _resolved(exp.options(seed=seed))
     if mode == "distributed":
         from coop.run.launcher import check_distributed
         from coop.scenario.topology import load_topology

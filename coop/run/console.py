@@ -138,16 +138,24 @@ def print_bench(result: Mapping[str, Any]) -> None:
         f"p90 {server['p90']:.1f} us (CPU time median {server['cpu_median']:.1f} us)"
     )
     native = result["native_floor"]
-    console.print(
-        f"native floor per step (the compiled calls alone, replayed): MuJoCo "
-        f"{native['mujoco_us']:.0f} us ({native['mujoco_in_run_us']:.0f} in the run) + "
-        f"Pinocchio {native['pinocchio_us']:.0f} us (all agents) "
-        f"= {native['native_us']:.0f} us, at most {native['native_bound_steps_per_s']:.0f} "
-        f"steps/s in-process; + numba kernels {native['kernels_us']:.0f} us = "
-        f"{native['compiled_us']:.0f} us, at most {native['compiled_bound_steps_per_s']:.0f} "
-        f"steps/s; {native['sweep']} at that rate: {native['sweep_bound_min']:.1f} min with "
-        f"{native['sweep_jobs']} jobs"
-    )
+    if "skipped" in native:
+        console.print(f"native floor: not measured ({native['skipped']})")
+    else:
+        sweep = (
+            f"; {native['sweep']} at that rate: {native['sweep_bound_min']:.1f} min with "
+            f"{native['sweep_jobs']} jobs"
+            if "sweep_bound_min" in native
+            else ""
+        )
+        console.print(
+            f"native floor per step (the compiled calls alone, replayed): MuJoCo "
+            f"{native['mujoco_us']:.0f} us ({native['mujoco_in_run_us']:.0f} in the run) + "
+            f"Pinocchio {native['pinocchio_us']:.0f} us (all agents) = "
+            f"{native['native_us']:.0f} us, at most {native['native_bound_steps_per_s']:.0f} "
+            f"steps/s in-process on one core; + numba kernels {native['kernels_us']:.0f} us = "
+            f"{native['compiled_us']:.0f} us, at most "
+            f"{native['compiled_bound_steps_per_s']:.0f} steps/s{sweep}"
+        )
     floor = Table(title="Zenoh floor: the same exchange, no compute")
     floor.add_column("profile")
     floor.add_column("steps/s", justify="right")

@@ -308,14 +308,18 @@ def _router(
     ROUTER_STARTUP. Yields the clients' options (`client_args`, --connect ENDPOINT) and the
     process, which the launcher watches."""
     log = Path(tempfile.mkdtemp(prefix=f"coop-router-{run}-")) / "router.log"
-    with log.open("w") as err:
-        proc = subprocess.Popen(
-            _cli() + [*argv, "--listen", endpoint, *extra],
-            stdout=subprocess.DEVNULL,
-            stderr=err,
-            stdin=subprocess.DEVNULL,
-            process_group=0,
-        )
+    try:
+        with log.open("w") as err:
+            proc = subprocess.Popen(
+                _cli() + [*argv, "--listen", endpoint, *extra],
+                stdout=subprocess.DEVNULL,
+                stderr=err,
+                stdin=subprocess.DEVNULL,
+                process_group=0,
+            )
+    except BaseException:
+        shutil.rmtree(log.parent, ignore_errors=True)
+        raise
     child = Child("router", proc, log)
     try:
         t_end = time.monotonic() + ROUTER_STARTUP
@@ -351,8 +355,8 @@ def _launch(
     agent_args: dict[int, Sequence[str]],
     router: Child | None = None,
 ) -> dict:
-    logdir = Path(tempfile.mkdtemp(prefix="coop-run-"))
     common = _common_args(options, run, port)
+    logdir = Path(tempfile.mkdtemp(prefix="coop-run-"))
     children: list[Child] = []
     pgid = None
     try:

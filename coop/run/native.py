@@ -1,6 +1,8 @@
 """The native floor of a lockstep step (`coop bench`): the time of the calls into compiled
 libraries that one in-process step of case 2 makes, timed alone, with none of the Python around
-them. No design that keeps these libraries, however lean its Python, steps faster than that.
+them. No in-process design that keeps these libraries and runs the team's step on one core,
+however lean its Python, steps faster than that (a design that runs the agents in parallel has
+a lower floor: MuJoCo's step plus its slowest agent's).
 
 A real in-process run (numba backend) is watched: each agent's Pinocchio calls (agents.
 controller's module functions, recorded with their arguments) and its numba kernels (those of
@@ -8,7 +10,9 @@ its compiled step, recorded likewise), and the work-cell's MuJoCo step (WorkCell
 forward dynamics, implicit integration and forward kinematics; the state before each, recorded).
 The recorded calls are then replayed, each agent's calls of one step back to back, and each
 MuJoCo step from its recorded state, and timed per step (the best of `repeat` passes: warm
-caches, nothing else in between). Reported per step, as medians over the steps:
+caches, nothing else in between). Reported per step, each part as its median over the same
+window of steps (RECORDED_STEPS after the first SKIP_STEPS, or a tenth of a short run), the
+floors as sums of those medians:
 
     mujoco_us            the server's physics (a lower bound of the server's own work), and
                          mujoco_in_run_us the same step timed where it ran (colder caches)
@@ -20,29 +24,38 @@ caches, nothing else in between). Reported per step, as medians over the steps:
 and the rates those allow (1e6 / floor steps/s, in-process on one core), and the robustness
 sweep's wall time at the compiled floor on `jobs` cores. Pinocchio's and MuJoCo's cost does
 not depend on the values (the same work for any state of this work-cell: no contacts, four
-welds), so a replay times what the run did. Each agent's calls are recorded for RECORDED_STEPS
-steps after the first SKIP_STEPS (in memory: ~50 kB per agent step), the work-cell's state for
-every step.
+welds), so a replay times what the run did. The recorded calls are held in memory (~30 kB per
+agent step). The floor swaps agents.controller's globals while its run lasts: one at a time in
+a process (a lock), and no other in-process run should step meanwhile.
 """
 
 from __future__ import annotations
 
+import threading
 import time
+import weakref
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from types import ModuleType
+from typing import TYPE_CHECKING, Any
 
 import mujoco
 import numpy as np
 
 from coop.core.config import NoiseConfig
+from coop.core.errors import CoopError, LockstepTimeout
 from coop.scenario.scenarios import ScenarioOptions, build_scenario
 from physics_server.workcell import WorkCell
+
+if TYPE_CHECKING:
+    from agents.node import AgentNode
+    from physics_server.node import ServerNode
 
 # The Pinocchio functions the compiled step calls, by their names in agents.controller.
 PIN_CALLS = ("_frame_jacobian", "_frame_jacobian_dot", "_regressor")
 PIN_MODULE_CALLS = ("computeJointJacobiansTimeVariation", "updateFramePlacement", "aba")
-SKIP_STEPS = 10  # the first steps, not recorded
+_PATCH_LOCK = threading.Lock()
+SKIP_STEPS = 10  # the first steps, not timed
 RECORDED_STEPS = 200  # each agent's steps recorded and replayed (MuJoCo: every step)
 SHARED_SIZE = 256  # elements: an argument this large is copied once while it stays unchanged
 KERNEL_CALLS = ("_piecewise_zeta", "_prior_torque", "_kalman_correct", "_control", "_finish")
@@ -58,7 +71,7 @@ class _Recorder:
         self.steps: dict[int, int] = {}  # the steps each agent has begun
         self.pin: dict[int, list[list[tuple[Callable[..., Any], tuple]]]] = {}
         self.kernels: dict[int, list[list[tuple[Callable[..., Any], tuple]]]] = {}
-        self._large: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # id -> (array, its copy)
+        self._large: dict[int, np.ndarray] = {}  # id of a live large argument -> its copy
 
     def begin(self, agent: int | None) -> None:
         """Agent `agent` begins a step (None: its step has ended)."""
@@ -85,10 +98,12 @@ class _Recorder:
         for a in args:
             if isinstance(a, np.ndarray):
                 if a.size >= SHARED_SIZE:
-                    seen = self._large.get(id(a))
-                    if seen is None or not np.array_equal(seen[1], a):
-                        seen = self._large[id(a)] = (a, a.copy())  # `a` kept: its id stays its
-                    a = seen[1]
+                    copy = self._large.get(id(a))
+                    if copy is None or not np.array_equal(copy, a):
+                        if copy is None:  # the entry goes with `a` (its id may then be reused)
+                            weakref.finalize(a, self._large.pop, id(a), None)
+                        copy = self._large[id(a)] = a.copy()
+                    a = copy
                 else:
                     a = a.copy()
             out.append(a)
@@ -136,6 +151,29 @@ def _replay_cell_us(cell: WorkCell, states: list[np.ndarray], repeat: int) -> np
     return best * 1e6
 
 
+def _run_recorded(
+    controller: ModuleType, recorder: _Recorder, server: ServerNode, nodes: list[AgentNode]
+) -> None:
+    """The in-process lockstep of `server` and `nodes` with the compiled step's Pinocchio calls
+    recorded (agents.controller's module globals, swapped for the run and restored after)."""
+    saved = {name: getattr(controller, name) for name in (*PIN_CALLS, "pin")}
+    try:
+        for name in PIN_CALLS:
+            setattr(controller, name, recorder.wrap(saved[name], "pin"))
+        controller.pin = _PinProxy(saved["pin"], recorder)  # type: ignore[attr-defined]
+        for node in nodes:
+            node.announce()
+        for _ in range(server.steps):
+            server.publish_sensing()
+            for node in nodes:
+                node.poll()
+            if not server.try_advance():
+                raise LockstepTimeout(f"native floor: the lockstep stalled at step {server.k}")
+    finally:
+        for name, f in saved.items():
+            setattr(controller, name, f)
+
+
 def native_floor(
     topology: str | Path,
     seconds: float = 1.0,
@@ -160,8 +198,8 @@ def native_floor(
     skip = min(SKIP_STEPS, scenario.options.steps // 10)  # first-call effects, the estimator
     recorder = _Recorder(range(skip, skip + RECORDED_STEPS))
     server, nodes = team(scenario, "native-floor")
-    if any(node.agent.cfg.backend != "numba" for node in nodes):
-        raise RuntimeError("the native floor needs the numba backend (it did not load)")
+    if any(node.agent.backend != "numba" for node in nodes):
+        raise CoopError("the native floor needs the numba backend, which did not load here")
     for node in nodes:  # the kernels each compiled step calls, recorded as they are called
         compiled_step = node.agent._compiled
         for name in KERNEL_CALLS:
@@ -179,11 +217,17 @@ def native_floor(
     cell = server.core.cell
     model, data = cell.model, cell.data
     spec = mujoco.mjtState.mjSTATE_INTEGRATION
-    states: list[np.ndarray] = []  # the work-cell's state before each MuJoCo step
+    substeps = scenario.options.substeps
+    window = range(skip * substeps, (skip + RECORDED_STEPS) * substeps)  # MuJoCo steps timed
+    states: list[np.ndarray] = []  # the work-cell's state before each MuJoCo step of `window`
     in_run_s: list[float] = []
     cell_step = cell.step
+    mujoco_steps = iter(range(scenario.options.steps * substeps))  # the index of each call
 
     def timed_cell_step() -> None:
+        if next(mujoco_steps) not in window:
+            cell_step()
+            return
         state = np.empty(mujoco.mj_stateSize(model, spec))
         mujoco.mj_getState(model, data, state, spec)
         states.append(state)
@@ -192,24 +236,9 @@ def native_floor(
         in_run_s.append(time.perf_counter() - t0)
 
     cell.step = timed_cell_step  # type: ignore[method-assign]
-    saved = {name: getattr(controller, name) for name in (*PIN_CALLS, "pin")}
-    try:  # the compiled step's Pinocchio calls, recorded (module globals: swapped for the run)
-        for name in PIN_CALLS:
-            setattr(controller, name, recorder.wrap(saved[name], "pin"))
-        controller.pin = _PinProxy(saved["pin"], recorder)  # type: ignore[attr-defined]
-        for node in nodes:
-            node.announce()
-        for _ in range(server.steps):
-            server.publish_sensing()
-            for node in nodes:
-                node.poll()
-            if not server.try_advance():
-                raise RuntimeError(f"step {server.k}: the lockstep stalled")
-    finally:
-        for name, f in saved.items():
-            setattr(controller, name, f)
+    with _PATCH_LOCK:  # agents.controller's globals are swapped: one floor at a time
+        _run_recorded(controller, recorder, server, nodes)
     del cell.step  # the class's again, for the replay
-    substeps = scenario.options.substeps
     per_step = np.arange(0, len(states), substeps)
     mujoco_alone = np.add.reduceat(_replay_cell_us(cell, states, repeat), per_step)
     mujoco_in_run = np.add.reduceat(np.array(in_run_s) * 1e6, per_step)
@@ -217,14 +246,15 @@ def native_floor(
     kernel_per_agent = {i: _replay_us(steps, repeat) for i, steps in recorder.kernels.items()}
     pin_us = float(np.median(sum(pin_per_agent.values())))
     kernels_us = float(np.median(sum(kernel_per_agent.values())))
-    mujoco_us = float(np.median(mujoco_alone[skip:]))
+    mujoco_us = float(np.median(mujoco_alone))
     native_us = mujoco_us + pin_us
     compiled_us = native_us + kernels_us
     out: dict[str, Any] = {
         "agents": scenario.n,
         "steps": server.steps,
         "mujoco_us": mujoco_us,
-        "mujoco_in_run_us": float(np.median(mujoco_in_run[skip:])),
+        "mujoco_in_run_us": float(np.median(mujoco_in_run)),
+        "steps_timed": len(per_step),
         "pinocchio_us": pin_us,
         "pinocchio_us_per_agent": {str(i): float(np.median(v)) for i, v in pin_per_agent.items()},
         "pinocchio_calls_per_agent_step": {

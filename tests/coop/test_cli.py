@@ -154,7 +154,8 @@ def test_bench_json_reports_each_backend_the_server_and_the_zenoh_floor(tmp_path
     native = out["native_floor"]
     assert native["native_us"] == pytest.approx(native["mujoco_us"] + native["pinocchio_us"])
     assert native["compiled_us"] == pytest.approx(native["native_us"] + native["kernels_us"])
-    assert native["sweep_steps"] == 108 * 20_000  # experiments/robustness_case2.yaml
+    # the robustness sweep's wall time at the floor: for a team of its size (4) only
+    assert "sweep_steps" not in native and "sweep_bound_min" not in native
     assert set(out["zenoh_floor_steps_per_s"]) == {"default", "tuned"}
     assert all(v > 0 for v in out["zenoh_floor_steps_per_s"].values())
     assert out["machine_before"]["cores"] == os.cpu_count()

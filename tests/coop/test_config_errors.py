@@ -224,10 +224,20 @@ DISCONNECTED = (
             {"exp.yaml": EXPERIMENT},
             "--realtime, --router: options of a distributed run, not --mode inprocess",
         ),
+        (  # typed, even at its default value
+            ["run", "exp.yaml", "--mode", "inprocess", "--hold-steps", "1000"],
+            {"exp.yaml": EXPERIMENT},
+            "--hold-steps: options of a distributed run, not --mode inprocess",
+        ),
         (
             ["run", "case2", "--mode", "inprocess"],
             {},
             "--mode inprocess: `coop run` runs a scenario distributed",
+        ),
+        (
+            ["run", "case2", "--set", "seconds=1"],
+            {},
+            "--set seconds=1: --set overrides an experiment file's options",
         ),
         (["simulate", "case2", "--seconds", "0.0004"], {}, "field 'seconds'"),
         (

@@ -3,6 +3,7 @@ overrides, the grid, and a reduced robustness sweep run end to end (CSV and heat
 
 import csv
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -217,22 +218,43 @@ def test_a_distributed_sweep_gives_the_inprocess_bits():
     assert dist.rows[1]["messages_dropped"] > 0
 
 
-def test_cli_run_of_an_experiment_keeps_the_scenario_options_given(tmp_path):
-    """--backend, --no-noise and --gains given beside an experiment file are set on its run
-    (they were once dropped without a word)."""
+@pytest.mark.parametrize(
+    ("data", "args", "expected"),
+    [
+        (  # the file's defaults, changed by the options given
+            {"noise": True},
+            ["--backend", "numpy", "--no-noise", "--gains", "paper", "--seed", "3"],
+            {"backend": "numpy", "noise": False, "k_pi": "paper", "seed": 3},
+        ),
+        (  # the file's changes, taken back by options given at their defaults
+            {"noise": False, "gains": {"k_pi": 150.0}, "seeds": [5, 6]},
+            ["--noise", "--gains", "default"],
+            {"noise": True, "k_pi": "default", "seed": 5},
+        ),
+    ],
+)
+def test_cli_run_of_an_experiment_takes_the_scenario_options_given(tmp_path, data, args, expected):
+    """Options given beside an experiment file are set on its run, at whatever value (they
+    were once dropped without a word, or only honoured away from their defaults); a
+    distributed option from the environment ($COOP_ON_AGENT_LOSS) does not stop an in-process
+    run, as a typed one does."""
     from coop.core.config import GAIN_SETS, Gains
 
-    assert Gains().k_pi != GAIN_SETS["paper"]["k_pi"]  # else --gains paper changes nothing
+    assert Gains().k_pi != GAIN_SETS["paper"]["k_pi"]  # else --gains changes nothing
     exp = tmp_path / "e.yaml"
-    exp.write_text(yaml.safe_dump({**BASE, "seconds": 0.02, "noise": True}))
+    exp.write_text(yaml.safe_dump({**BASE, "seconds": 0.02, **data}))
     out = tmp_path / "run"
     run = subprocess.run(
-        [sys.executable, "-m", "cli", "run", str(exp), "--mode", "inprocess", "--backend",
-         "numpy", "--no-noise", "--gains", "paper", "--out", str(out), "--json"],
+        [sys.executable, "-m", "cli", "run", str(exp), "--mode", "inprocess", *args, "--out",
+         str(out), "--json"],
         cwd=ROOT, capture_output=True, text=True, timeout=300,
+        env={**os.environ, "COOP_ON_AGENT_LOSS": "hold"},
     )  # fmt: skip
     assert run.returncode == 0, run.stderr
     summary = json.loads(run.stdout)
-    assert summary["backend"] == "numpy" and summary["noise"] is False
+    for key in ("backend", "noise", "seed"):
+        if key in expected:
+            assert summary[key] == expected[key], key
     config = yaml.safe_load((out / "config.yaml").read_text())
-    assert config["gains"]["k_pi"] == GAIN_SETS["paper"]["k_pi"]
+    k_pi = GAIN_SETS["paper"]["k_pi"] if expected["k_pi"] == "paper" else Gains().k_pi
+    assert config["gains"]["k_pi"] == k_pi

@@ -163,6 +163,13 @@ def test_run_distributed_refuses_bad_input_before_any_process(tmp_path):
 
 
 # ---- the multi-process runs -------------------------------------------------------------------
+@pytest.fixture(autouse=True)
+def _private_tmp(monkeypatch, tmp_path):
+    """The launcher's temporary directories in this test's own: other coop runs on the machine
+    cannot appear in `_Run.left()` (the port locks stay where they are: fixed at import)."""
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+
+
 def _log_dirs() -> set[Path]:
     """The launcher's temporary log directories (run and router) that exist now."""
     tmp = Path(tempfile.gettempdir())

@@ -17,14 +17,9 @@ import time
 
 import pytest
 
-from coop.run.launcher import (
-    RunFailed,
-    free_port_block,
-    plain_router,
-    process_alive,
-    run_distributed,
-)
+from coop.run.launcher import RunFailed, plain_router, process_alive, run_distributed
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions
+from coop.wire.ports import free_port_block
 
 pytestmark = pytest.mark.slow
 
