@@ -813,13 +813,15 @@ def bench(
     ] = 3.0,
     as_json: JsonOpt = False,
 ) -> None:
-    """Speed: case 2 in-process and distributed, per backend, and the Zenoh floor.
+    """Speed: case 2 in-process and distributed, per backend, and the floors.
 
     Without a command: case 2 in-process and distributed in one invocation, for each backend
     (numpy, numba): steps/s of each, their ratio, the real-time factor, the agents'
-    control-step time (median, p99) and the server's step [us]; then the Zenoh floor (the same
-    message exchange with no compute) for each Zenoh profile. `load` and `soak` watch one long
-    distributed run for lost steps, memory growth and step-time drift."""
+    control-step time (median, p99), the CPU per step of each process and the server's step
+    [us]; then the native floor (the compiled libraries' calls of a step, replayed alone) and
+    the Zenoh floor (the same message exchange with no compute) for each Zenoh profile.
+    `load` and `soak` watch one long distributed run for lost steps, memory growth and
+    step-time drift."""
     if ctx.invoked_subcommand is None:
         _call(
             ctx,
