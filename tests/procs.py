@@ -3,9 +3,15 @@ sys.path, as for conftest)."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+INTRUDER = Path(__file__).with_name("coop") / "zenoh_intruder.py"
 
 
 def kill_group(proc: subprocess.Popen, grace: float = 5.0) -> None:
@@ -34,3 +40,18 @@ def _signal_group(pgid: int, sig: int) -> None:
         os.killpg(pgid, sig)
     except (ProcessLookupError, PermissionError):  # no such group (any more)
         pass
+
+
+def probe(run: str, endpoint: str, *auth: str, timeout: float) -> dict[str, Any]:
+    """What tests/coop/zenoh_intruder.py's `probe` received through the access-controlled
+    router at `endpoint` (its clients log in with `auth`: --credentials FILE, or --tls DIR
+    [--other-ca DIR]), as its JSON report; the test fails if the probe does not exit 0."""
+    proc = subprocess.run(
+        [sys.executable, str(INTRUDER), "probe", "--run", run, "--connect", endpoint, *auth],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report: dict[str, Any] = json.loads(proc.stdout)
+    return report

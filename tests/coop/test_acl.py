@@ -16,11 +16,10 @@ import signal
 import stat
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import zenoh
-from procs import kill_group
+from procs import INTRUDER, kill_group, probe
 from typer.testing import CliRunner
 
 from cli import app
@@ -35,7 +34,6 @@ from coop.wire.zenoh_transport import ZenohSettings
 
 RUN = "aclt"
 RING4 = TOPOLOGY_DIR / "ring4.yaml"
-HELPER = Path(__file__).with_name("zenoh_intruder.py")
 PORTS = (7400, 7500)  # this file's port range
 
 
@@ -258,24 +256,7 @@ def acl_router(tmp_path_factory):
 def test_acl_router_stops_forged_and_unauthorised_traffic(acl_router):
     endpoint, creds, config = acl_router
     assert config["listen"]["endpoints"] == [endpoint]
-    proc = subprocess.run(
-        [
-            sys.executable,
-            str(HELPER),
-            "probe",
-            "--run",
-            RUN,
-            "--connect",
-            endpoint,
-            "--credentials",
-            str(creds),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    got = json.loads(proc.stdout)
+    got = probe(RUN, endpoint, "--credentials", str(creds), timeout=120)
     # agent 2 publishing on agent 1's estimate key, and on agent 1's sensing key as the server
     assert got["a4_e1"] == ["legit"]  # agent 4, 1's neighbour, gets only agent 1's own
     assert got["a1_s1"] == ["sensing"]  # agent 1 gets only the server's
@@ -368,7 +349,7 @@ def test_an_intruder_without_acl_changes_nothing_and_its_forgeries_are_counted(t
             subprocess.Popen(
                 [
                     sys.executable,
-                    str(HELPER),
+                    str(INTRUDER),
                     "intrude",
                     "--run",
                     run,

@@ -24,6 +24,7 @@ import pytest
 from cryptography import x509
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from cryptography.x509.verification import PolicyBuilder, Store
+from procs import probe
 from typer.testing import CliRunner
 
 from cli import app
@@ -40,7 +41,6 @@ from coop.wire.zenoh_transport import agent_settings, server_settings, settings_
 
 RUN = "tlst"
 RING4 = TOPOLOGY_DIR / "ring4.yaml"
-HELPER = Path(__file__).with_name("zenoh_intruder.py")
 PORTS = (7300, 7400)  # this file's port range
 RING4_PROCESSES = {"server", "router", "agent-1", "agent-2", "agent-3", "agent-4", "monitor"}
 
@@ -373,26 +373,7 @@ def test_the_tls_router_refuses_strangers_and_stops_a_valid_agent_forging(
 ):
     other = tmp_path / "other-ca"
     make_certs([tls.agent_process(1)], other)  # same names, another CA
-    proc = subprocess.run(
-        [
-            sys.executable,
-            str(HELPER),
-            "probe",
-            "--run",
-            RUN,
-            "--connect",
-            tls_router,
-            "--tls",
-            str(certs),
-            "--other-ca",
-            str(other),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=180,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    got = json.loads(proc.stdout)
+    got = probe(RUN, tls_router, "--tls", str(certs), "--other-ca", str(other), timeout=180)
     # agent 2 (a valid certificate) publishing on agent 1's estimate key and as the server:
     # only agent 1's own message arrives, while agent 2's own key works (the marker)
     assert got["a4_e1"] == ["legit"]

@@ -91,12 +91,7 @@ def test_a_killed_agent_restarted_with_rejoin_takes_its_robot_back_and_the_team_
     def kill_and_restart(k: int, _n: int) -> None:
         if k >= 2000 and state["restarted"] is None:
             os.kill(pids[3], signal.SIGKILL)
-            state["restarted"] = subprocess.Popen(
-                agent_argv(opts, 3, run, port, rejoin=True),
-                stdin=subprocess.DEVNULL,
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
-            )
+            state["restarted"] = _rejoiner(opts, 3, run, port)
 
     try:
         summary = run_distributed(
