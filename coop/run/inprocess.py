@@ -49,6 +49,28 @@ def team(
     return server, nodes
 
 
+def lockstep(
+    server: ServerNode, nodes: list[AgentNode], progress: Callable[[int, int], None] | None = None
+) -> None:
+    """Every step of `server`'s run with `nodes` (team()), after the priors: each step the
+    sensing out, each node polled, the step advanced; `progress(k + 1, steps)` every 100 steps
+    and at the last. Raises LockstepTimeout naming the agents a step still waits for."""
+    for node in nodes:
+        node.announce()
+    steps = server.steps
+    for k in range(steps):
+        server.publish_sensing()
+        for node in nodes:
+            node.poll()
+        if not server.try_advance():
+            raise LockstepTimeout(
+                f"in-process lockstep stalled at step {k}: agent "
+                f"{', '.join(map(str, server.missing()))} sent no command"
+            )
+        if progress is not None and (k % 100 == 0 or k == steps - 1):
+            progress(k + 1, steps)
+
+
 def run_inprocess(
     scenario: Scenario,
     progress: Callable[[int, int], None] | None = None,
@@ -63,22 +85,9 @@ def run_inprocess(
     summary is the same, bit for bit (the record has the series on disk)."""
     server, nodes = team(scenario, run, keep_series)
     server.recorder = recorder
-    for node in nodes:
-        node.announce()
-    steps = server.steps
     t0 = time.perf_counter()
     try:
-        for k in range(steps):
-            server.publish_sensing()
-            for node in nodes:
-                node.poll()
-            if not server.try_advance():
-                raise LockstepTimeout(
-                    f"in-process lockstep stalled at step {k}: agent "
-                    f"{', '.join(map(str, server.missing()))} sent no command"
-                )
-            if progress is not None and (k % 100 == 0 or k == steps - 1):
-                progress(k + 1, steps)
+        lockstep(server, nodes, progress)
     except CoopError as exc:  # a fault: the summary of the steps up to it goes with the error
         exc.summary = {**finish_summary(server, time.perf_counter() - t0, None), "error": str(exc)}
         raise

@@ -43,7 +43,8 @@ import mujoco
 import numpy as np
 
 from coop.core.config import NoiseConfig
-from coop.core.errors import CoopError, LockstepTimeout
+from coop.core.errors import CoopError
+from coop.run.inprocess import lockstep, team
 from coop.scenario.scenarios import ScenarioOptions, build_scenario
 from physics_server.workcell import WorkCell
 
@@ -161,14 +162,7 @@ def _run_recorded(
         for name in PIN_CALLS:
             setattr(controller, name, recorder.wrap(saved[name], "pin"))
         controller.pin = _PinProxy(saved["pin"], recorder)  # type: ignore[attr-defined]
-        for node in nodes:
-            node.announce()
-        for _ in range(server.steps):
-            server.publish_sensing()
-            for node in nodes:
-                node.poll()
-            if not server.try_advance():
-                raise LockstepTimeout(f"native floor: the lockstep stalled at step {server.k}")
+        lockstep(server, nodes)
     finally:
         for name, f in saved.items():
             setattr(controller, name, f)
@@ -185,7 +179,6 @@ def native_floor(
     """The native floor of case 2 on `topology` (module docstring). `sweep_steps`: the lockstep
     steps of a sweep, for its wall time at the compiled floor on `jobs` cores (0: not given)."""
     import agents.controller as controller
-    from coop.run.inprocess import team
 
     opts = ScenarioOptions(
         scenario="case2",
