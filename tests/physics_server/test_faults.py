@@ -86,26 +86,18 @@ def test_a_killed_agent_restarted_with_rejoin_takes_its_robot_back_and_the_team_
     opts = _options(10.0, gains=Gains(k_pi=1.0), noise=NoiseConfig(enabled=False), backend="numpy")
     port = free_port_block(5, start=7900)
     run = f"rejoin{os.getpid()}"
-    pids, state = {}, {"restarted": None}
+    pids: dict[int, int] = {}
+    restarted: dict[int, subprocess.Popen] = {}
 
     def kill_and_restart(k: int, _n: int) -> None:
-        if k >= 2000 and state["restarted"] is None:
+        if k >= 2000 and not restarted:
             os.kill(pids[3], signal.SIGKILL)
-            state["restarted"] = _rejoiner(opts, 3, run, port)
+            restarted[3] = _rejoiner(opts, 3, run, port)
 
-    try:
-        summary = run_distributed(
-            opts,
-            port=port,
-            run=run,
-            on_started=pids.update,
-            progress=kill_and_restart,
-            server_args=["--on-agent-loss", "hold", "--hold-steps", "8000"],
-        )
-    finally:
-        if state["restarted"] is not None:
-            state["restarted"].wait(timeout=20)
-    assert state["restarted"].returncode == 0  # it finished with the team
+    summary = _run_holding(
+        opts, restarted, port=port, run=run, on_started=pids.update, progress=kill_and_restart
+    )
+    assert restarted[3].returncode == 0  # it finished with the team
     (hold,) = summary["agent_holds"]
     assert hold["agent"] == 3 and 2000 <= hold["from_step"] < hold["to_step"] < 10000
     assert summary["steps"] == 10000 and summary["state_hash"] is not None
@@ -123,6 +115,18 @@ def _rejoiner(opts, agent_id: int, run: str, port: int, *endpoints: str) -> subp
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
+
+
+def _run_holding(opts, rejoiners: dict[int, subprocess.Popen], **kw) -> dict:
+    """run_distributed(opts, **kw) under the hold policy (8000 steps at most); the rejoiners the
+    test's callbacks started meanwhile (`rejoiners`) are waited for, however the run ends."""
+    try:
+        return run_distributed(
+            opts, server_args=["--on-agent-loss", "hold", "--hold-steps", "8000"], **kw
+        )
+    finally:
+        for proc in rejoiners.values():
+            proc.wait(timeout=20)
 
 
 def test_two_neighbouring_agents_killed_at_once_both_rejoin_and_the_team_converges():
@@ -143,18 +147,9 @@ def test_two_neighbouring_agents_killed_at_once_both_rejoin_and_the_team_converg
             os.kill(pids[2], signal.SIGKILL)
             restarted.update({i: _rejoiner(opts, i, run, port) for i in (1, 2)})
 
-    try:
-        summary = run_distributed(
-            opts,
-            port=port,
-            run=run,
-            on_started=pids.update,
-            progress=kill_two_and_restart,
-            server_args=["--on-agent-loss", "hold", "--hold-steps", "8000"],
-        )
-    finally:
-        for proc in restarted.values():
-            proc.wait(timeout=20)
+    summary = _run_holding(
+        opts, restarted, port=port, run=run, on_started=pids.update, progress=kill_two_and_restart
+    )
     assert [p.returncode for p in restarted.values()] == [0, 0]  # both finished with the team
     holds = {h["agent"]: h for h in summary["agent_holds"]}
     assert sorted(holds) == [1, 2] and len(summary["agent_holds"]) == 2
@@ -191,37 +186,34 @@ def test_a_stopped_agents_token_vanishing_after_its_rejoiner_was_admitted_holds_
     run = f"stopped{os.getpid()}"
     pids: dict[str, int] = {}
     state: dict[str, object] = {}
+    rejoiner: dict[int, subprocess.Popen] = {}
 
     def stop_rejoin_kill(k: int, _n: int) -> None:
-        if k >= 500 and "rejoiner" not in state:
+        if k >= 500 and not rejoiner:
             os.kill(pids["agent 3"], signal.SIGSTOP)
             # the stopped process still listens on agent 3's port (port + 3): the rejoiner
             # listens on another and connects to the server and both its neighbours itself
             links = [a for j in (0, 2, 4) for a in ("--connect", f"tcp/127.0.0.1:{port + j}")]
             listen = f"tcp/127.0.0.1:{free_port_block(1, start=port + 5)}"
-            state["rejoiner"] = _rejoiner(opts, 3, run, port, "--listen", listen, *links)
+            rejoiner[3] = _rejoiner(opts, 3, run, port, "--listen", listen, *links)
             state["log"] = _stderr_path(pids["server"])
-        elif "rejoiner" in state and "killed" not in state:
+        elif rejoiner and "killed" not in state:
             with open(str(state["log"])) as log:
                 if "agent 3 rejoined at step" in log.read():
                     os.kill(pids["agent 3"], signal.SIGKILL)
                     state["killed"] = k
 
-    try:
-        summary = run_distributed(
-            opts,
-            port=port,
-            run=run,
-            deadline=1.0,
-            on_children=pids.update,
-            progress=stop_rejoin_kill,
-            server_args=["--on-agent-loss", "hold", "--hold-steps", "8000"],
-        )
-    finally:
-        if "rejoiner" in state:
-            state["rejoiner"].wait(timeout=20)  # type: ignore[attr-defined]
+    summary = _run_holding(
+        opts,
+        rejoiner,
+        port=port,
+        run=run,
+        deadline=1.0,
+        on_children=pids.update,
+        progress=stop_rejoin_kill,
+    )
     assert "killed" in state, "the rejoiner was not admitted before the run ended"
-    assert state["rejoiner"].returncode == 0  # type: ignore[attr-defined]
+    assert rejoiner[3].returncode == 0
     (hold,) = summary["agent_holds"]
     assert hold["agent"] == 3 and hold["to_step"] is not None
     assert hold["to_step"] <= state["killed"]  # type: ignore[operator]
