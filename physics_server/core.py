@@ -227,13 +227,20 @@ class PhysicsCore:
         """The error for a state that turned non-finite during step k. Through the welds a
         fault reaches every body within a step, so the message names the most basic quantity
         first (qpos, qvel, qacc, sensors), the box (the body the robots share) before the
-        robots, and lists the rest."""
+        robots, and lists the rest. Non-finite is what the step's checks trip on: NaN, inf or
+        a value beyond workcell.STATE_LIMIT (a diverging state is the one or the other after a
+        step depending on the platform: the same parts are named on every one). Should no
+        part be found, the step is named with MuJoCo's warnings, if any."""
         order = {"qpos": 0, "qvel": 1, "qacc": 2}
         parts = sorted(
             self.cell.nonfinite_parts(), key=lambda p: (order.get(p[1], 3), p[0] != "box")
         )
         if not parts:
-            return NumericalFault(f"physics: non-finite state at step {k}")
+            warned = "; ".join(self.cell.warnings())
+            return NumericalFault(
+                f"physics: non-finite state at step {k}"
+                + (f" (MuJoCo warned: {warned})" if warned else "")
+            )
         (owner, quantity), others = parts[0], parts[1:]
         groups: dict[str, list[str]] = {}
         for o, q in others:

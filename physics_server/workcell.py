@@ -105,6 +105,11 @@ _WELD_REL_QUAT = slice(6, 10)
 _WELD_TORQUESCALE = 10
 _WELD_NDATA = 12
 _STAGE_VEL = mujoco.mjtStage.mjSTAGE_VEL
+# A state value beyond this counts as non-finite (nonfinite_parts): the per-step checks sum
+# values or their squares (WorkCell.step, state_is_finite), which overflow from ~1e154 on, and
+# with this bound the part that tripped them is always found (for a state of < 1e8 values).
+# Whether a diverging value is already inf or still ~1e293 then depends on the platform.
+STATE_LIMIT = 1e150
 
 
 def robot_prefix(agent_id: int) -> str:
@@ -795,9 +800,10 @@ class WorkCell:
         return math.isfinite(qpos.dot(qpos) + sensors.dot(sensors))
 
     def nonfinite_parts(self) -> list[tuple[str, str]]:
-        """(owner, quantity) of every non-finite part of the state, robots in config order, then
-        the box: owner 'robot <id>' or 'box', quantity 'qpos', 'qvel', 'qacc' or 'wrench
-        sensor'. For the message of a fault, not for every step."""
+        """(owner, quantity) of every non-finite part of the state (NaN, inf, or beyond
+        STATE_LIMIT in magnitude), robots in config order, then the box: owner 'robot <id>' or
+        'box', quantity 'qpos', 'qvel', 'qacc' or 'wrench sensor'. For the message of a fault,
+        not for every step."""
         d = self.data
         parts = [
             (
@@ -824,7 +830,7 @@ class WorkCell:
                 ("qacc", d.qacc[qvel]),
                 ("wrench sensor", None if sensors is None else d.sensordata[sensors]),
             ):
-                if values is not None and not np.all(np.isfinite(values)):
+                if values is not None and not np.all(np.abs(values) <= STATE_LIMIT):
                     found.append((owner, quantity))
         return found
 

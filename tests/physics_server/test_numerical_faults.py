@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -106,12 +107,42 @@ def test_a_gain_that_blows_the_controller_up_stops_the_run_naming_robot_and_step
 
 
 def test_a_diverging_box_stops_the_physics_naming_the_box_and_the_step(scenario):
+    """1e300 N on the box for one step: its position and velocity diverge, to inf on one
+    platform (an Intel Xeon) and to ~3e293 m, ~3e296 m/s on another (an AMD EPYC, MuJoCo 4.2):
+    both are named, as the step's check trips on both (workcell.STATE_LIMIT)."""
     core = PhysicsCore(scenario)
     core.advance(0, _zero_torques(core))
     core.cell.data.xfrc_applied[core.cell.model.body("box").id, 2] = 1e300  # [N]
     with np.errstate(all="ignore"), pytest.raises(NumericalFault) as err:
         core.advance(1, _zero_torques(core))
-    assert str(err.value).startswith("box: non-finite qpos at step 1 (non-finite too: ")
+    message = str(err.value)
+    assert "\n" not in message
+    prefix = "box: non-finite qpos at step 1 (non-finite too: qvel of box"
+    assert message.startswith(prefix), message
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf, 1e200], ids=["nan", "inf", "beyond-limit"])
+def test_a_box_position_non_finite_or_beyond_the_limit_is_named_alike(scenario, value):
+    """Whether a diverged value is already inf or still finite is the platform's: a position
+    beyond workcell.STATE_LIMIT (1e150) is named as a NaN or an inf is, never left unnamed."""
+    core = PhysicsCore(scenario)
+    core.advance(0, _zero_torques(core))
+    box_z = core.cell.model.jnt_qposadr[core.cell.model.joint("box_free").id] + 2
+    core.cell.data.qpos[box_z] = value  # [m]
+    with np.errstate(all="ignore"), pytest.raises(NumericalFault) as err:
+        core.advance(1, _zero_torques(core))
+    assert str(err.value).startswith("box: non-finite qpos at step 1"), str(err.value)
+
+
+def test_a_fault_with_no_part_left_to_name_names_the_step_and_mujocos_warning(scenario):
+    """Had MuJoCo reset the state it found bad (as mj_step does, warning BADQACC), nothing
+    non-finite would be left: the message still names the step, and the warning."""
+    core = PhysicsCore(scenario)
+    core.cell.data.warning[int(mujoco.mjtWarning.mjWARN_BADQACC)].number = 1
+    message = str(core._fault(7))
+    assert message == (
+        "physics: non-finite state at step 7 (MuJoCo warned: BADQACC: 1 time(s), last info 0)"
+    )
 
 
 def test_a_non_finite_position_is_caught_after_the_step(scenario):
