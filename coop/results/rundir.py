@@ -3,8 +3,9 @@
     <run dir>/
       config.yaml     the ScenarioOptions of the run (validated again when read back)
       topology.yaml   a byte copy of the topology file the run used
-      versions.json   versions of the key packages and of Python, the git commit, the command
-                      line and the UTC time
+      versions.json   versions of the key packages and of Python, the platform (CPU, the BLAS
+                      kernels and SIMD level numpy runs: coop.results.machine), the git commit,
+                      the command line and the UTC time
       record.bin      the per-step record (coop.results.record), appended while the run goes
       summary.json    the run's summary (the `--json` object), written when the run ends
 
@@ -15,13 +16,11 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import shutil
 import subprocess
 import sys
 from dataclasses import dataclass
 from datetime import UTC, datetime
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +28,8 @@ import yaml
 
 from coop.core.config import validated
 from coop.core.errors import RecordError, RecordWriteError
+from coop.results import machine
+from coop.results.machine import package_versions
 from coop.results.record import PER_ROBOT, RECORD_FILE, RecordHeader, read_record
 from coop.scenario.files import parse_yaml
 from coop.scenario.scenarios import Scenario, ScenarioOptions
@@ -38,8 +39,6 @@ TOPOLOGY_FILE = "topology.yaml"
 VERSIONS_FILE = "versions.json"
 SUMMARY_FILE = "summary.json"
 DEFAULT_ROOT = Path("runs")
-# Distribution names whose versions decide whether two runs can be bit-identical.
-KEY_PACKAGES = ("numpy", "pin", "mujoco", "eclipse-zenoh", "msgpack", "coop-manipulation")
 
 
 def default_run_dir(
@@ -53,16 +52,6 @@ def default_run_dir(
         n += 1
         path = base.with_name(f"{base.name}-{n}")
     return path
-
-
-def package_versions() -> dict[str, str | None]:
-    out: dict[str, str | None] = {"python": platform.python_version()}
-    for name in KEY_PACKAGES:
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = None
-    return out
 
 
 def resolved_options(scenario: Scenario) -> ScenarioOptions:
@@ -118,6 +107,7 @@ def create_run_dir(path: Path, options: ScenarioOptions, command: str) -> Path:
             json.dumps(
                 {
                     "versions": package_versions(),
+                    "platform": machine.current().to_json(),
                     "source": source_revision(),
                     "command": command,
                     "argv": sys.argv,

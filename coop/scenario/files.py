@@ -1,5 +1,10 @@
 """Reading the project's YAML files (topologies, experiments): one reader, one-line errors.
 
+Size. A file over MAX_FILE_BYTES (1 MiB) is refused before it is read: PyYAML takes 8-45 s
+to parse a 200 000-line file on the 2-core machines here, ~0.2 s for 1 MiB. The largest
+shipped file is under 2 kB; a topology of MAX_AGENTS (coop.scenario.topology) robots in the
+flow style of topologies/ is ~50 kB.
+
 Numbers are read as YAML 1.2 reads them: PyYAML follows YAML 1.1, where `1e-3` (an exponent
 without a dot) is the string '1e-3'; here it is the float 0.001, as is `1.0e-3`. A number in
 quotes stays a string, and the configuration refuses a string where a number is expected
@@ -17,6 +22,8 @@ import yaml
 
 from coop.core.config import _one_line
 from coop.core.errors import ConfigError
+
+MAX_FILE_BYTES = 2**20  # [B] the largest topology or experiment file read
 
 
 class _Loader(yaml.SafeLoader):
@@ -48,9 +55,16 @@ def parse_yaml(text: str) -> Any:
 
 def read_yaml_file(path: str | Path, what: str, error: type[ConfigError] = ConfigError) -> Any:
     """The parsed content of the YAML file `path` (a `what` file), or `error` with one line
-    naming the file and the problem (not found, unreadable, malformed at line L)."""
+    naming the file and the problem (not found, unreadable, over MAX_FILE_BYTES, malformed at
+    line L)."""
     source = str(path)
     try:
+        size = Path(path).stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise error(
+                f"{source}: {what} file of {size / 2**20:.1f} MiB, over the limit of "
+                f"{MAX_FILE_BYTES // 2**20} MiB (not read)"
+            )
         text = Path(path).read_text(encoding="utf-8")
     except FileNotFoundError:
         raise error(f"{source}: {what} file not found") from None

@@ -13,7 +13,8 @@ Format, version 1::
       default: {delay_steps: 2, loss: 0.05}   # every directed agent link
       links: [{from: 2, to: 1, loss: 0.3}]    # one directed link (2's estimates reaching 1)
 
-Agent ids are ints in 1 .. MAX_AGENT_ID (2**53, what the wire carries exactly).
+Agent ids are ints in 1 .. MAX_AGENT_ID (2**53, what the wire carries exactly); a team has at
+most MAX_AGENTS robots (a file has at most coop.scenario.files.MAX_FILE_BYTES).
 `leader: true` marks b_i = 1 in eq. (15): the robot knows sigma_d and its derivatives. The graph
 must be undirected and connected with at least one leader (Theorem 4.2). Every problem is
 reported as a one-line TopologyError naming the file.
@@ -51,6 +52,9 @@ _MAX_SHOWN = 40  # characters of an offending value quoted in a message
 # field of every message: at most 2**64 - 1) and as a float64 entry of Sensing.held / .silent
 # (coop.wire.messages; docs/wire.md: whole numbers inside arrays are float64), exact up to 2**53.
 MAX_AGENT_ID = 2**53
+# The largest team: its Laplacian (N x N) and x_hat (6 N per robot, N robots) stay small, and
+# a distributed run's port block (one port per id) fits the port range.
+MAX_AGENTS = 1024
 
 
 @dataclass(frozen=True)
@@ -206,6 +210,10 @@ def parse_topology(data: Any, source: str) -> Topology:
 def _parse_agents(raw: Any, source: str) -> tuple[AgentSpec, ...]:
     if not isinstance(raw, list) or not raw:
         raise TopologyError(f"{source}: field 'agents' must be a non-empty list, got {_typed(raw)}")
+    if len(raw) > MAX_AGENTS:
+        raise TopologyError(
+            f"{source}: {len(raw)} agents, over the limit of {MAX_AGENTS} (field 'agents')"
+        )
     valid_robots = _robot_type_names()
     agents: list[AgentSpec] = []
     first_seen: dict[int, int] = {}

@@ -123,8 +123,17 @@ FIELDS: dict[str, dict[str, FieldDoc]] = {
             "torques on the arm's), before the server clips them to the effort limits",
             "n",
         ),
-        "x_hat": FieldDoc(_POSE, "telemetry: x_hat^i at step k (as in the Estimate)", "6 N"),
-        "zeta_hat": FieldDoc("m/s, rad/s", "telemetry: zeta_hat_i at step k", "6"),
+        "x_hat": FieldDoc(
+            _POSE,
+            "telemetry: x_hat^i as it entered step k, the value Estimate(k - 1) carried "
+            "(Estimate(k) carries the step's update)",
+            "6 N",
+        ),
+        "zeta_hat": FieldDoc(
+            "m/s, rad/s",
+            "telemetry: zeta_hat_i as it entered step k, the value Estimate(k - 1) carried",
+            "6",
+        ),
         "h_int_hat": FieldDoc(
             "N, N m",
             "telemetry, eq. (38): the estimated internal wrench [f; m] on the object, world "

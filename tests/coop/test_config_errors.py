@@ -13,6 +13,7 @@ from coop.core.config import GRASP_WELD_TIMECONST, validated
 from coop.core.errors import ConfigError
 from coop.run.inprocess import run_inprocess
 from coop.scenario.scenarios import ScenarioOptions, agent_config, build_scenario, grasp_residual
+from coop.scenario.topology import MAX_AGENTS
 from physics_server.core import PhysicsCore, cell_config
 from physics_server.workcell import WeldSpec
 
@@ -386,6 +387,76 @@ def test_topology_check_refuses_an_id_the_wire_cannot_carry(tmp_path):
         f"error: big.yaml: field 'agents[1].id': agent id {10**26} exceeds 9007199254740992 "
         "(2**53), the largest id the wire carries exactly"
     )
+
+
+def _ring(n: int) -> str:
+    """A topology of n robots in a ring, one agent a line (~45 B an agent)."""
+    agents = "".join(
+        f"  - {{id: {i}, robot: ur5_base{', leader: true' if i == 1 else ''}}}\n"
+        for i in range(1, n + 1)
+    )
+    edges = ", ".join(f"[{i}, {i % n + 1}]" for i in range(1, n + 1))
+    return f"version: 1\nname: ring{n}\nagents:\n{agents}edges: [{edges}]\n"
+
+
+HUGE = _ring(200_000)  # ~9 MB: PyYAML alone took 8-45 s to parse it
+MANY = _ring(MAX_AGENTS + 1)  # under 1 MiB, one robot too many
+
+
+@pytest.mark.parametrize(
+    "args,files,text",
+    [
+        (
+            ["topology", "check", "huge.yaml"],
+            {"huge.yaml": HUGE},
+            "huge.yaml: topology file of 9.",
+        ),
+        (
+            ["topology", "check", "many.yaml"],
+            {"many.yaml": MANY},
+            f"many.yaml: {MAX_AGENTS + 1} agents, over the limit of {MAX_AGENTS} (field 'agents')",
+        ),
+        (
+            ["simulate", "case2", "--topology", "huge.yaml"],
+            {"huge.yaml": HUGE},
+            "MiB, over the limit of 1 MiB (not read)",
+        ),
+        (
+            ["run", "huge.yaml", "--mode", "inprocess"],
+            {"huge.yaml": "version: 1\nscenario: case2\n# " + "x" * (2**20) + "\n"},
+            "huge.yaml: experiment file of 1.0 MiB, over the limit of 1 MiB (not read)",
+        ),
+    ],
+)
+def test_files_over_the_size_or_agent_limit_are_refused_in_one_line(tmp_path, args, files, text):
+    """README's limits (1 MiB a file, 1024 robots): refused in one line, exit 2, the size
+    before the file is read (no YAML parse of megabytes), and no run directory made."""
+    for name, content in files.items():
+        (tmp_path / name).write_text(content)
+    assert len(HUGE) > 2**20 and len(MANY) < 2**20
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "cli.py"), *args],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 2, result.stderr
+    (line,) = result.stderr.strip().splitlines()
+    assert line.startswith("error: ") and text in line, line
+    assert not (tmp_path / "runs").exists()
+
+
+def test_a_file_over_the_limit_is_not_read(tmp_path, monkeypatch):
+    """The size is judged from the file system, before a byte is read or parsed."""
+    from coop.scenario import files
+
+    path = tmp_path / "big.yaml"
+    path.write_text("#" * (files.MAX_FILE_BYTES + 1))
+    monkeypatch.setattr(files, "parse_yaml", lambda text: pytest.fail("parsed"))
+    monkeypatch.setattr(Path, "read_text", lambda *a, **k: pytest.fail("read"))
+    with pytest.raises(ConfigError, match=r"big.yaml: topology file of 1.0 MiB, over the limit"):
+        files.read_yaml_file(path, "topology")
 
 
 # ---- refused before a run directory exists ----------------------------------------------------

@@ -1,78 +1,78 @@
-"""The state hashes of four 3 s runs, pinned: any change to the controller's math, the physics,
-the noise or the message path that changes a single bit of a run changes them.
+"""The state hashes of four 3 s runs, pinned bit for bit on the platform they were made on: any
+change to the controller's math, the physics, the noise or the message path that changes a
+single bit of a run changes them there.
+
+A state hash holds for one platform only (coop.results.machine: the CPU's kernels as OpenBLAS
+and numpy pick them, and the wheels): elsewhere these tests skip, naming the platform, and the
+runs are judged by value (tests/coop/test_reference_values.py), which holds on any machine.
 
 When the math changes on purpose, update these hashes deliberately, in the same commit, and say
-why there (run `coop simulate <args> --json --no-record` and take its state_hash); a change that
-was not meant to alter the runs must leave them as they are.
+why there: on a platform of the table run `PYTHONPATH=. python -m tests.coop.reference_values
+--measure NAME` and take its state_hash (the run is `coop simulate` with the options in
+tests/coop/reference_values.py). To pin a new platform, add its key with the four hashes.
 
-The runs are `coop simulate` in this process: the same options the command line builds, the
-same in-process loop. They are the hashes of the architecture change (issue 11), kept since:
-the paper's printed gains, the raw sensing and the numpy step (`--gains paper --estimator none
---backend numpy`; the defaults became K_pi = 1 I, a joint-state estimate and the compiled step
-later) give them bit for bit: what came since left those runs as they were.
+The runs are the paper's printed gains, the raw sensing and the numpy step (`--gains paper
+--estimator none --backend numpy`), kept since the architecture change (issue 11). The hashes
+made on the Intel Xeon @ 2.00 GHz of sessions 1-6 (case 1 `2188b892...`) are not in the table:
+that machine's libraries and BLAS kernels were not recorded, so they cannot be keyed.
 """
 
+import numpy as np
 import pytest
+from reference_values import COMMANDS, measured
 
-from coop.core.config import GAIN_SETS, NoiseConfig, validated
+from coop.core.config import Gains, NoiseConfig
+from coop.results.machine import current
 from coop.run.inprocess import run_inprocess
-from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, build_scenario
+from coop.scenario.scenarios import ScenarioOptions, build_scenario
 
 pytestmark = pytest.mark.slow
 
-
-def _cli_options(
-    scenario: str, seconds: float, noise: bool = True, topology: str | None = None
-) -> ScenarioOptions:
-    """What `coop simulate SCENARIO --seconds S [--no-noise] [--topology T]` runs."""
-    data = {
-        "scenario": scenario,
-        "noise": NoiseConfig(enabled=noise).model_dump(),
-        "seed": 0,
-        "geometry_error": 0.0,
-        "seconds": seconds,
-        "gains": dict(GAIN_SETS["paper"]),  # --gains paper --estimator none
-        "estimator": {"kind": "none"},  # --estimator none
-        "backend": "numpy",  # --backend numpy: the reference step (numba agrees to rounding)
-    }
-    if topology is not None:
-        data["topology"] = str((TOPOLOGY_DIR / topology).resolve())
-    return validated(ScenarioOptions, data, "options")
+# platform key (coop.results.machine.Platform.key) -> where, and the state hash of each run
+PINNED: dict[str, dict[str, object]] = {
+    "877c91a9bda0": {
+        "platform": "AMD EPYC (x86_64, OpenBLAS Haswell, numpy X86_V3, numpy 2.4.6, "
+        "mujoco 4.2.0 (mujoco-core 4.2.0), pin 4.1.0, numba 0.68.1, llvmlite 0.50.0, "
+        "python 3.11.7)",
+        "hashes": {
+            "case1-no-noise": "53fd3e1e7d355b4a1024fcb64e77a756dfe397343f50213aeeaa746030ec995d",
+            "case2": "bb1a9eb827ada63a2667c80dbff6bb8beef4d892770a3f9acd227266a1816647",
+            "case2-mixed4": "f6bec28f10985c0f43b12259b9580acae55a84b8facaf5ddb6d412f694a53348",
+            "case2-ring8": "ca09993c558ad4e578204887510267f89f81de81c3ab872c05bbd6ea69e65f7a",
+        },
+    },
+}
+RUNS = ("case1-no-noise", "case2", "case2-mixed4", "case2-ring8")
 
 
-@pytest.mark.parametrize(
-    ("command", "options", "state_hash"),
-    [
-        (
-            "coop simulate case1 --no-noise --seconds 3 --gains paper --estimator none "
-            "--backend numpy",
-            _cli_options("case1", 3.0, noise=False),
-            "2188b892d90c36f91164df2847d66edca36403cf4af9c6c73c27019bbb8ca83e",
-        ),
-        (
-            "coop simulate case2 --seconds 3 --gains paper --estimator none --backend numpy",
-            _cli_options("case2", 3.0),
-            "4d3758d5b100c82b3743cd1b89f3b1e3ecef934a96900c9ddb505125f5a6be2e",
-        ),
-        (
-            "coop simulate case2 --seconds 3 --gains paper --estimator none --backend numpy "
-            "--topology topologies/mixed4.yaml",
-            _cli_options("case2", 3.0, topology="mixed4.yaml"),
-            "c86903a439b779bb1df7a211605fdb4e6ea90ad4793e2c324759a1d5431491e2",
-        ),
-        (
-            "coop simulate case2 --seconds 3 --gains paper --estimator none --backend numpy "
-            "--topology topologies/ring8.yaml",
-            _cli_options("case2", 3.0, topology="ring8.yaml"),
-            "364c005071954ca82e9b1f9924cc79b765f4b58f7bf566443d3e402508bdf52a",
-        ),
-    ],
-    ids=["case1-no-noise", "case2", "case2-mixed4", "case2-ring8"],
-)
-def test_the_state_hash_of_a_3_s_run_is_pinned(command, options, state_hash):
-    summary = run_inprocess(build_scenario(options)).summary
-    assert summary["steps"] == 3000
-    assert summary["state_hash"] == state_hash, (
-        f"`{command}` no longer gives the pinned state hash: if the math changed on purpose, "
-        f"update it to {summary['state_hash']} (module docstring)"
+@pytest.mark.parametrize("name", RUNS)
+def test_the_state_hash_of_a_3_s_run_is_pinned_on_its_platform(name):
+    here = current()
+    pinned = PINNED.get(here.key)
+    if pinned is None:
+        made = "; ".join(str(p["platform"]) for p in PINNED.values())
+        pytest.skip(
+            f"no state hashes pinned for this platform, {here.describe()} (key {here.key}): "
+            f"they were made on {made}; judged by value in test_reference_values.py"
+        )
+    state_hash = measured(name)["state_hash"]
+    expected = pinned["hashes"][name]  # type: ignore[index]
+    assert state_hash == expected, (
+        f"`{COMMANDS[name]}` no longer gives the pinned state hash on {pinned['platform']}: "
+        f"if the math changed on purpose, update it to {state_hash} (module docstring)"
     )
+
+
+def test_a_one_ulp_change_of_one_gain_changes_the_state_hash():
+    """The bitwise pin's power, shown on any machine: k_o moved by one ulp (2e-15 relative)
+    gives another state hash within 50 steps; the same options twice give the same."""
+
+    def run(k_o: float) -> str:
+        opts = ScenarioOptions(
+            scenario="case2", seconds=0.05, noise=NoiseConfig(), gains=Gains(k_o=k_o)
+        )
+        return run_inprocess(build_scenario(opts)).summary["state_hash"]
+
+    k_o = Gains().k_o
+    assert run(k_o) == run(k_o)
+    assert run(float(np.nextafter(k_o, np.inf))) != run(k_o)
