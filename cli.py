@@ -4,18 +4,26 @@ Typer wiring only: each command declares its options and calls its body in coop.
 Project errors become one-line messages with an exit code (2 for bad input, 1 for a failed
 run); `--debug` shows the traceback instead. Help is plain click text, reflowed to the
 terminal's width (rich markup would take the units in brackets, `[s]`, `[px]`, for tags).
+
+Signals. Ctrl-C (SIGINT) is Python's KeyboardInterrupt; in the commands that run a scenario
+(INTERRUPTIBLE) SIGTERM takes the same path (Terminated), its handler set before the command's
+body starts. A run stops between two steps with the summary of the steps that ran
+(coop.core.errors.Interrupted); anywhere else an interrupt is one line, `error: interrupted
+(SIGINT)`. The exit code is 128 + the signal's number: 130 for SIGINT, 143 for SIGTERM.
 """
 
 from __future__ import annotations
 
+import signal
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from types import FrameType
 from typing import Annotated, ParamSpec
 
 import typer
 
-from coop.core.errors import CoopError
+from coop.core.errors import CoopError, Interrupted, Terminated, signal_of
 from coop.run import commands
 from coop.run.commands import ScenarioArgs
 
@@ -38,17 +46,32 @@ bench_app = typer.Typer(rich_markup_mode=None, help="Benchmarks: commands that p
 app.add_typer(bench_app, name="bench")
 
 
+# The commands in which SIGTERM is Ctrl-C's KeyboardInterrupt (module docstring). Not the
+# agent and router processes: the launcher stops those with SIGTERM, which ends them at once.
+INTERRUPTIBLE = ("simulate", "run", "demo", "server")
+
+
 @app.callback()
-def _main(debug: Annotated[bool, typer.Option("--debug", help="show tracebacks")] = False) -> None:
+def _main(
+    ctx: typer.Context,
+    debug: Annotated[bool, typer.Option("--debug", help="show tracebacks")] = False,
+) -> None:
     del debug  # read from the root context where an error is handled (_errors)
+    if ctx.invoked_subcommand in INTERRUPTIBLE:
+        signal.signal(signal.SIGTERM, _terminated)
+
+
+def _terminated(_signum: int, _frame: FrameType | None) -> None:
+    raise Terminated()
 
 
 @contextmanager
 def _errors(ctx: typer.Context) -> Iterator[None]:
-    """Project errors -> one line on stderr and the error's exit code (with --debug: the
-    traceback). Numpy's floating-point warnings are off: the explicit checks
-    (coop.core.errors.NumericalFault) name a non-finite value, robot, quantity and step, in
-    one line."""
+    """Project errors -> one line on stderr and the error's exit code, an interrupt that no
+    run handled (Ctrl-C, SIGTERM: module docstring) -> `error: interrupted (SIGINT)`, exit
+    code 130 / 143 (with --debug: the traceback). Numpy's floating-point warnings are off:
+    the explicit checks (coop.core.errors.NumericalFault) name a non-finite value, robot,
+    quantity and step, in one line."""
     import numpy as np
 
     try:
@@ -62,6 +85,12 @@ def _errors(ctx: typer.Context) -> Iterator[None]:
         if logs:
             typer.echo(logs, err=True)
         raise typer.Exit(exc.exit_code) from None
+    except KeyboardInterrupt as interrupt:  # Ctrl-C, or SIGTERM (Terminated) outside a run
+        if ctx.find_root().params.get("debug"):
+            raise
+        stopped = Interrupted(signal_of(interrupt))
+        typer.echo(f"error: {stopped}", err=True)
+        raise typer.Exit(stopped.exit_code) from None
 
 
 def _call(ctx: typer.Context, command: Callable[P, int], *args: P.args, **kwargs: P.kwargs) -> None:

@@ -9,6 +9,13 @@ end of its wall-clock slot), step the physics. At the end the server asks every 
 `Final` (its state, for the state hash). What happens when an agent is lost is the team
 policy's decision; in both pacing modes the summary reports, per server <-> agent link, the
 wall time from publishing Sensing(k) to receiving Command(k) (p50, p99).
+
+Stopping. `stop` (`coop server` turns SIGINT and SIGTERM into it; the launcher of `coop run`
+forwards its own signal to the server) is asked before each step and while the server waits,
+in the start barrier and for commands: a signal number ends the run at the current step k,
+between two steps (k steps ran), with no final states; the agents are told to abort, and the
+result is the summary of those k steps, marked `interrupted_at_step`, the record's last chunk
+written.
 """
 
 from __future__ import annotations
@@ -18,7 +25,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from coop.core.errors import CoopError, LockstepTimeout
+from coop.core.errors import CoopError, Interrupted, LockstepTimeout
 from coop.scenario.scenarios import Scenario
 from coop.wire import keys
 from coop.wire.messages import SERVER_ID, Control, Final
@@ -30,6 +37,7 @@ from physics_server.summary import finish_summary
 from physics_server.team import AgentLost, Team, check_policy
 
 WAIT_SLICE = 0.05  # [s] longest uninterrupted wait (liveliness changes wake it earlier)
+Stop = Callable[[], int | None]  # None: go on; a signal's number: stop the run at this step
 
 
 @dataclass
@@ -37,6 +45,7 @@ class ServerResult:
     summary: dict[str, Any]
     error: str | None = None
     node: ServerNode | None = field(default=None, repr=False)
+    interrupted: int | None = None  # the signal that stopped the run (module docstring)
 
 
 def run_server(
@@ -51,10 +60,13 @@ def run_server(
     on_agent_loss: str = "abort",
     hold_steps: int = 1000,
     realtime: float = 0.0,
+    stop: Stop | None = None,
 ) -> ServerResult:
     """Run the scenario's physics in lockstep with its agent processes; never raises for an
-    agent fault: the result carries the error and everything recorded up to it. `recorder`
-    (a coop.results.record.StepRecorder) gets every step."""
+    agent fault or an interruption (`stop`, module docstring): the result carries the error
+    and everything recorded up to it. `recorder` (a coop.results.record.StepRecorder) gets
+    every step."""
+    stop = stop or _never
     check_policy(on_agent_loss, hold_steps, realtime)
     transport = ZenohTransport(settings)
     node = None
@@ -73,16 +85,18 @@ def run_server(
         error = None
         t0 = time.perf_counter()
         holds_seen = 0
+        interrupted = None
         try:
-            _start_barrier(transport, node, team, startup_timeout)
+            _start_barrier(transport, node, team, startup_timeout, stop)
             t0 = time.perf_counter()
             if progress is not None:  # started: the launcher hears it now, not at step 100
                 progress(0, steps)
             while node.k < steps:
+                _check_stop(stop, node.k)
                 if on_agent_loss == "hold":
                     team.admit_rejoined()
                 node.publish_sensing()
-                ended_late = _await_commands(transport, node, team, pacer, deadline)
+                ended_late = _await_commands(transport, node, team, pacer, deadline, stop)
                 if len(team.holds) > holds_seen:  # new losses: all of them, with the router?
                     holds_seen = len(team.holds)
                     _check_router(transport, settings, node.k)
@@ -90,6 +104,9 @@ def run_server(
                 pacer.next_step(node.k, ended_late)
                 if progress is not None and (node.k % 100 == 0 or node.k == steps):
                     progress(node.k, steps)
+            _check_stop(stop, node.k)  # a signal during the last step: no final states either
+        except Interrupted as exc:
+            error, interrupted = str(exc), exc.signum
         except CoopError as exc:
             error = str(exc)
             if router_lost(transport, settings) and "Zenoh router" not in error:
@@ -121,9 +138,22 @@ def run_server(
         summary["realtime_overruns"] = pacer.overruns
         if error is not None:
             summary["error"] = error
-        return ServerResult(summary=summary, error=error, node=node)
+        if interrupted is not None:
+            summary["interrupted_at_step"] = node.k
+        return ServerResult(summary=summary, error=error, node=node, interrupted=interrupted)
     finally:
         transport.close()
+
+
+def _never() -> int | None:
+    return None
+
+
+def _check_stop(stop: Stop, k: int) -> None:
+    """Interrupted at step `k` if `stop()` names a signal."""
+    signum = stop()
+    if signum is not None:
+        raise Interrupted(signum, k)
 
 
 def _router_message(settings: ZenohSettings, k: int, why: str) -> str:
@@ -136,13 +166,20 @@ def _check_router(transport: ZenohTransport, settings: ZenohSettings, k: int) ->
 
 
 def _await_commands(
-    transport: ZenohTransport, node: ServerNode, team: Team, pacer: Pacer, deadline: float
+    transport: ZenohTransport,
+    node: ServerNode,
+    team: Team,
+    pacer: Pacer,
+    deadline: float,
+    stop: Stop,
 ) -> bool:
     """Wait until step k has advanced: every command in, or (wall-clock mode) its slot ended,
-    the missing commands late. Lost agents go to the team policy. True if it ended late."""
+    the missing commands late. Lost agents go to the team policy. True if it ended late.
+    Interrupted (step k not taken) when `stop()` names a signal meanwhile."""
     t_deadline = time.monotonic() + deadline
     t_slot_end = pacer.slot_end(node.k)
     while not node.try_advance():
+        _check_stop(stop, node.k)
         team.lose_faulted()
         if t_slot_end is not None and time.perf_counter() >= t_slot_end:
             if team.lose_hung(deadline):
@@ -162,12 +199,13 @@ def _await_commands(
 
 
 def _start_barrier(
-    transport: ZenohTransport, node: ServerNode, team: Team, startup_timeout: float
+    transport: ZenohTransport, node: ServerNode, team: Team, startup_timeout: float, stop: Stop
 ) -> None:
     run, ids = node.run, node.ids
     ready: set[int] = set()
     t_end = time.monotonic() + startup_timeout
     while True:
+        _check_stop(stop, 0)
         ready |= team.ready_senders()
         for _agent, why in team.faults():
             raise AgentLost(f"{why.replace(' at step 0', '')} before the run started")

@@ -3,6 +3,7 @@ where there is a finite set of valid choices, list them."""
 
 from __future__ import annotations
 
+import signal
 from typing import Any
 
 
@@ -68,3 +69,30 @@ class RecordWriteError(RecordError):
 
 class RenderError(CoopError):
     """Offscreen rendering or video encoding is not available or failed."""
+
+
+class Interrupted(CoopError):
+    """A run stopped by a signal: SIGINT (Ctrl-C) or SIGTERM. A run stops between two steps:
+    `step` is the one it stopped at (steps 0 to step - 1 ran; None: before any step could be
+    named), and its `summary`, where there is one, is over those steps, marked
+    `"interrupted_at_step": step`. Exit code 128 + the signal's number, the shells'
+    convention: 130 for SIGINT, 143 for SIGTERM."""
+
+    def __init__(self, signum: int, step: int | None = None, detail: str = ""):
+        where = f" at step {step}" if step is not None else ""
+        super().__init__(f"interrupted ({signal.Signals(signum).name}){where}{detail}")
+        self.signum = signum
+        self.step = step
+        self.exit_code = 128 + signum
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM as an exception (cli.py raises it from its handler in the run commands): it
+    takes Ctrl-C's path, every `except KeyboardInterrupt`; `signal_of` tells the two apart."""
+
+    signum = signal.SIGTERM
+
+
+def signal_of(interrupt: KeyboardInterrupt) -> int:
+    """The signal an interrupt came from: SIGTERM for Terminated, else SIGINT (Ctrl-C)."""
+    return int(getattr(interrupt, "signum", signal.SIGINT))

@@ -12,13 +12,16 @@ them: `coop agent` runs `agent` below, and an agent process never loads mujoco
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator, Mapping, Sequence
+import signal
+import threading
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from types import FrameType
 from typing import TYPE_CHECKING, Any, TypeGuard
 
-from coop.core.errors import ConfigError, CoopError
+from coop.core.errors import ConfigError, CoopError, Terminated
 from coop.run import console
 
 if TYPE_CHECKING:
@@ -154,6 +157,37 @@ def _summary_on_fault(run_dir: Path | None, as_json: bool) -> Iterator[None]:
         raise
 
 
+@contextmanager
+def _signals_stop_the_run() -> Iterator[Callable[[], int | None]]:
+    """While a run's loop goes (coop.run.inprocess, physics_server.process): SIGINT and SIGTERM
+    do not raise where they land (inside a step, half recorded) but are kept, and the loop's
+    `stop()` returns the first one's number, before its next step; a second signal raises at
+    once (KeyboardInterrupt, Terminated: cli.py's one line). A signal this process ignores
+    (SIG_IGN: a background job of a shell script ignores SIGINT) stays ignored; outside the
+    main thread, where no handler can be set, `stop()` is always None. The handlers before
+    are put back."""
+    got: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield lambda: None
+        return
+
+    def keep(signum: int, _frame: FrameType | None) -> None:
+        if got:
+            raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+        got.append(signum)
+
+    before = {
+        s: signal.signal(s, keep)
+        for s in (signal.SIGINT, signal.SIGTERM)
+        if signal.getsignal(s) is not signal.SIG_IGN
+    }
+    try:
+        yield lambda: got[0] if got else None
+    finally:
+        for s, handler in before.items():
+            signal.signal(s, handler)
+
+
 def _run_distributed_recorded(
     opts: ScenarioOptions,
     deadline: float,
@@ -184,7 +218,9 @@ def _run_distributed_recorded(
 
 # ---- runs: simulate, run, demo ------------------------------------------------------------------
 def simulate(args: ScenarioArgs, *, as_json: bool, out: Path | None, record: bool) -> int:
-    """`coop simulate`: the scenario in this process, recorded into a run directory."""
+    """`coop simulate`: the scenario in this process, recorded into a run directory. SIGINT
+    (Ctrl-C) or SIGTERM stops it before its next step: Interrupted, with the summary of the
+    steps that ran (`interrupted_at_step`) in the run directory (exit code 130 / 143)."""
     from coop.results.rundir import resolved_options
     from coop.run.inprocess import run_inprocess
     from coop.scenario.scenarios import build_scenario
@@ -196,8 +232,9 @@ def simulate(args: ScenarioArgs, *, as_json: bool, out: Path | None, record: boo
         console.progress(f"{args.scenario} in-process", opts.steps, not as_json) as progress,
         _recorder(run_dir) as recorder,
         _summary_on_fault(run_dir, as_json),
+        _signals_stop_the_run() as stop,
     ):
-        summary = run_inprocess(scenario, progress=progress, recorder=recorder).summary
+        summary = run_inprocess(scenario, progress=progress, recorder=recorder, stop=stop).summary
     _close_run_dir(run_dir, summary)
     console.emit(summary, as_json)
     return 0
@@ -387,16 +424,15 @@ def demo(out: Path | None) -> int:
     """`coop demo`: `coop run case2` with the paper's settings, then its figures."""
     from coop.results.plots import plot_run
     from coop.results.rundir import load_run
-    from coop.run.launcher import RunFailed, run_distributed
+    from coop.run.launcher import run_distributed
 
     opts = _resolved(ScenarioArgs("case2").options())
     run_dir = _create_run_dir(out, opts, "demo")
-    with console.progress("case2 distributed (demo)", opts.steps, True) as progress:
-        try:
-            summary = run_distributed(opts, progress=progress, record_dir=run_dir)
-        except RunFailed as exc:
-            _close_run_dir(run_dir, exc.summary)
-            raise
+    with (
+        console.progress("case2 distributed (demo)", opts.steps, True) as progress,
+        _summary_on_fault(run_dir, False),  # a failed or interrupted run: its summary
+    ):
+        summary = run_distributed(opts, progress=progress, record_dir=run_dir)
     _close_run_dir(run_dir, summary)
     console.print_summary(summary)
     result = plot_run(load_run(run_dir))
@@ -431,61 +467,68 @@ def server(
 ) -> int:
     """`coop server`: the physics server of a distributed run. With `record`, its own run
     directory (at `out` or under runs/); with `record_dir` (the launcher's), only the record,
-    into that existing directory. `jsonl`: progress and result as JSON lines (the launcher's)."""
-    from coop.results.rundir import resolved_options
-    from coop.scenario.scenarios import build_scenario
-    from coop.wire.tls import SERVER, tls_files
-    from coop.wire.zenoh_transport import server_settings, settings_from_options
-    from physics_server.process import run_server
+    into that existing directory. `jsonl`: progress and result as JSON lines (the launcher's).
+    SIGINT or SIGTERM ends the run at its current step (physics_server.process): the summary
+    of the steps that ran, marked `interrupted_at_step`, exit code 128 + the signal (130 /
+    143). Kept from the start of this body (a signal while the physics loads ends the run at
+    step 0, with its summary): the launcher forwards its interrupt to a server that may still
+    be starting."""
+    with _signals_stop_the_run() as stop:
+        from coop.results.rundir import resolved_options
+        from coop.scenario.scenarios import build_scenario
+        from coop.wire.tls import SERVER, tls_files
+        from coop.wire.zenoh_transport import server_settings, settings_from_options
+        from physics_server.process import run_server
 
-    opts = args.options()
-    tls = tls_files(tls_dir, SERVER) if tls_dir is not None else None
-    settings = settings_from_options(
-        server_settings(port), connect, listen, zenoh_config, zenoh_mode, zenoh_profile, tls
-    )
-    if record_dir is not None and (out is not None or not record):
-        raise ConfigError("--record-dir excludes --out and --no-record")
-    from coop.run.launcher import check_deadline
-
-    check_deadline(deadline)  # before a run directory is made
-    scenario = build_scenario(opts)
-    run_dir = None  # the directory this process makes, and writes the summary into
-    if record_dir is None:
-        quiet = as_json or jsonl
-        run_dir = record_dir = _open_run_dir(
-            out, resolved_options(scenario), "server", record, quiet
+        opts = args.options()
+        tls = tls_files(tls_dir, SERVER) if tls_dir is not None else None
+        settings = settings_from_options(
+            server_settings(port), connect, listen, zenoh_config, zenoh_mode, zenoh_profile, tls
         )
+        if record_dir is not None and (out is not None or not record):
+            raise ConfigError("--record-dir excludes --out and --no-record")
+        from coop.run.launcher import check_deadline
 
-    def progress(k: int, n: int) -> None:
-        console.echo_json({"progress": [k, n]})
-
-    try:
-        with _recorder(record_dir) as recorder:
-            result = run_server(
-                scenario,
-                settings,
-                run_name,
-                deadline=deadline,
-                progress=progress if jsonl else None,
-                recorder=recorder,
-                on_agent_loss=on_agent_loss,
-                hold_steps=hold_steps,
-                realtime=realtime,
+        check_deadline(deadline)  # before a run directory is made
+        scenario = build_scenario(opts)
+        run_dir = None  # the directory this process makes, and writes the summary into
+        if record_dir is None:
+            quiet = as_json or jsonl
+            run_dir = record_dir = _open_run_dir(
+                out, resolved_options(scenario), "server", record, quiet
             )
-    except CoopError as exc:
+
+        def progress(k: int, n: int) -> None:
+            console.echo_json({"progress": [k, n]})
+
+        try:
+            with _recorder(record_dir) as recorder:
+                result = run_server(
+                    scenario,
+                    settings,
+                    run_name,
+                    deadline=deadline,
+                    progress=progress if jsonl else None,
+                    recorder=recorder,
+                    on_agent_loss=on_agent_loss,
+                    hold_steps=hold_steps,
+                    realtime=realtime,
+                    stop=stop,
+                )
+        except CoopError as exc:
+            if jsonl:
+                console.echo_json({"summary": None, "error": str(exc)})
+            raise
+        _close_run_dir(run_dir, result.summary)
         if jsonl:
-            console.echo_json({"summary": None, "error": str(exc)})
-        raise
-    _close_run_dir(run_dir, result.summary)
-    if jsonl:
-        console.echo_json({"summary": result.summary, "error": result.error})
-    else:
-        console.emit(result.summary, as_json)
-    if result.error is None:
-        return 0
-    if not jsonl:
-        console.echo(f"error: {result.error}", err=True)
-    return 1
+            console.echo_json({"summary": result.summary, "error": result.error})
+        else:
+            console.emit(result.summary, as_json)
+        if result.error is None:
+            return 0
+        if not jsonl:
+            console.echo(f"error: {result.error}", err=True)
+        return 1 if result.interrupted is None else 128 + result.interrupted
 
 
 def agent(

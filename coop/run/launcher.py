@@ -17,6 +17,13 @@ Watching. Between the server's reports the launcher looks at its children every 
   log: the server would wait for it for its whole 60 s start timeout if it never said it was
   alive (the deadline is the server's time to report on it first, had the run started: it
   then names the agent itself, or holds it and reports on);
+- an agent that is stopped (SIGSTOP, SIGTSTP: /proc state 'T') for AGENT_STOPPED_HANG before
+  the run has started is hung: the run ends naming it, every process stopped. It is told
+  apart by its state, not by how long it takes to start: a slow agent on a loaded machine is
+  running or waiting (R, S, D), never 'T'. What this does not catch: an agent that runs
+  but never gets ready (a loop in its start-up, a wait on something that never comes) is
+  left to the server's start barrier (`the run did not start within 60 s: ...`). After the
+  start a stopped agent is the server's: it misses the step deadline;
 - a server that dies (its stdout closes without a result) ends the run at once, named with how
   it ended and the last step it reported;
 - a server that is stopped (SIGSTOP: /proc state 'T') once no agent is left (the agents leave
@@ -27,6 +34,14 @@ Watching. Between the server's reports the launcher looks at its children every 
   once, named with how it ended and the last step reported (the server may have reported
   first, naming the agents whose tokens vanished with the router: the router is the news).
 After the start an agent's exit is the server's to handle (its team policy: abort or hold).
+
+Interrupting. SIGINT (Ctrl-C) or SIGTERM (cli.py raises Terminated for it, taking Ctrl-C's
+path) to the launcher's process is forwarded to the server, which ends its loop at its current
+step and reports the summary of the steps that ran, marked `interrupted_at_step`, its record's
+last chunk written (physics_server.process); it is waited for INTERRUPT_GRACE, then every
+process is stopped as at any end, and the run raises Interrupted (coop.core.errors: exit code
+130 / 143) with that summary: `interrupted (SIGTERM) at step k: all processes stopped`. An
+interrupt before the server could report leaves no summary (`... before the run started`).
 """
 
 from __future__ import annotations
@@ -50,7 +65,7 @@ from pathlib import Path
 from typing import Any
 
 from agents import compiled
-from coop.core.errors import ConfigError, CoopError
+from coop.core.errors import ConfigError, CoopError, Interrupted, signal_of
 from coop.scenario.scenarios import ScenarioOptions
 from coop.scenario.topology import Topology, load_topology
 from coop.wire.ports import (
@@ -70,6 +85,12 @@ WATCH_PERIOD = 0.1  # [s] longest time between two looks at the children
 SERVER_FINALS_TIMEOUT = 5.0  # [s]
 SERVER_SILENCE_MARGIN = 2.0  # [s]
 SERVER_PROGRESS_STEPS = 100  # the server reports its progress every this many steps
+# An agent stopped (/proc state 'T') this long before the run's start is hung: longer than a
+# SIGSTOP + SIGCONT pause that should not end a run, well within the 10 s a user waits.
+AGENT_STOPPED_HANG = 2.0  # [s]
+# An interrupted server ends at its current step at once; it may be collecting the agents'
+# final states of a run that had just ended (SERVER_FINALS_TIMEOUT).
+INTERRUPT_GRACE = SERVER_FINALS_TIMEOUT + SERVER_SILENCE_MARGIN  # [s]
 # numba's kernels are compiled (or loaded from its cache) once per process; two threads that
 # start runs at once must not do it at the same time (agents.compiled is not thread-safe).
 _COMPILE_LOCK = threading.Lock()
@@ -359,6 +380,8 @@ def _launch(
     logdir = Path(tempfile.mkdtemp(prefix="coop-run-"))
     children: list[Child] = []
     pgid = None
+    watch: _Watch | None = None
+    gap = progress_gap(options, server_args)
     try:
         server_log = logdir / "server.log"
         # The run directory is the caller's (it writes the summary): the server only records
@@ -396,7 +419,6 @@ def _launch(
             on_started({int(c.name.split()[1]): c.proc.pid for c in children[1:]})
         if on_children is not None:
             on_children({c.name: c.proc.pid for c in [*children, *([router] if router else [])]})
-        gap = progress_gap(options, server_args)
         watch = _Watch(children, progress, options.steps, deadline + gap, deadline + gap, router)
         summary, error = watch.follow()
         try:
@@ -412,11 +434,43 @@ def _launch(
         if error is not None:
             raise RunFailed(error, summary, _logs(children))
         return summary
-    except KeyboardInterrupt:
-        raise RunFailed("interrupted (Ctrl-C): all processes stopped") from None
+    except KeyboardInterrupt as interrupt:  # SIGINT, or SIGTERM (Terminated)
+        if watch is None and children:  # the server exists: it can still report
+            watch = _Watch(children, None, options.steps, deadline + gap, deadline + gap)
+        raise _interrupted(signal_of(interrupt), watch) from None
     finally:
         _kill_group(pgid, children)
         shutil.rmtree(logdir, ignore_errors=True)  # a failure's tails are in its RunFailed
+
+
+def _interrupted(signum: int, watch: _Watch | None) -> Interrupted:
+    """The Interrupted of a run stopped by signal `signum` (module docstring): the server, if
+    it has not reported its summary yet, is sent the same signal and followed for
+    INTERRUPT_GRACE for the summary of the steps that ran; the caller then stops every
+    process."""
+    if watch is None:
+        return Interrupted(signum, None, " before the run started: all processes stopped")
+    server = watch.server.proc
+    if watch.summary is None and server.poll() is None:
+        try:
+            os.kill(server.pid, signum)
+        except ProcessLookupError:
+            pass
+        watch.follow(until=time.monotonic() + INTERRUPT_GRACE)
+    summary = watch.summary
+    if summary is None:
+        where = (
+            "before the run started"
+            if watch.last_step is None
+            else f"after step {watch.last_step} of {watch.steps} (the server sent no summary)"
+        )
+        return Interrupted(signum, None, f" {where}: all processes stopped")
+    # a server that had just ended its run before the signal reached it: interrupted there
+    step = int(summary.setdefault("interrupted_at_step", summary.get("steps", 0)))
+    exc = Interrupted(signum, step, ": all processes stopped")
+    summary["error"] = str(exc)
+    exc.summary = summary
+    return exc
 
 
 def progress_gap(options: ScenarioOptions, server_args: Sequence[str]) -> float:
@@ -464,43 +518,58 @@ class _Watch:
         self.answer_time = answer_time
         self.silence_limit = step_time + SERVER_FINALS_TIMEOUT + SERVER_SILENCE_MARGIN
         self.last_step: int | None = None  # the last step the server reported
+        self.summary: dict | None = None  # the server's result, once reported
+        self.error: str | None = None
         self._gone: dict[str, float] = {}  # agents seen exited before the first report: when
+        self._stopped: dict[str, float] = {}  # agents seen stopped before the first report
+        self._pending = b""  # the start of a line not yet whole
+        self._closed = False  # the server's stdout closed
 
-    def follow(self) -> tuple[dict | None, str | None]:
-        """Until the server's stdout closes: its summary and error (None, None without)."""
+    def follow(self, until: float | None = None) -> tuple[dict | None, str | None]:
+        """Until the server's stdout closes: its summary and error (None, None without).
+        With `until` (a time.monotonic(); an interrupted run): at most until then, and
+        without looking at the children."""
         proc = self.server.proc
         assert proc.stdout is not None  # stdout=PIPE
         fd = proc.stdout.fileno()
-        summary, error = None, None
-        pending = b""
         heard = time.monotonic()
         with selectors.DefaultSelector() as selector:
             selector.register(fd, selectors.EVENT_READ)
-            while True:
-                if selector.select(WATCH_PERIOD):
+            while not self._closed:
+                wait = WATCH_PERIOD
+                if until is not None:
+                    wait = min(wait, until - time.monotonic())
+                    if wait <= 0:
+                        break
+                if selector.select(wait):
                     chunk = os.read(fd, 1 << 16)
                     if not chunk:
-                        return summary, error
+                        self._closed = True
+                        break
                     heard = time.monotonic()
-                    *lines, pending = (pending + chunk).split(b"\n")
+                    *lines, self._pending = (self._pending + chunk).split(b"\n")
                     for line in lines:
-                        event = _event(line)
-                        if "progress" in event:
-                            self.last_step = int(event["progress"][0])
-                            if self.progress is not None:
-                                self.progress(*event["progress"])
-                        elif "summary" in event:
-                            summary, error = event["summary"], event.get("error")
-                if summary is None:
+                        self._hear(_event(line))
+                if self.summary is None and until is None:
                     self._look(time.monotonic(), heard)
+        return self.summary, self.error
+
+    def _hear(self, event: dict[str, Any]) -> None:
+        if "progress" in event:
+            self.last_step = int(event["progress"][0])
+            if self.progress is not None:
+                self.progress(*event["progress"])
+        elif "summary" in event:
+            self.summary, self.error = event["summary"], event.get("error")
 
     def _look(self, now: float, heard: float) -> None:
-        """RunFailed if the run's router died, an agent died before the start or the server
-        hung (module docstring)."""
+        """RunFailed if the run's router died, an agent died or hung before the start or the
+        server hung (module docstring)."""
         if self.router is not None and self.router.proc.poll() is not None:
             raise RunFailed(self.router_ended(), None, _logs([*self.children, self.router]))
         if self.last_step is None:
             for agent in self.agents:
+                self._look_stopped(agent, now)
                 code = agent.proc.poll()
                 if code is None:
                     continue
@@ -527,6 +596,21 @@ class _Watch:
             raise RunFailed(
                 f"the physics server (pid {self.server.proc.pid}) hung: {why} and silent for "
                 f"{silent:.0f} s {self._at()}; its processes were killed",
+                None,
+                _logs(self.children),
+            )
+
+    def _look_stopped(self, agent: Child, now: float) -> None:
+        """RunFailed if `agent` has been stopped (/proc state 'T') for AGENT_STOPPED_HANG, seen
+        before the run's start (module docstring); a look that finds it not stopped resets
+        the clock (a SIGCONT)."""
+        if _process_state(agent.proc.pid) != "T":
+            self._stopped.pop(agent.name, None)
+            return
+        if now - self._stopped.setdefault(agent.name, now) >= AGENT_STOPPED_HANG:
+            raise RunFailed(
+                f"{agent.name} (pid {agent.proc.pid}) hung before the run started: stopped "
+                f"(SIGSTOP) for {AGENT_STOPPED_HANG:g} s; every process of the run was stopped",
                 None,
                 _logs(self.children),
             )

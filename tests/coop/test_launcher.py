@@ -291,6 +291,94 @@ def test_an_agent_dead_before_the_start_is_named_not_left_to_the_start_timeout(h
     assert run.left() == []
 
 
+def _started_up(pid: int) -> bool:
+    """Whether agent process `pid` is in its start-up proper: Zenoh's library is loaded (its
+    Python imports are done; its controller and session come next). False once it is gone."""
+    while process_alive(pid):
+        try:
+            if "zenoh" in Path(f"/proc/{pid}/maps").read_text():
+                return True
+        except OSError:
+            return False
+        time.sleep(0.01)  # readiness: the process's own state, not a fixed wait
+    return False
+
+
+@pytest.mark.slow
+def test_an_agent_stopped_during_its_start_up_is_named_well_before_the_start_barrier():
+    """Agent 3 SIGSTOPped while it starts up (Zenoh loaded, not yet ready): the server would
+    wait for it for its 60 s start barrier; the launcher sees it stopped (/proc state 'T')
+    and names it, with every process stopped, long before."""
+    stopped: list[int] = []
+
+    def stop_agent_3(agents: dict[int, int]) -> None:
+        if _started_up(agents[3]):
+            os.kill(agents[3], signal.SIGSTOP)
+            stopped.append(agents[3])
+
+    t0 = time.monotonic()
+    run = _Run(_options(2.0), deadline=2.0, on_started=stop_agent_3)
+    exc = run.failure()
+    ended = time.monotonic() - t0
+    (pid,) = stopped
+    assert str(exc) == (
+        f"agent 3 (pid {pid}) hung before the run started: stopped (SIGSTOP) for 2 s; every "
+        "process of the run was stopped"
+    )
+    assert exc.summary is None
+    assert ended < 60.0  # the start barrier's timeout: what the run waited for before
+    assert run.left() == []
+
+
+def test_only_an_agent_stopped_for_the_hang_time_before_the_start_is_hung():
+    """The watch's look with its clock given: a process that runs (or sleeps) is never hung,
+    however long it takes; one stopped (/proc state 'T') is, once it has been seen stopped for
+    AGENT_STOPPED_HANG; a SIGCONT in between starts the count again."""
+    from coop.run.launcher import AGENT_STOPPED_HANG, Child, _process_state, _Watch
+
+    def state_is(proc: subprocess.Popen, letter: str) -> None:
+        while _process_state(proc.pid) != letter:
+            time.sleep(0.01)  # readiness: the process's own state, not a fixed wait
+
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", "import time\nwhile True: time.sleep(1)"],
+            stdout=subprocess.PIPE if not k else subprocess.DEVNULL,
+        )
+        for k in range(2)
+    ]
+    server, agent = (
+        Child(name, p, Path("/nonexistent"))
+        for name, p in zip(("server", "agent 3"), procs, strict=True)
+    )
+    try:
+        watch = _Watch([server, agent], None, 100, answer_time=5.0, step_time=5.0)
+        state_is(agent.proc, "S")
+        watch._look(0.0, 0.0)
+        watch._look(1e6, 1e6)  # asleep for ever: not hung
+        agent.proc.send_signal(signal.SIGSTOP)
+        state_is(agent.proc, "T")
+        watch._look(1e6, 1e6)
+        watch._look(1e6 + AGENT_STOPPED_HANG * 0.9, 1e6)
+        agent.proc.send_signal(signal.SIGCONT)
+        state_is(agent.proc, "S")
+        watch._look(1e6 + AGENT_STOPPED_HANG * 1.5, 1e6)  # continued: the count starts again
+        agent.proc.send_signal(signal.SIGSTOP)
+        state_is(agent.proc, "T")
+        watch._look(2e6, 2e6)
+        watch._look(2e6 + AGENT_STOPPED_HANG * 0.9, 2e6)
+        with pytest.raises(RunFailed, match=rf"^agent 3 \(pid {agent.proc.pid}\) hung before"):
+            watch._look(2e6 + AGENT_STOPPED_HANG, 2e6)
+        watch.last_step = 0  # the run started: a stopped agent is the server's to name
+        watch._look(3e6, 3e6)
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+            if p.stdout:
+                p.stdout.close()
+
+
 def test_process_alive_is_false_for_a_zombie_and_a_reaped_process():
     """A child that has exited but not been waited for (a zombie) has exited; so has one that
     was reaped; this process is alive."""
