@@ -788,12 +788,25 @@ def render(
 
 
 @app.command()
-def replay(ctx: typer.Context, run_dir: RunDirArg, as_json: JsonOpt = False) -> None:
-    """Re-run a run directory and compare its state hash.
+def replay(
+    ctx: typer.Context,
+    run_dir: RunDirArg,
+    as_json: JsonOpt = False,
+    tolerance: Annotated[
+        float | None,
+        typer.Option(
+            help="on another platform: the largest difference allowed, as a fraction of each "
+            "field's range [default: 1e-6]"
+        ),
+    ] = None,
+) -> None:
+    """Re-run a run directory and compare it with its record.
 
-    Its configuration re-run in-process; exit 0 if the state hash matches the recorded one,
-    1 if not (and say at which step and field the records part)."""
-    _call(ctx, commands.replay, run_dir, as_json=as_json)
+    Its configuration re-run in-process. On the platform it was recorded on (versions.json):
+    exit 0 if the state hash (or every recorded step) is equal bit for bit, 1 if not, saying at
+    which step and field the records part. On another CPU or with other wheels the bits differ
+    by design: exit 0 if every recorded step is within --tolerance, and it says so."""
+    _call(ctx, commands.replay, run_dir, as_json=as_json, tolerance=tolerance)
 
 
 @topology_app.command("check")

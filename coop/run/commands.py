@@ -844,42 +844,108 @@ def render(
     return 0
 
 
-def replay(run_dir: Path, *, as_json: bool) -> int:
-    """`coop replay`: re-run a run directory's configuration; 0 if its state hash matches the
-    recorded one, else 1 (naming the first differing step and field)."""
+def replay(run_dir: Path, *, as_json: bool, tolerance: float | None = None) -> int:
+    """`coop replay`: re-run a run directory's configuration; 0 if it matches the record (bit
+    for bit on the record's platform; within `tolerance` of each field's range on another:
+    coop.run.replay), else 1 (naming the first differing step and field)."""
     from coop.results.rundir import load_run
-    from coop.run.replay import replay_run
+    from coop.run.replay import REPLAY_TOLERANCE, replay_run
 
+    if tolerance is not None and not (0 < tolerance < 1):
+        raise ConfigError(f"--tolerance {tolerance:g}: must be > 0 and < 1 (a fraction)")
     recorded = load_run(run_dir)
-    total = recorded.options.steps if recorded.options is not None else 0
+    total = min(recorded.options.steps, recorded.n) if recorded.options is not None else 0
     with console.progress("replay", total, not as_json) as progress:
-        result = replay_run(recorded, progress=progress)
+        result = replay_run(recorded, progress=progress, tolerance=tolerance or REPLAY_TOLERANCE)
+    dev = result.deviation
+    assert dev is not None
     if as_json:
         console.echo_json(
             {
                 "match": result.match,
                 "basis": result.basis,
+                "bitwise": result.bitwise,
+                "same_platform": result.same_platform,
+                "recorded_on": result.recorded_on.describe() if result.recorded_on else None,
+                "replayed_on": result.replayed_on.describe() if result.replayed_on else None,
                 "recorded_hash": result.recorded_hash,
                 "replayed_hash": result.replayed_hash,
+                "recorded_steps": result.recorded_steps,
                 "compared_steps": result.compared_steps,
                 "first_difference": result.first_difference,
+                "largest_deviation": dev.largest,
+                "tolerance": dev.tolerance,
+                "first_step_beyond_tolerance": (
+                    int(recorded["k"][dev.first_beyond]) if dev.first_beyond >= 0 else None
+                ),
                 "version_changes": result.version_changes,
             }
         )
-    else:
-        verdict = "match" if result.match else "MISMATCH"
-        console.echo(
-            f"{verdict} ({result.basis}): recorded {result.recorded_hash}, replayed "
-            f"{result.replayed_hash}"
-        )
-        if result.first_difference is None:
-            console.echo(f"the {result.compared_steps} recorded steps are identical")
-        else:
-            k, name = result.first_difference
-            console.echo(f"the records first differ at step {k}, field '{name}'")
-        for pkg, (before, now) in result.version_changes.items():
-            console.echo(f"note: {pkg} was {before} when recorded, is {now} now", err=True)
+        return 0 if result.match else 1
+    for line in _replay_lines(result, recorded):
+        console.echo(line)
+    for pkg, (before, now) in result.version_changes.items():
+        console.echo(f"note: {pkg} was {before} when recorded, is {now} now", err=True)
     return 0 if result.match else 1
+
+
+def _clip_line(text: str, limit: int = 120) -> str:
+    text = " ".join(str(text).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _replay_lines(result: Any, recorded: Any) -> list[str]:
+    """What `coop replay` prints of a ReplayResult (coop.run.replay)."""
+    dev = result.deviation
+    verdict = "match" if result.match else "MISMATCH"
+    here = result.replayed_on.describe()
+    if result.same_platform is False:
+        where = f"recorded on {result.recorded_on.describe()}, replayed on {here}"
+    elif result.same_platform is None:
+        where = f"replayed on {here}; the record does not say its platform (judged bit for bit)"
+    else:
+        where = f"recorded and replayed on {here}"
+    steps = f"{result.compared_steps} of the {result.recorded_steps} recorded steps"
+    if result.bitwise:
+        lines = [f"{verdict} (bit for bit, {result.basis}): {where}"]
+    elif result.same_platform is False:
+        lines = [f"{verdict} ({result.basis}, not bitwise): {where}"]
+        if dev.within:
+            lines.append(f"equal to {dev.largest:.0e} over {steps}")
+        else:
+            k = int(recorded["k"][dev.first_beyond])
+            lines.append(
+                f"beyond {dev.tolerance:.0e} from step {k} (t = {k * recorded.header.dt:g} s), "
+                f"field '{dev.first_beyond_field}'; largest {dev.largest:.1e} in "
+                f"'{dev.field}' at step {int(recorded['k'][dev.at])}: this run amplifies "
+                "rounding (README, Replay); equal bit for bit only on the record's platform"
+            )
+    else:
+        lines = [f"{verdict} ({result.basis}): {where}"]
+    if recorded.options is not None and recorded.n < recorded.options.steps:
+        why = (recorded.summary or {}).get("error") or "no summary: the run was killed"
+        lines.append(
+            f"a partial record: {recorded.n} of the run's {recorded.options.steps} steps "
+            f"({_clip_line(why)}); replayed those steps"
+        )
+    if result.recorded_hash is not None or result.replayed_hash is not None:
+        lines.append(
+            f"state hash: recorded {result.recorded_hash}, replayed {result.replayed_hash}"
+        )
+    if result.first_difference is None:
+        lines.append(f"the {result.compared_steps} recorded steps are identical")
+    else:
+        k, name = result.first_difference
+        lines.append(
+            f"the records first differ at step {k}, field '{name}'"
+            + (
+                f" (largest difference {dev.largest:.1e} of a field's range, at step "
+                f"{int(recorded['k'][dev.at])} in '{dev.field}')"
+                if result.same_platform is not False
+                else ""
+            )
+        )
+    return lines
 
 
 # ---- topology check -----------------------------------------------------------------------------

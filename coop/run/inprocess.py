@@ -61,14 +61,16 @@ def lockstep(
     nodes: list[AgentNode],
     progress: Callable[[int, int], None] | None = None,
     stop: Stop | None = None,
+    steps: int | None = None,
 ) -> None:
-    """Every step of `server`'s run with `nodes` (team()), after the priors: each step the
-    sensing out, each node polled, the step advanced; `progress(k + 1, steps)` every 100 steps
-    and at the last. Raises LockstepTimeout naming the agents a step still waits for, and
-    Interrupted at step k when `stop()` names a signal before step k (or after the last)."""
+    """Every step of `server`'s run with `nodes` (team()), after the priors (`steps`: only the
+    first that many): each step the sensing out, each node polled, the step advanced;
+    `progress(k + 1, steps)` every 100 steps and at the last. Raises LockstepTimeout naming
+    the agents a step still waits for, and Interrupted at step k when `stop()` names a signal
+    before step k (or after the last)."""
     for node in nodes:
         node.announce()
-    steps = server.steps
+    steps = server.steps if steps is None else min(steps, server.steps)
     for k in range(steps):
         if stop is not None and (signum := stop()) is not None:
             raise Interrupted(signum, k)
@@ -93,18 +95,21 @@ def run_inprocess(
     recorder: StepSink | None = None,
     keep_series: bool = False,
     stop: Stop | None = None,
+    steps: int | None = None,
 ) -> RunResult:
     """Run `scenario` in this process: one ServerNode and N AgentNodes over the in-memory
     transport, in lockstep. `recorder` (a coop.results.record.StepRecorder) gets every step.
     `keep_series`: the result's `metrics` also hold every step's errors (MetricsRecorder; for
     tests that look at them); without, the run's memory does not grow with its length and the
     summary is the same, bit for bit (the record has the series on disk). `stop`: asked
-    before each step (module docstring); Interrupted carries the summary up to its step."""
+    before each step (module docstring); Interrupted carries the summary up to its step.
+    `steps`: run only the first that many steps of the scenario (a replay of a partial
+    record: the same steps as the run's, not those of a shorter scenario)."""
     server, nodes = team(scenario, run, keep_series)
     server.recorder = recorder
     t0 = time.perf_counter()
     try:
-        lockstep(server, nodes, progress, stop)
+        lockstep(server, nodes, progress, stop, steps)
     except CoopError as exc:  # a fault: the summary of the steps up to it goes with the error
         exc.summary = {**finish_summary(server, time.perf_counter() - t0, None), "error": str(exc)}
         if isinstance(exc, Interrupted):

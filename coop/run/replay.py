@@ -160,9 +160,16 @@ def replay_run(
     from coop.scenario.scenarios import build_scenario
 
     scenario = build_scenario(replay_options(run))
+    # A partial record (killed, interrupted, a fault): replay exactly its steps.
+    partial = run.n < scenario.options.steps
     with tempfile.TemporaryDirectory(prefix="coop-replay-") as tmp:
         with StepRecorder(Path(tmp) / RECORD_FILE) as recorder:
-            summary = run_inprocess(scenario, progress=progress, recorder=recorder).summary
+            summary = run_inprocess(
+                scenario,
+                progress=progress,
+                recorder=recorder,
+                steps=run.n if partial else None,
+            ).summary
         replayed = read_record(Path(tmp) / RECORD_FILE).arrays
     n, step, field = first_difference(run.arrays, replayed)
     now = package_versions()
@@ -171,7 +178,8 @@ def replay_run(
     result = ReplayResult(
         match=False,
         recorded_hash=(run.summary or {}).get("state_hash"),
-        replayed_hash=summary.get("state_hash"),
+        # a partial record has no final state to hash: its steps are the verdict
+        replayed_hash=None if partial else summary.get("state_hash"),
         compared_steps=n,
         # field is None exactly when no step differs (step < 0)
         first_difference=None if step < 0 or field is None else (int(run["k"][step]), field),
