@@ -407,8 +407,12 @@ def _run_experiment(
     run_dir = _open_run_dir(out, opts, "run", record, quiet=as_json)
     with console.progress(f"{exp.name} {mode}", opts.steps, not as_json) as progress:
         if mode == "inprocess":
-            with _recorder(run_dir) as recorder, _summary_on_fault(run_dir, as_json):
-                summary = run_options(opts, mode, progress=progress, recorder=recorder)
+            with (
+                _recorder(run_dir) as recorder,
+                _summary_on_fault(run_dir, as_json),
+                _signals_stop_the_run() as stop,
+            ):
+                summary = run_options(opts, mode, progress=progress, recorder=recorder, stop=stop)
         else:
             server_args, zenoh_profile, router = distributed
             summary = _run_distributed_recorded(

@@ -77,13 +77,15 @@ def run_options(
     progress: Callable[[int, int], None] | None = None,
     recorder: StepSink | None = None,
     record_dir: Path | None = None,
+    stop: Callable[[], int | None] | None = None,
 ) -> dict[str, Any]:
-    """One run of `options`; its summary."""
+    """One run of `options`; its summary. `stop` (in process): coop.run.inprocess.lockstep's."""
     if mode == "inprocess":
         from coop.run.inprocess import run_inprocess
         from coop.scenario.scenarios import build_scenario
 
-        return run_inprocess(build_scenario(options), progress=progress, recorder=recorder).summary
+        scenario = build_scenario(options)
+        return run_inprocess(scenario, progress=progress, recorder=recorder, stop=stop).summary
     if mode == "distributed":
         from coop.run.launcher import run_distributed
         from coop.scenario.topology import load_topology

@@ -187,6 +187,20 @@ def test_a_signalled_simulate_stops_in_one_line_with_its_summary_and_record(tmp_
 
 
 @pytest.mark.slow
+def test_a_signalled_inprocess_experiment_run_keeps_its_summary_and_record(tmp_path):
+    """`coop run EXPERIMENT.yaml --mode inprocess` stops like `coop simulate` (SIGTERM)."""
+    exp = tmp_path / "exp.yaml"
+    exp.write_text("version: 1\nscenario: case2\ntopology: ring4\nseconds: 20\n")
+    out = tmp_path / "run"
+    code, err, _ = _signal_once_recording(
+        ["run", str(exp), "--mode", "inprocess"], out, signal.SIGTERM, children=0
+    )
+    k = _check_interrupted(out, err, code, signal.SIGTERM, "")
+    summary = json.loads((out / SUMMARY_FILE).read_text())
+    assert _figures(summary) == _figures(_ran_alone(load_run(out).options, k))
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_a_signalled_distributed_run_stops_every_process_with_its_summary_and_record(tmp_path, sig):
     """`coop run case2`, signalled once the server records: the launcher asks the server to
