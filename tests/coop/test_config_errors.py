@@ -399,52 +399,9 @@ def _ring(n: int) -> str:
     return f"version: 1\nname: ring{n}\nagents:\n{agents}edges: [{edges}]\n"
 
 
-HUGE = _ring(200_000)  # ~9 MB: PyYAML alone took 8-45 s to parse it
+HUGE = _ring(200_000)  # 9.6 MiB: PyYAML alone took 8-45 s to parse it
 MANY = _ring(MAX_AGENTS + 1)  # under 1 MiB, one robot too many
-
-
-@pytest.mark.parametrize(
-    "args,files,text",
-    [
-        (
-            ["topology", "check", "huge.yaml"],
-            {"huge.yaml": HUGE},
-            "huge.yaml: topology file of 9.",
-        ),
-        (
-            ["topology", "check", "many.yaml"],
-            {"many.yaml": MANY},
-            f"many.yaml: {MAX_AGENTS + 1} agents, over the limit of {MAX_AGENTS} (field 'agents')",
-        ),
-        (
-            ["simulate", "case2", "--topology", "huge.yaml"],
-            {"huge.yaml": HUGE},
-            "MiB, over the limit of 1 MiB (not read)",
-        ),
-        (
-            ["run", "huge.yaml", "--mode", "inprocess"],
-            {"huge.yaml": "version: 1\nscenario: case2\n# " + "x" * (2**20) + "\n"},
-            "huge.yaml: experiment file of 1.0 MiB, over the limit of 1 MiB (not read)",
-        ),
-    ],
-)
-def test_files_over_the_size_or_agent_limit_are_refused_in_one_line(tmp_path, args, files, text):
-    """README's limits (1 MiB a file, 1024 robots): refused in one line, exit 2, the size
-    before the file is read (no YAML parse of megabytes), and no run directory made."""
-    for name, content in files.items():
-        (tmp_path / name).write_text(content)
-    assert len(HUGE) > 2**20 and len(MANY) < 2**20
-    result = subprocess.run(
-        [sys.executable, str(ROOT / "cli.py"), *args],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert result.returncode == 2, result.stderr
-    (line,) = result.stderr.strip().splitlines()
-    assert line.startswith("error: ") and text in line, line
-    assert not (tmp_path / "runs").exists()
+assert len(HUGE) > 2**20 > len(MANY)
 
 
 def test_a_file_over_the_limit_is_not_read(tmp_path, monkeypatch):
@@ -506,6 +463,28 @@ def test_a_file_over_the_limit_is_not_read(tmp_path, monkeypatch):
             ["run", "case2", "--seconds", "0.1", "--topology", "far.yaml"],
             {"far.yaml": _two_robots(40000)},
             "agent id 40000 does not fit a distributed run's loopback ports",
+        ),
+        # README's limits: 1 MiB a file, judged before it is read (no YAML parse of megabytes),
+        # and 1024 robots
+        (
+            ["topology", "check", "huge.yaml"],
+            {"huge.yaml": HUGE},
+            "huge.yaml: topology file of 9.",
+        ),
+        (
+            ["topology", "check", "many.yaml"],
+            {"many.yaml": MANY},
+            f"many.yaml: {MAX_AGENTS + 1} agents, over the limit of {MAX_AGENTS} (field 'agents')",
+        ),
+        (
+            ["simulate", "case2", "--topology", "huge.yaml"],
+            {"huge.yaml": HUGE},
+            "MiB, over the limit of 1 MiB (not read)",
+        ),
+        (
+            ["run", "huge.yaml", "--mode", "inprocess"],
+            {"huge.yaml": "version: 1\nscenario: case2\n# " + "x" * (2**20) + "\n"},
+            "huge.yaml: experiment file of 1.0 MiB, over the limit of 1 MiB (not read)",
         ),
     ],
 )
