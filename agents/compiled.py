@@ -6,9 +6,11 @@ Python.
     [pin.aba]
     kalman_correct    the joint-state estimate of step k
     [pin kinematics: joint Jacobians and their time variation, the frame placement]
-    control           kinematics in the paper's coordinates, layers 0 and 1, the wrench shift,
-                      the interaction estimator and regulator, J^+, its derivative, the null
-                      space, the reference joint motion and s: everything before the regressor
+    control           kinematics in the paper's coordinates, layers 0 (its input:
+                      reference_input_from_sums, under Gains.reference_law) and 1, the wrench
+                      shift, the interaction estimator and regulator, J^+, its derivative, the
+                      null space, the reference joint motion and s: everything before the
+                      regressor
     [pin.computeJointTorqueRegressor x 2 (the Slotine-Li regressor), x 1 (gravity, telemetry)]
     finish            the torque, the adaptation, the telemetry's norms
 
@@ -48,7 +50,11 @@ SUM_SCALE = 1.0 / (2.0 * math.sqrt(2.0))  # agents.regressor: (v + w) / (2 sqrt 
 # Layout of the scalar parameters passed to `control` as one float array (one argument, not ten).
 P_K1, P_K2, P_BOUNDARY, P_K_O, P_K_SIGMA, P_K_N, P_K_F, P_EPS, P_K_MOMENTUM, P_DT = range(10)
 P_MASS, P_N_AGENTS, P_N_NEIGHBOURS, P_INDEX, P_INTERACTING, P_LEADER = range(10, 16)
-P_SIZE = 16
+P_LAW, P_K_D, P_K_P = range(16, 19)  # layer 0's law (a code below) and its linear gains
+P_SIZE = 19
+# Gains.reference_law as the float the kernels read at P_LAW
+LAW_PAPER, LAW_DAMPED, LAW_LINEAR = 0.0, 1.0, 2.0
+REFERENCE_LAW_CODES = {"paper": LAW_PAPER, "damped": LAW_DAMPED, "linear": LAW_LINEAR}
 
 
 # Helpers the kernels call; kernels() compiles them first (numba resolves a kernel's callees
@@ -63,7 +69,11 @@ HELPERS = (
     "_matmul_tn",
     "_right_pinv",
     "control_layout",
+    "reference_input_from_sums",
 )
+# Helpers that mirror one numpy function each, which kernels() also returns (their tests call
+# them alone, as tests/agents/test_compiled.py does)
+MIRRORS = ("reference_input_from_sums",)
 _smoothstep7 = trajectory.smoothstep7
 
 
@@ -225,6 +235,43 @@ def _right_pinv(J):  # type: ignore[no-untyped-def]
     return X.T.copy()
 
 
+def reference_input_from_sums(  # type: ignore[no-untyped-def]
+    params, zeta_hat, zeta_hat_dot, zeta_hat_sum, zeta_hat_dot_sum, zeta_ref
+):
+    """agents.reference.reference_input_from_sums: layer 0's input u_i (m,) under the law at
+    params[P_LAW], from the neighbours' sums (m,) and, for a leader (params[P_LEADER] != 0),
+    zeta_ref = [zeta_d; zeta_d_dot] (2 m,) (zeros otherwise)."""
+    k1 = params[P_K1]
+    k2 = params[P_K2]
+    boundary = params[P_BOUNDARY]
+    law = params[P_LAW]
+    k_d = params[P_K_D]
+    k_p = params[P_K_P]
+    leader = params[P_LEADER] != 0.0
+    m = zeta_hat.shape[0]
+    weight = params[P_N_NEIGHBOURS] + (1.0 if leader else 0.0)
+    u_zeta = np.empty(m)
+    for r in range(m):
+        ve = zeta_hat_dot_sum[r]
+        pe = zeta_hat_sum[r]
+        if leader:
+            ve = ve + zeta_ref[m + r]
+            pe = pe + zeta_ref[r]
+        ve = ve - weight * zeta_hat_dot[r]
+        pe = pe - weight * zeta_hat[r]
+        if law == LAW_LINEAR:
+            u_zeta[r] = k_p * pe + k_d * ve
+            continue
+        if boundary > 0.0:
+            sw = min(max(ve / boundary, -1.0), 1.0)
+        else:
+            sw = 0.0 if ve == 0.0 else math.copysign(1.0, ve)
+        u_zeta[r] = k1 * sw + k2 * math.copysign(math.sqrt(abs(pe)), pe)
+        if law == LAW_DAMPED:
+            u_zeta[r] = u_zeta[r] + k_d * ve
+    return u_zeta
+
+
 def control(  # type: ignore[no-untyped-def]
     params,
     q,
@@ -260,9 +307,6 @@ def control(  # type: ignore[no-untyped-def]
     Returns (out, kappa, pinv_ok, screen): out holds the arrays of control_layout (one array:
     each returned array costs ~0.7 us of boxing), screen the sum of kappa and the squares of
     out (not finite: some output is NaN or inf)."""
-    k1 = params[P_K1]
-    k2 = params[P_K2]
-    boundary = params[P_BOUNDARY]
     k_o = params[P_K_O]
     k_sigma = params[P_K_SIGMA]
     k_n = params[P_K_N]
@@ -274,7 +318,6 @@ def control(  # type: ignore[no-untyped-def]
     n_neighbours = params[P_N_NEIGHBOURS]
     index = int(params[P_INDEX])
     interacting = params[P_INTERACTING] != 0.0
-    leader = params[P_LEADER] != 0.0
     nv = q.shape[0]
 
     # End-effector kinematics (agents.kinematics.EndEffectorKinematics.update).
@@ -325,21 +368,9 @@ def control(  # type: ignore[no-untyped-def]
 
     # Layer 0 (agents.reference.reference_input_from_sums).
     m = zeta_hat.shape[0]
-    weight = n_neighbours + (1.0 if leader else 0.0)
-    u_zeta = np.empty(m)
-    for r in range(m):
-        ve = zeta_hat_dot_sum[r]
-        pe = zeta_hat_sum[r]
-        if leader:
-            ve = ve + zeta_ref[m + r]
-            pe = pe + zeta_ref[r]
-        ve = ve - weight * zeta_hat_dot[r]
-        pe = pe - weight * zeta_hat[r]
-        if boundary > 0.0:
-            sw = min(max(ve / boundary, -1.0), 1.0)
-        else:
-            sw = 0.0 if ve == 0.0 else math.copysign(1.0, ve)
-        u_zeta[r] = k1 * sw + k2 * math.copysign(math.sqrt(abs(pe)), pe)
+    u_zeta = reference_input_from_sums(
+        params, zeta_hat, zeta_hat_dot, zeta_hat_sum, zeta_hat_dot_sum, zeta_ref
+    )
 
     # Layer 1 (agents.observer.observer_rate_from_sum) and the task-space reference velocity.
     n_state = x_hat.shape[0]
@@ -616,6 +647,7 @@ def _compile() -> None:
     for name in HELPERS:
         module[name] = jit(module[name])
     compiled = {name: jit(module[name]) for name in KERNELS}
+    compiled.update((name, module[name]) for name in MIRRORS)
     _warm(compiled)
     _compiled.update(compiled)
 
@@ -638,6 +670,7 @@ def _warm(k: dict[str, Callable[..., Any]]) -> None:
                                z(n_state), z(m), z(m), z(m), z(m), z(2 * m), z((m, n_state)),
                                z((n_state, m)), z((6, m)), z(3), z(6), np.eye(3), z(6), state,
                                z(6), z(6), z(nv), z(nv))  # fmt: skip
+    k["reference_input_from_sums"](params, z(m), z(m), z(m), z(m), z(2 * m))
     k["finish"](z((nv, 4)), z((nv, 4)), z((nv, 4)), z(4 + 2 * nv), z(4 + 2 * nv),
                 z((1, 4 + 2 * nv)), out, n_state, m, 1.0, 1e-3)  # fmt: skip
 

@@ -276,6 +276,9 @@ class Agent:
             g.k1,
             g.k2,
             g.boundary_layer,
+            g.reference_law,
+            g.k_d,
+            g.k_p,
         )
 
         # Layer 1: the state observer and the task-space reference velocity.
@@ -537,6 +540,9 @@ class _CompiledStep:
         params[compiled.P_K1] = g.k1
         params[compiled.P_K2] = g.k2
         params[compiled.P_BOUNDARY] = g.boundary_layer
+        params[compiled.P_LAW] = compiled.REFERENCE_LAW_CODES[g.reference_law]
+        params[compiled.P_K_D] = g.k_d
+        params[compiled.P_K_P] = g.k_p
         params[compiled.P_K_O] = g.k_o
         params[compiled.P_K_SIGMA] = g.k_sigma
         params[compiled.P_K_N] = g.k_n

@@ -15,6 +15,19 @@ the Filippov solution can slide on e_dot = 0 with a constant e != 0, so zeta_hat
 of size about ((k1 + sup|zeta_d_ddot|) / k2)^2 rather than at zeta_d. A large k2 / k1 ratio makes
 the band small. In discrete time zeta_hat_dot chatters by a few k1 dt. A boundary layer
 (clip(e / boundary_layer, -1, 1) in place of sign(e)) removes both the chattering and the stiction.
+
+The printed law is delay-fragile: with each neighbour's state d steps old, the sig^0.5 spring (of
+unbounded gain near e = 0) feeds energy into an oscillation that the damping, capped at k1 by the
+sign(), cannot take out (case 2 is lost from a constant 5 ms on every estimate link). Two
+delay-robust laws are offered beside it (Gains.reference_law; docs/NOTES.md, layer 0):
+
+    paper    u_i = k1 sign(e_v) + k2 sig^0.5(e_p)                       (15) as printed
+    damped   u_i = k1 sign(e_v) + k2 sig^0.5(e_p) + k_d e_v             (15) + linear damping
+    linear   u_i = k_p e_p + k_d e_v                                    second-order consensus
+
+with e_v = sum_j a_ij (zeta_hat_dot_j - zeta_hat_dot_i) + b_i (zeta_d_dot - zeta_hat_dot_i) and
+e_p = sum_j a_ij (zeta_hat_j - zeta_hat_i) + b_i (zeta_d - zeta_hat_i): the robot's own state
+current, its neighbours' as received.
 """
 
 from __future__ import annotations
@@ -23,6 +36,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+
+from coop.core.config import ReferenceLaw
 
 FloatArray = NDArray[np.float64]
 
@@ -69,8 +84,11 @@ def reference_input(
     k1: float,
     k2: float,
     boundary_layer: float = 0.0,
+    law: ReferenceLaw = "paper",
+    k_d: float = 0.0,
+    k_p: float = 0.0,
 ) -> FloatArray:
-    """The input u_i of eq. (15), with a_ij = 1 for every neighbour j.
+    """The input u_i of layer 0 (eq. (15) for law "paper"), with a_ij = 1 for every neighbour j.
 
     Args:
         own: this robot's state (zeta_hat_i, zeta_hat_dot_i).
@@ -81,6 +99,10 @@ def reference_input(
         k2: gain of the sig^0.5 position-consensus term [units of sigma^0.5 per second^2.5].
         boundary_layer: 0 for the paper's sign(); phi > 0 replaces sign(e) by clip(e / phi, -1, 1)
             [units of zeta_hat_dot].
+        law: "paper" (15), "damped" ((15) + k_d e_v) or "linear" (k_p e_p + k_d e_v; k1, k2 and
+            boundary_layer unused).
+        k_d: linear damping on the velocity-consensus error e_v, laws damped and linear [1/s].
+        k_p: gain on the position-consensus error e_p, law linear [1/s^2].
 
     Returns:
         (m,) u_i = zeta_hat_ddot_i [units of sigma per second^3].
@@ -94,21 +116,23 @@ def reference_input(
         k1,
         k2,
         boundary_layer,
+        law,
+        k_d,
+        k_p,
     )
 
 
-def reference_input_from_sums(
+def consensus_errors(
     own: ReferenceState,
     zeta_hat_sum: FloatArray,
     zeta_hat_dot_sum: FloatArray,
     n_neighbours: int,
     leader_reference: tuple[FloatArray, FloatArray] | None,
-    k1: float,
-    k2: float,
-    boundary_layer: float = 0.0,
-) -> FloatArray:
-    """reference_input given only sum_j zeta_hat_j, sum_j zeta_hat_dot_j (each (m,)) and the
-    number of neighbours: all that eq. (15) needs of them (the per-step form)."""
+) -> tuple[FloatArray, FloatArray]:
+    """(e_v, e_p), each (m,): the velocity- and position-consensus errors of layer 0,
+    e_v = sum_j (zeta_hat_dot_j - zeta_hat_dot_i) + b_i (zeta_d_dot - zeta_hat_dot_i) and
+    e_p = sum_j (zeta_hat_j - zeta_hat_i) + b_i (zeta_d - zeta_hat_i), from the neighbours'
+    sums [units of zeta_hat_dot, of zeta_hat]."""
     # sum_j a_ij (v_j - v_i) + b_i (v_d - v_i) = sum_j v_j + b_i v_d - (n_neighbours + b_i) v_i
     weight = n_neighbours
     velocity_error = zeta_hat_dot_sum
@@ -120,11 +144,39 @@ def reference_input_from_sums(
         weight += 1
     velocity_error = velocity_error - weight * own.zeta_hat_dot
     position_error = position_error - weight * own.zeta_hat
+    return velocity_error, position_error
+
+
+def reference_input_from_sums(
+    own: ReferenceState,
+    zeta_hat_sum: FloatArray,
+    zeta_hat_dot_sum: FloatArray,
+    n_neighbours: int,
+    leader_reference: tuple[FloatArray, FloatArray] | None,
+    k1: float,
+    k2: float,
+    boundary_layer: float = 0.0,
+    law: ReferenceLaw = "paper",
+    k_d: float = 0.0,
+    k_p: float = 0.0,
+) -> FloatArray:
+    """reference_input given only sum_j zeta_hat_j, sum_j zeta_hat_dot_j (each (m,)) and the
+    number of neighbours: all that layer 0 needs of them (the per-step form)."""
+    velocity_error, position_error = consensus_errors(
+        own, zeta_hat_sum, zeta_hat_dot_sum, n_neighbours, leader_reference
+    )
+    if law == "linear":
+        return k_p * position_error + k_d * velocity_error
     if boundary_layer > 0.0:
         switching = (velocity_error / boundary_layer).clip(-1.0, 1.0)
     else:
         switching = np.sign(velocity_error)
-    return k1 * switching + k2 * sig(position_error, SIG_EXPONENT)
+    u = k1 * switching + k2 * sig(position_error, SIG_EXPONENT)
+    if law == "damped":
+        return u + k_d * velocity_error
+    if law != "paper":
+        raise ValueError(f"unknown reference law {law!r} (valid: paper, damped, linear)")
+    return u
 
 
 def reference_step(own: ReferenceState, u: FloatArray, dt: float) -> ReferenceState:

@@ -42,12 +42,17 @@ class _Frozen(BaseModel):
         return data
 
 
+ReferenceLaw = Literal["paper", "damped", "linear"]  # layer 0's input (agents/reference.py)
+REFERENCE_LAWS: tuple[ReferenceLaw, ...] = typing.get_args(ReferenceLaw)
+
+
 class Gains(_Frozen):
-    """Controller gains. Defaults: the paper's Section VII, except k1, k2 (not given there) and
-    k_pi: the paper's K_pi = 150 I adapts with time constants of 10.8-368 s on the UR5 (near
-    rest the gravity mismatch g~ = Y_g pi~ decays as g~' ~ -Y_g Y_g^T g~ / (k_pi (k_q + F)),
-    eig(Y_g Y_g^T) = 1109, 101, 96, 33 at the nominal posture), so the runs of 20-25 s never
-    settle; K_pi = 1 I gives 0.07-2.45 s (docs/NOTES.md). PAPER_GAINS are the printed values.
+    """Controller gains. Defaults: the paper's Section VII, except k1, k2, k_d, k_p (not given
+    there) and k_pi: the paper's K_pi = 150 I adapts with time constants of 10.8-368 s on the
+    UR5 (near rest the gravity mismatch g~ = Y_g pi~ decays as g~' ~ -Y_g Y_g^T g~ / (k_pi (k_q
+    + F)), eig(Y_g Y_g^T) = 1109, 101, 96, 33 at the nominal posture), so the runs of 20-25 s
+    never settle; K_pi = 1 I gives 0.07-2.45 s (docs/NOTES.md). GAIN_SETS["paper"] gives the
+    printed values and law.
     """
 
     k_o: float = Field(10.0, gt=0, description="observer gain, eq. (17) [1/s]")
@@ -74,6 +79,30 @@ class Gains(_Frozen):
     boundary_layer: float = Field(
         0.0, ge=0, description="optional boundary layer replacing sign() (0 = the paper's law)"
     )
+    # Layer 0's law (agents/reference.py, docs/NOTES.md). (15) as printed is lost from a constant
+    # 5 ms on every estimate link (case 2, ring4: observer error 28, 405 169 torque saturations
+    # in 20 s): its damping is capped at k1, its sig^0.5 spring has unbounded gain near 0.
+    # "damped" adds the linear damping k_d e_v to (15); "linear" is second-order linear consensus
+    # k_p e_p + k_d e_v (k1, k2, boundary_layer unused). With k_d = 100, k_p = 1000 both hold
+    # 50 ms + loss 0.2 there, every final figure within 0.93-1.05x of the no-delay run (issue
+    # 22); linearised, "linear" is stable at every delay on ring4 and mixed4 and to 87 steps on
+    # ring8 (agents/delay_margin.py). The default stays the printed law.
+    reference_law: ReferenceLaw = Field(
+        "paper",
+        description="layer 0's input: paper (eq. (15) as printed) | damped ((15) + k_d e_v) | "
+        "linear (k_p e_p + k_d e_v)",
+    )
+    k_d: float = Field(
+        100.0,
+        ge=0,
+        description="linear damping on the velocity-consensus error e_v, laws damped and "
+        "linear [1/s]",
+    )
+    k_p: float = Field(
+        1000.0,
+        gt=0,
+        description="gain on the position-consensus error e_p, law linear [1/s^2]",
+    )
 
 
 PAPER_K_PI = 150.0  # K_pi = 150 I, Section VII
@@ -82,7 +111,12 @@ PAPER_K_PI = 150.0  # K_pi = 150 I, Section VII
 # physics step above half of it would change the grasp stiffness; ScenarioOptions refuses it
 # before anything runs (the work-cell checks it again, physics_server.core.cell_config).
 GRASP_WELD_TIMECONST = 0.017  # [s]
-GAIN_SETS = {"default": {}, "paper": {"k_pi": PAPER_K_PI}}  # `--gains NAME`: Gains fields set
+# `--gains NAME`: the Gains fields each set gives. "paper" is the printed law and gains, whatever
+# the defaults become (the pinned state hashes run with it).
+GAIN_SETS: dict[str, dict[str, float | str]] = {
+    "default": {},
+    "paper": {"k_pi": PAPER_K_PI, "reference_law": "paper"},
+}
 
 
 class NoiseConfig(_Frozen):

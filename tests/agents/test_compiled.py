@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import math
 import warnings
 
@@ -21,6 +22,8 @@ import pytest
 
 from agents import compiled
 from agents.controller import Agent
+from agents.reference import ReferenceState, reference_input_from_sums
+from coop.core.config import REFERENCE_LAWS, Gains
 from coop.core.errors import NumericalFault
 from coop.run.inprocess import run_inprocess
 from coop.scenario.scenarios import ScenarioOptions, agent_config, build_scenario
@@ -33,14 +36,18 @@ STEPS = 400  # 0.4 s: the start transient, the estimator's time-varying gains, t
 STATE = ("x_hat", "ref", "pi_hat", "joint_estimate", "tau_prev", "momentum_observer")
 
 
-def _record(scenario_name: str, estimator: str = "kalman") -> tuple[object, dict]:
-    """Every agent's step inputs of a numpy in-process run of mixed4 (UR5 1 leads, Panda 2)."""
+def _record(
+    scenario_name: str, estimator: str = "kalman", law: str = "paper", steps: int = STEPS
+) -> tuple[object, dict]:
+    """Every agent's step inputs of a numpy in-process run of mixed4 (UR5 1 leads, Panda 2)
+    with layer 0's law `law`."""
     options = ScenarioOptions(
         scenario=scenario_name,
         topology="topologies/mixed4.yaml",
-        seconds=STEPS * 1e-3,
+        seconds=steps * 1e-3,
         backend="numpy",
         estimator={"kind": estimator},
+        gains={"reference_law": law},
     )
     scenario = build_scenario(options)
     inputs: dict[int, list] = {}
@@ -131,6 +138,78 @@ def test_backends_agree_step_by_step_in_interaction_mode(case2, agent_id):
 def test_backends_agree_step_by_step_in_kinematic_mode(case1, agent_id):
     worst, where = _compare(*case1, agent_id)
     assert worst <= TOL, f"largest relative difference {worst:.2e} ({where})"
+
+
+@pytest.mark.parametrize("law", ["damped", "linear"])
+@pytest.mark.parametrize("agent_id", [1, 2], ids=["ur5-leader", "panda-follower"])
+def test_backends_agree_step_by_step_under_each_reference_law(law, agent_id):
+    """The whole step under the delay-robust laws of layer 0 (the printed law: the tests
+    above), over the first LAW_STEPS steps of case 2."""
+    worst, where = _compare(*_recorded_law(law), agent_id)
+    assert worst <= TOL, f"{law}: largest relative difference {worst:.2e} ({where})"
+
+
+LAW_STEPS = 200  # 0.2 s: the start transient of layer 0 and the first moves
+
+
+@functools.cache
+def _recorded_law(law: str) -> tuple[object, dict]:
+    return _record("case2", law=law, steps=LAW_STEPS)
+
+
+# Layer 0's input alone (compiled.reference_input_from_sums against
+# agents.reference.reference_input_from_sums): random states and sums of O(1) with exact zeros
+# among the velocity errors (sign(0) = 0), leader and follower, 0-3 neighbours, both switchings.
+LAYER0_CASES = 200
+LAYER0_M = 6
+
+
+@pytest.mark.parametrize("law", REFERENCE_LAWS)
+def test_layer0_input_agrees_under_each_law(law):
+    kernel = compiled.kernels()["reference_input_from_sums"]
+    rng = np.random.default_rng(22)
+    gains = Gains(reference_law=law, k1=3.0, k2=100.0, k_d=100.0, k_p=1000.0)
+    worst = 0.0
+    for case in range(LAYER0_CASES):
+        n_neighbours = int(rng.integers(0, 4))
+        leader = bool(case % 2) or n_neighbours == 0
+        boundary = 0.0 if case % 3 else 0.02  # [units of zeta_hat_dot]
+        own = ReferenceState(rng.normal(size=LAYER0_M), rng.normal(size=LAYER0_M))
+        zeta_hat_sum = n_neighbours * own.zeta_hat + rng.normal(size=LAYER0_M)
+        zeta_hat_dot_sum = n_neighbours * own.zeta_hat_dot + rng.normal(size=LAYER0_M)
+        zeta_ref = rng.normal(size=2 * LAYER0_M) if leader else np.zeros(2 * LAYER0_M)
+        if not leader:  # exact zeros of e_v: sum_j v_j = n v_i
+            zeta_hat_dot_sum[:2] = n_neighbours * own.zeta_hat_dot[:2]
+        expected = reference_input_from_sums(
+            own,
+            zeta_hat_sum,
+            zeta_hat_dot_sum,
+            n_neighbours,
+            (zeta_ref[:LAYER0_M], zeta_ref[LAYER0_M:]) if leader else None,
+            gains.k1,
+            gains.k2,
+            boundary,
+            gains.reference_law,
+            gains.k_d,
+            gains.k_p,
+        )
+        params = np.zeros(compiled.P_SIZE)
+        params[compiled.P_K1], params[compiled.P_K2] = gains.k1, gains.k2
+        params[compiled.P_BOUNDARY] = boundary
+        params[compiled.P_LAW] = compiled.REFERENCE_LAW_CODES[law]
+        params[compiled.P_K_D], params[compiled.P_K_P] = gains.k_d, gains.k_p
+        params[compiled.P_N_NEIGHBOURS] = n_neighbours
+        params[compiled.P_LEADER] = leader
+        got = kernel(
+            params, own.zeta_hat, own.zeta_hat_dot, zeta_hat_sum, zeta_hat_dot_sum, zeta_ref
+        )
+        worst = max(worst, _relative(expected, got))
+    assert worst <= TOL, f"{law}: largest relative difference {worst:.2e}"
+
+
+def test_each_reference_law_has_a_kernel_code():
+    codes = compiled.REFERENCE_LAW_CODES
+    assert set(codes) == set(REFERENCE_LAWS) and len(set(codes.values())) == len(codes)
 
 
 @pytest.mark.parametrize("estimator", ["none", "lowpass"])

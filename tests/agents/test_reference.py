@@ -192,6 +192,36 @@ def test_reference_input_terms():
     assert np.allclose(smooth, [2.0 * 0.5 + 6.0, -2.0 * 0.5])
 
 
+def test_the_delay_robust_laws_add_or_replace_terms():
+    """damped: (15) + k_d e_v; linear: k_p e_p + k_d e_v (k1, k2, boundary_layer unused)."""
+    own = ReferenceState(zeta_hat=np.array([0.0, 1.0]), zeta_hat_dot=np.array([0.0, 0.0]))
+    nb = np.array([[4.0, 1.0], [0.0, 1.0]])
+    nb_dot = np.array([[1.0, -2.0], [1.0, 0.0]])
+    # e_v = [2, -2], e_p = [4, 0] (test_reference_input_terms)
+    damped = reference_input(own, nb, nb_dot, None, 2.0, 3.0, 0.0, "damped", k_d=5.0, k_p=7.0)
+    assert np.allclose(damped, [2.0 + 3.0 * 2.0 + 5.0 * 2.0, -2.0 - 5.0 * 2.0])
+    linear = reference_input(own, nb, nb_dot, None, 2.0, 3.0, 4.0, "linear", k_d=5.0, k_p=7.0)
+    assert np.allclose(linear, [7.0 * 4.0 + 5.0 * 2.0, -5.0 * 2.0])
+    leader = reference_input(
+        own,
+        np.empty((0, 2)),
+        np.empty((0, 2)),
+        (np.array([0.0, 0.0]), np.array([0.5, 0.0])),
+        2.0,
+        3.0,
+        law="linear",
+        k_d=5.0,
+        k_p=7.0,
+    )
+    assert np.allclose(leader, [5.0 * 0.5, -7.0]), "b_i (zeta_d - zeta_hat), b_i (zeta_d_dot - ...)"
+    printed = reference_input(own, nb, nb_dot, None, 2.0, 3.0, k_d=5.0, k_p=7.0)
+    assert np.array_equal(printed, reference_input(own, nb, nb_dot, None, 2.0, 3.0)), (
+        "the printed law ignores k_d, k_p"
+    )
+    with pytest.raises(ValueError, match="unknown reference law 'pd'"):
+        reference_input(own, nb, nb_dot, None, 2.0, 3.0, law="pd")  # type: ignore[arg-type]
+
+
 def test_reference_step_is_explicit_euler():
     own = ReferenceState(zeta_hat=np.array([1.0]), zeta_hat_dot=np.array([2.0]))
     new = reference_step(own, np.array([3.0]), 0.1)
