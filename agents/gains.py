@@ -16,6 +16,9 @@ rho_1 = 2 N^2, lambda_1 = lambda_min(F + k_q I). Sylvester's criterion on its le
 
 The conditions are sufficient, not necessary: the paper's own gains do not meet the first.
 Nothing here raises for an unmet condition; the report says which ones fail.
+
+Layer 0's delay margin (the largest constant estimate delay its linearisation stands) is computed
+in agents/delay_margin.py and exposed here: reference_delay_margin(laplacian, leaders, gains, dt).
 """
 
 from __future__ import annotations
@@ -28,6 +31,8 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
+from agents.delay_margin import DelayMargin as DelayMargin
+from agents.delay_margin import reference_delay_margin as reference_delay_margin
 from agents.model import build_model, tool_frame_id
 from agents.observer import lambda_L as observer_lambda_L
 from coop.core.config import Gains
