@@ -13,18 +13,25 @@ Format, version 1::
     noise: true                        #   or a mapping {enabled, q_sd, qd_sd, wrench_sd}
     gains: {k_o: 10}
     impairments:                       #   coop.wire.impairments.ImpairmentConfig
-      default: {delay_steps: 0, loss: 0.0}
+      default: {delay_steps: 0, loss: 0.0}   # or delay_ms: 5 (whole control periods)
+      links: [{from: 2, to: 1, delay_ms: 0}]
     h_int_d: {1: [7.5, 0, 0, 0, 0, 0], 2: [-7.5, 0, 0, 0, 0, 0]}   # robot id -> [f; m]
     seeds: [0, 1, 2]                   # or seed: 0 (default [0])
     sweep:                             # a grid over any option, in this order, x seeds
-      delay_steps: [0, 10, 20]         #   aliases: delay_steps, loss, burst (of impairments.
-      loss: [0.0, 0.25, 0.5]           #   default); otherwise a dotted path: gains.k_o
+      delay_steps: [0, 10, 20]         #   aliases: delay_steps, delay_ms, loss, burst (of
+      loss: [0.0, 0.25, 0.5]           #   impairments.default); otherwise a dotted path:
+      impairments.links.0.delay_ms: [0, 10, 20]   # gains.k_o; an int indexes a list
 
-Unknown keys are rejected; every problem is one ConfigError line naming the file and the field
-(the topology files and the desired internal wrenches of every point are checked at load too).
-An override `--set a.b=v` parses v as YAML (coop.scenario.files: `1e-3` is a number, `"1e-3"` a
-string, refused where a number is expected; `--set loss=0.2`, `--set seeds=[0,1]`,
-`--set control=kinematic`, `--set sweep.loss=[0,0.5]`) and sets it before validation.
+A dotted path walks mappings by key and lists by index (`impairments.links.0.delay_ms`: the
+first link override's delay, which must be in the file); an index out of range or not an int
+is a ConfigError naming the path and the valid indices. Unknown keys are rejected; every
+problem is one ConfigError line naming the file and the field (the topology files, the
+impairments (delays in ms against dt, overridden links against the graph) and the desired
+internal wrenches of every point are checked at load too). An override `--set a.b=v` parses v
+as YAML (coop.scenario.files: `1e-3` is a number, `"1e-3"` a string, refused where a number is
+expected; `--set loss=0.2`, `--set seeds=[0,1]`, `--set control=kinematic`,
+`--set sweep.loss=[0,0.5]`, `--set 'sweep.impairments.links.0.delay_ms=[0,10]'`: after
+`sweep.` the rest is one axis) and sets it before validation.
 """
 
 from __future__ import annotations
@@ -47,6 +54,7 @@ SUPPORTED_VERSIONS = (1,)
 META_KEYS = ("version", "name", "description", "seed", "seeds", "sweep")
 ALIASES = {
     "delay_steps": "impairments.default.delay_steps",
+    "delay_ms": "impairments.default.delay_ms",
     "loss": "impairments.default.loss",
     "burst": "impairments.default.burst",
 }
@@ -120,7 +128,7 @@ def parse_experiment(data: Any, source: str, overrides: Iterable[str] = ()) -> E
             data.pop("seeds", None)
         elif key == "seeds":
             data.pop("seed", None)
-        path = key.split(".") if key.startswith("sweep.") else _path(key)
+        path = ["sweep", key.removeprefix("sweep.")] if key.startswith("sweep.") else _path(key)
         _set(data, path, value, source)
     version = data.get("version")
     if isinstance(version, bool) or version not in SUPPORTED_VERSIONS:
@@ -151,22 +159,30 @@ def parse_experiment(data: Any, source: str, overrides: Iterable[str] = ()) -> E
 
 
 def _check_scenarios(points: list[Point], source: str) -> None:
-    """What only a built scenario can check: each topology file once, and each distinct
-    desired internal wrench against its team (build_scenario, ~20 ms each)."""
+    """What only a built scenario can check: each topology file once, each distinct
+    impairment configuration against its control period and graph (scenario_impairments:
+    delays in ms, overridden links), and each distinct desired internal wrench against its
+    team (build_scenario, ~20 ms each)."""
     from coop.core.errors import TopologyError
-    from coop.scenario.scenarios import build_scenario
+    from coop.scenario.scenarios import build_scenario, scenario_impairments
     from coop.scenario.topology import load_topology
 
-    for topology in sorted({p.options.topology for p in points}):
-        load_topology(topology)
+    topologies = {
+        name: load_topology(name) for name in sorted({p.options.topology for p in points})
+    }
+    seen_impairments = set()
     seen = set()
     for p in points:
         o = p.options
-        key = (o.scenario, o.topology, o.control_mode, repr(o.h_int_d))
-        if o.h_int_d is None or key in seen:
-            continue
-        seen.add(key)
         try:
+            given = (o.topology, o.dt, repr(o.impairments))
+            if given not in seen_impairments:
+                seen_impairments.add(given)
+                scenario_impairments(o, topologies[o.topology])
+            key = (o.scenario, o.topology, o.control_mode, repr(o.h_int_d))
+            if o.h_int_d is None or key in seen:
+                continue
+            seen.add(key)
             build_scenario(o)
         except TopologyError:
             raise
@@ -193,18 +209,52 @@ def _path(key: str) -> list[str]:
 
 
 def _set(data: dict, path: list[str], value: Any, source: str) -> None:
-    node = data
-    for k, part in enumerate(path[:-1]):
-        child = node.get(part)
-        if child is None:
-            child = node[part] = {}
-        if not isinstance(child, dict):
+    """data[path[0]][path[1]]... = value: a mapping by key (a missing one is created), a list by
+    index (an int in range: the item must be there)."""
+    node: dict | list = data
+    for k, part in enumerate(path):
+        here = ".".join(path[: k + 1])
+        if isinstance(node, list):
+            index = _index(node, part, here, path, source)
+            if k == len(path) - 1:
+                node[index] = value
+                return
+            child = node[index]
+        else:
+            if k == len(path) - 1:
+                node[part] = value
+                return
+            child = node.get(part)
+            if child is None:
+                child = node[part] = [] if _is_index(path[k + 1]) else {}
+        if not isinstance(child, dict | list):
             raise ConfigError(
-                f"{source}: field '{'.'.join(path[: k + 1])}' is not a mapping; "
-                f"cannot set '{'.'.join(path)}'"
+                f"{source}: field '{here}' is not a mapping or a list; cannot set "
+                f"'{'.'.join(path)}'"
             )
         node = child
-    node[path[-1]] = value
+
+
+def _is_index(part: str) -> bool:
+    return part.isascii() and part.isdigit()
+
+
+def _index(items: list, part: str, here: str, path: list[str], source: str) -> int:
+    """The list index `part` of the path `here`, checked against the list's length."""
+    valid = f"0..{len(items) - 1}" if items else "none: the list is empty"
+    parent = here.rpartition(".")[0]
+    if not _is_index(part):
+        raise ConfigError(
+            f"{source}: field '{here}': '{part}' is not an index into the list '{parent}' "
+            f"(valid: {valid}); cannot set '{'.'.join(path)}'"
+        )
+    index = int(part)
+    if index >= len(items):
+        raise ConfigError(
+            f"{source}: field '{here}': index {index} is out of range, '{parent}' has "
+            f"{len(items)} item(s) (valid: {valid}); cannot set '{'.'.join(path)}'"
+        )
+    return index
 
 
 def _seeds(data: dict, source: str) -> tuple[int, ...]:

@@ -53,7 +53,7 @@ from coop.core.config import (
     _Frozen,
     validated,
 )
-from coop.core.errors import ConfigError
+from coop.core.errors import ConfigError, TopologyError
 from coop.core.rotations import euler_zyx_from_matrix, unwrap_near
 from coop.core.types import ControlMode
 from coop.scenario.layout import BoxGeometry, Layout, plan_layout, tool_euler_reference
@@ -302,8 +302,7 @@ def build_scenario(options: ScenarioOptions) -> Scenario:
     topology = load_topology(options.topology)
     box = BoxGeometry()
     robots = [(a.id, a.robot, a.base) for a in topology.agents]
-    impairments = options.impairments or topology.impairments or NO_IMPAIRMENTS
-    impairments.check_links(topology.edges, "options")
+    impairments = scenario_impairments(options, topology)
     if options.scenario == "case1":
         layout = plan_layout(robots, box, standoff=options.standoff)
         scenario = _case1(options, topology, layout)
@@ -313,6 +312,26 @@ def build_scenario(options: ScenarioOptions) -> Scenario:
     else:
         raise ConfigError(f"unknown scenario '{options.scenario}' (valid: {', '.join(SCENARIOS)})")
     return replace(scenario, impairments=impairments, h_int_d=_desired_internal_wrenches(scenario))
+
+
+def scenario_impairments(options: ScenarioOptions, topology: Topology) -> ImpairmentConfig:
+    """The run's impairments, in steps: the options', else the topology file's, else none, with
+    every `delay_ms` converted at the control period dt (only here is dt known: the rest of
+    the code sees `delay_steps`). A delay in ms that is not a whole number of periods (to
+    PERIOD_TOL relative) is a ConfigError naming where it was given (options, or the topology
+    file: TopologyError), the field, its value and dt; an overridden link must be an edge."""
+    if options.impairments is not None:
+        given, where, error = options.impairments, "options", ConfigError
+    elif topology.impairments is not None:
+        given, where, error = topology.impairments, topology.source, TopologyError
+    else:
+        return NO_IMPAIRMENTS
+    try:
+        impairments = given.in_steps(options.dt, PERIOD_TOL)
+    except ConfigError as exc:
+        raise error(f"{where}: {exc}") from None
+    impairments.check_links(topology.edges, where)
+    return impairments
 
 
 def agent_config(scenario: Scenario, agent_id: int) -> AgentConfig:

@@ -11,6 +11,13 @@ Estimate(s) is used at step s + 1 in lockstep; 0 for sensing and commands), a me
 - usable from step s + L + d, d drawn from the link's delay (a constant, a uniform integer on
   [low, high], or base + a geometric number of extra steps, capped at max).
 
+Units. A link's delay is given either in control periods (`delay_steps`) or in milliseconds
+(`delay_ms`: a constant, {dist: uniform, low, high} in ms, or {dist: geometric, base, max} in ms
+with p per step), never both. Only the steps exist below the configuration: the scenario, which
+knows the control period dt, converts with `ImpairmentConfig.in_steps` (an exact conversion: a
+delay that is not a whole number of periods is a ConfigError naming the field, never rounded),
+so LinkImpairment, the record and the summaries see steps.
+
 At step k the receiver uses the newest (largest s) usable message it has and holds it until a
 newer one becomes usable (zero-order hold); a message that becomes usable after a newer one was
 used is never used ("stale"). The age of the message used at step k is k - s (1 for estimates
@@ -34,7 +41,7 @@ from dataclasses import dataclass
 from typing import Annotated, Any, Literal, Self
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import Field, SerializerFunctionWrapHandler, model_serializer, model_validator
 
 from coop.core.config import _Frozen
 from coop.core.errors import ConfigError
@@ -43,6 +50,7 @@ CHANNELS = ("estimate", "sensing", "command")
 _CHANNEL_SALT = {"estimate": 0x5E571, "sensing": 0x5E572, "command": 0x5E573}
 LATENCY = {"estimate": 1, "sensing": 0, "command": 0}  # [steps] of the lockstep itself
 FIRST_STEP = {"estimate": -1, "sensing": 0, "command": 0}  # always delivered at once
+MS_PER_S = 1e3
 
 
 # ---- configuration ----------------------------------------------------------------------------
@@ -79,6 +87,91 @@ class GeometricDelay(_Frozen):
 DelaySpec = Annotated[UniformDelay | GeometricDelay, Field(discriminator="dist")]
 
 
+def whole_periods(ms: float, dt: float, tol: float, field: str) -> int:
+    """A delay of `ms` [ms] in control periods of `dt` [s]: exactly a whole number (to `tol`
+    relative), else a ConfigError naming `field`, the value and dt (never rounded)."""
+    periods = ms / (dt * MS_PER_S)
+    n = round(periods)
+    if abs(periods - n) > tol * periods:
+        raise ConfigError(
+            f"field '{field}': {ms:g} ms is not a whole number of control periods "
+            f"(dt = {dt * MS_PER_S:g} ms)"
+        )
+    return int(n)
+
+
+class UniformDelayMs(_Frozen):
+    """UniformDelay with its bounds in [ms]; each a whole number of control periods."""
+
+    dist: Literal["uniform"]
+    low: float = Field(0.0, ge=0, description="[ms]")
+    high: float = Field(ge=0, description="[ms], inclusive")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Self:
+        if self.high < self.low:
+            raise ValueError(f"high ({self.high:g} ms) must be >= low ({self.low:g} ms)")
+        return self
+
+    def in_steps(self, dt: float, tol: float, field: str) -> UniformDelay:
+        return UniformDelay(
+            dist="uniform",
+            low=whole_periods(self.low, dt, tol, f"{field}.low"),
+            high=whole_periods(self.high, dt, tol, f"{field}.high"),
+        )
+
+
+class GeometricDelayMs(_Frozen):
+    """GeometricDelay with base and cap in [ms] (each a whole number of control periods); p
+    stays the success probability per step. `max` has no default here: a default in ms would
+    not be a whole number of every dt."""
+
+    dist: Literal["geometric"]
+    base: float = Field(0.0, ge=0, description="[ms]")
+    p: float = Field(gt=0, le=1, description="success probability per step")
+    max: float = Field(ge=0, description="cap on d [ms]")
+
+    @model_validator(mode="after")
+    def _capped(self) -> Self:
+        if self.max < self.base:
+            raise ValueError(f"max ({self.max:g} ms) must be >= base ({self.base:g} ms)")
+        return self
+
+    def in_steps(self, dt: float, tol: float, field: str) -> GeometricDelay:
+        return GeometricDelay(
+            dist="geometric",
+            base=whole_periods(self.base, dt, tol, f"{field}.base"),
+            p=self.p,
+            max=whole_periods(self.max, dt, tol, f"{field}.max"),
+        )
+
+
+DelayMsSpec = Annotated[UniformDelayMs | GeometricDelayMs, Field(discriminator="dist")]
+_DELAY_MS_DOC = (
+    "extra delay [ms], instead of delay_steps: a number, or {dist: uniform, low, high} | "
+    "{dist: geometric, base, p, max} with low, high, base, max in [ms] and p per step; each a "
+    "whole number of control periods"
+)
+_BOTH_DELAYS = "field 'delay_ms': give either delay_steps [steps] or delay_ms [ms], not both"
+
+
+def _checked_delays(
+    delay_steps: int | DelaySpec | None, delay_ms: float | DelayMsSpec | None
+) -> None:
+    if isinstance(delay_steps, int) and delay_steps < 0:
+        raise ValueError("delay_steps must be >= 0")
+    if isinstance(delay_ms, float) and delay_ms < 0:
+        raise ValueError(f"field 'delay_ms': must be >= 0 [ms], got {delay_ms:g}")
+
+
+def _delay_in_steps(
+    delay_ms: float | DelayMsSpec, dt: float, tol: float, field: str
+) -> int | DelaySpec:
+    if isinstance(delay_ms, UniformDelayMs | GeometricDelayMs):
+        return delay_ms.in_steps(dt, tol, field)
+    return whole_periods(delay_ms, dt, tol, field)
+
+
 class GilbertElliott(_Frozen):
     """Bursty loss: a good and a bad state, switching once per message."""
 
@@ -89,7 +182,9 @@ class GilbertElliott(_Frozen):
 
 
 class LinkConfig(_Frozen):
-    """The impairment of one directed link (or of every link, as a default)."""
+    """The impairment of one directed link (or of every link, as a default). The delay is
+    `delay_steps` or `delay_ms`, at most one of them; `in_steps` turns the second into the
+    first (a dump leaves out whichever is not in use, so it reads back to the same link)."""
 
     delay_steps: int | DelaySpec = Field(
         0,
@@ -97,52 +192,93 @@ class LinkConfig(_Frozen):
         "{dist: uniform, low, high} | {dist: geometric, base, "
         "p, max}",
     )
+    delay_ms: float | DelayMsSpec | None = Field(None, description=_DELAY_MS_DOC)
     loss: float = Field(0.0, ge=0, le=1, description="Bernoulli loss probability")
     burst: GilbertElliott | None = None
 
     @model_validator(mode="after")
     def _one_loss_model(self) -> Self:
-        if isinstance(self.delay_steps, int) and self.delay_steps < 0:
-            raise ValueError("delay_steps must be >= 0")
+        _checked_delays(self.delay_steps, self.delay_ms)
+        if self.delay_ms is not None and "delay_steps" in self.model_fields_set:
+            raise ValueError(_BOTH_DELAYS)
         if self.burst is not None and self.loss > 0:
             raise ValueError("give either 'loss' (Bernoulli) or 'burst' (Gilbert-Elliott)")
         return self
 
+    @model_serializer(mode="wrap")
+    def _one_delay(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        data: dict[str, Any] = handler(self)
+        data.pop("delay_ms" if self.delay_ms is None else "delay_steps", None)
+        return data
+
     @property
     def is_ideal(self) -> bool:
-        return self.delay_steps == 0 and self.loss == 0 and self.burst is None
+        return (
+            self.delay_steps == 0
+            and self.delay_ms in (None, 0)
+            and self.loss == 0
+            and self.burst is None
+        )
+
+    def in_steps(self, dt: float, tol: float, field: str) -> LinkConfig:
+        """This link with a `delay_ms` converted to `delay_steps` at the control period `dt`
+        [s] (ConfigError naming `field` if not a whole number of periods, to `tol` relative)."""
+        if self.delay_ms is None:
+            return self
+        steps = _delay_in_steps(self.delay_ms, dt, tol, f"{field}.delay_ms")
+        return self.model_copy(update={"delay_steps": steps, "delay_ms": None})
 
 
 class LinkOverride(_Frozen):
     """The impairment of the directed link from agent `from` to agent `to` (`to` uses `from`'s
     estimates). A field left out (None) is the default's; a `loss` replaces the default's loss
-    model (Bernoulli and burst alike), a `burst` replaces the default's loss."""
+    model (Bernoulli and burst alike), a `burst` replaces the default's loss; a `delay_steps`
+    or a `delay_ms` (at most one of them) replaces the default's delay, whichever unit that
+    was given in."""
 
     model_config = {**_Frozen.model_config, "populate_by_name": True}
 
     sender: int = Field(alias="from", ge=1)
     receiver: int = Field(alias="to", ge=1)
     delay_steps: int | DelaySpec | None = None
+    delay_ms: float | DelayMsSpec | None = Field(None, description=_DELAY_MS_DOC)
     loss: float | None = Field(None, ge=0, le=1)
     burst: GilbertElliott | None = None
 
     @model_validator(mode="after")
     def _one_loss_model(self) -> Self:
-        if isinstance(self.delay_steps, int) and self.delay_steps < 0:
-            raise ValueError("delay_steps must be >= 0")
+        _checked_delays(self.delay_steps, self.delay_ms)
+        if self.delay_ms is not None and self.delay_steps is not None:
+            raise ValueError(_BOTH_DELAYS)
         if self.burst is not None and self.loss:
             raise ValueError("give either 'loss' (Bernoulli) or 'burst' (Gilbert-Elliott)")
         return self
 
+    @model_serializer(mode="wrap")
+    def _one_delay(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        data: dict[str, Any] = handler(self)
+        if self.delay_ms is None:
+            data.pop("delay_ms", None)
+        return data
+
     def applied_to(self, default: LinkConfig) -> LinkConfig:
         update: dict[str, Any] = {}
         if self.delay_steps is not None:
-            update["delay_steps"] = self.delay_steps
+            update.update(delay_steps=self.delay_steps, delay_ms=None)
+        elif self.delay_ms is not None:
+            update.update(delay_steps=0, delay_ms=self.delay_ms)
         if self.burst is not None:
             update.update(burst=self.burst, loss=0.0)
         elif self.loss is not None:
             update.update(loss=self.loss, burst=None)
         return default.model_copy(update=update)
+
+    def in_steps(self, dt: float, tol: float, field: str) -> LinkOverride:
+        """This override with a `delay_ms` converted to `delay_steps` (LinkConfig.in_steps)."""
+        if self.delay_ms is None:
+            return self
+        steps = _delay_in_steps(self.delay_ms, dt, tol, f"{field}.delay_ms")
+        return self.model_copy(update={"delay_steps": steps, "delay_ms": None})
 
 
 class ImpairmentConfig(_Frozen):
@@ -179,6 +315,31 @@ class ImpairmentConfig(_Frozen):
             if o.sender == sender and o.receiver == receiver:
                 return o.applied_to(self.default)
         return self.default
+
+    def in_steps(self, dt: float, tol: float) -> ImpairmentConfig:
+        """These impairments with every `delay_ms` converted to `delay_steps` at the control
+        period `dt` [s]: what the run uses (scenario.impairments). A delay that is not a whole
+        number of periods (to `tol` relative) is a ConfigError naming the field, e.g. "field
+        'impairments.default.delay_ms': 2.5 ms is not a whole number of control periods (dt =
+        1 ms)"."""
+        links: tuple[LinkConfig | LinkOverride, ...] = (
+            self.default,
+            self.sensing,
+            self.command,
+            *self.links,
+        )
+        if all(link.delay_ms is None for link in links):
+            return self
+        return self.model_copy(
+            update={
+                "default": self.default.in_steps(dt, tol, "impairments.default"),
+                "links": tuple(
+                    o.in_steps(dt, tol, f"impairments.links.{k}") for k, o in enumerate(self.links)
+                ),
+                "sensing": self.sensing.in_steps(dt, tol, "impairments.sensing"),
+                "command": self.command.in_steps(dt, tol, "impairments.command"),
+            }
+        )
 
     def check_links(self, edges: tuple[tuple[int, int], ...], where: str) -> None:
         """Every overridden link must be an edge of the topology (either direction)."""
@@ -218,6 +379,8 @@ class LinkImpairment:
         latency: int,
         first: int,
     ):
+        if config.delay_ms is not None:
+            raise ValueError("a delay in ms must be converted first (ImpairmentConfig.in_steps)")
         self.config = config
         self.latency = latency
         self.first = first

@@ -258,3 +258,132 @@ def test_cli_run_of_an_experiment_takes_the_scenario_options_given(tmp_path, dat
     config = yaml.safe_load((out / "config.yaml").read_text())
     k_pi = GAIN_SETS["paper"]["k_pi"] if expected["k_pi"] == "paper" else Gains().k_pi
     assert config["gains"]["k_pi"] == k_pi
+
+
+# ---- dotted paths into lists: one link's delay -------------------------------------------------
+ONE_LINK = {**BASE, "impairments": {"links": [{"from": 2, "to": 1, "delay_ms": 0}]}}
+
+
+def test_a_dotted_path_indexes_a_list_and_a_sweep_sets_one_links_delay():
+    exp = parse_experiment(
+        {**ONE_LINK, "sweep": {"impairments.links.0.delay_ms": [0, 10, 20]}}, "exp.yaml"
+    )
+    points = exp.points()
+    assert [p.options.impairments.links[0].delay_ms for p in points] == [0, 10, 20]
+    resolved = [build_scenario(p.options).impairments for p in points]
+    assert [imp.link(2, 1).delay_steps for imp in resolved] == [0, 10, 20]  # dt = 1 ms
+    assert all(imp.link(1, 2).is_ideal and imp.default.is_ideal for imp in resolved)
+    # the same through --set: after `sweep.` the whole rest is one axis, dotted or not
+    exp = parse_experiment(
+        ONE_LINK,
+        "exp.yaml",
+        ["impairments.links.0.loss=0.2", "sweep.impairments.links.0.delay_ms=[0, 4]"],
+    )
+    assert exp.axes == ("impairments.links.0.delay_ms",)
+    assert [p.options.impairments.link(2, 1).loss for p in exp.points()] == [0.2, 0.2]
+    assert parse_experiment(BASE, "exp.yaml", ["sweep.gains.k_o=[5, 8]"]).axes == ("gains.k_o",)
+
+
+@pytest.mark.parametrize(
+    ("data", "sets", "text"),
+    [
+        (
+            ONE_LINK,
+            ["impairments.links.1.delay_ms=5"],
+            "exp.yaml: field 'impairments.links.1': index 1 is out of range, 'impairments.links' "
+            "has 1 item(s) (valid: 0..0); cannot set 'impairments.links.1.delay_ms'",
+        ),
+        (
+            ONE_LINK,
+            ["impairments.links.first.delay_ms=5"],
+            "exp.yaml: field 'impairments.links.first': 'first' is not an index into the list "
+            "'impairments.links' (valid: 0..0); cannot set 'impairments.links.first.delay_ms'",
+        ),
+        (
+            ONE_LINK,
+            ["impairments.links.-1.delay_ms=5"],
+            "'-1' is not an index into the list 'impairments.links' (valid: 0..0)",
+        ),
+        (
+            {**BASE, "sweep": {"impairments.links.0.delay_ms": [0, 10]}},
+            [],
+            "exp.yaml: field 'impairments.links.0': index 0 is out of range, 'impairments.links' "
+            "has 0 item(s) (valid: none: the list is empty)",
+        ),
+        (
+            {**ONE_LINK, "sweep": {"impairments.links.0.delay_ms": [0, 2.5]}},
+            [],
+            "exp.yaml (sweep point {'impairments.links.0.delay_ms': 2.5}): field "
+            "'impairments.links.0.delay_ms': 2.5 ms is not a whole number of control periods "
+            "(dt = 1 ms)",
+        ),
+        (
+            {**BASE, "impairments": {"default": {"delay_steps": 1}}, "sweep": {"delay_ms": [2]}},
+            [],
+            "field 'impairments.default.delay_ms': give either delay_steps [steps] or delay_ms "
+            "[ms], not both",
+        ),
+        (
+            {**BASE, "impairments": {"links": [{"from": 1, "to": 3, "delay_ms": 1}]}},
+            [],
+            "exp.yaml: field 'impairments.links.0': 1->3 is not an edge of the topology",
+        ),
+        (
+            ONE_LINK,
+            ["impairments.links.0.from.x=1"],
+            "field 'impairments.links.0.from' is not a mapping or a list",
+        ),
+    ],
+)
+def test_list_paths_and_delays_in_ms_are_checked_at_load_in_one_line(data, sets, text):
+    with pytest.raises(ConfigError) as err:
+        parse_experiment(data, "exp.yaml", sets)
+    assert text in str(err.value) and "\n" not in str(err.value), str(err.value)
+
+
+@pytest.mark.slow
+def test_cli_sweep_over_one_links_delay_in_ms(tmp_path):
+    """`coop sweep` over impairments.links.0.delay_ms: that link's estimates are as old as its
+    delay (the mean age in closed form: the prior is held for the first d + 1 steps), every
+    other link stays unimpaired, and 0 ms is the run with no impairments."""
+    delays_ms = [0, 10, 20]
+    seconds = 0.1
+    exp = tmp_path / "link_delay.yaml"
+    exp.write_text(
+        yaml.safe_dump(
+            {**ONE_LINK, "seconds": seconds, "sweep": {"impairments.links.0.delay_ms": delays_ms}}
+        )
+    )
+    out = tmp_path / "s"
+    sweep = subprocess.run(
+        [sys.executable, "-m", "cli", "sweep", str(exp), "--jobs", "2", "--out", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert sweep.returncode == 0, sweep.stderr
+    rows = list(csv.DictReader((out / "results.csv").open()))
+    assert [float(r["impairments.links.0.delay_ms"]) for r in rows] == delays_ms
+    summaries = [json.loads(line) for line in (out / "summaries.jsonl").read_text().splitlines()]
+    assert len(summaries) == len(delays_ms)
+    n = summaries[0]["steps"]
+    dt_ms = 1e3 * ScenarioOptions().dt
+    for delay_ms, summary in zip(delays_ms, summaries, strict=True):
+        d = round(delay_ms / dt_ms)
+        link = summary["links"]["2->1"]
+        # ages k + 1 while the prior Estimate(-1) is held (k = 0..d), then d + 1
+        assert link["age_mean"] == pytest.approx((sum(range(1, d + 2)) + (n - d - 1) * (d + 1)) / n)
+        assert link["age_max"] == d + 1
+        others = {k: v for k, v in summary["links"].items() if k != "2->1"}
+        assert len(others) == 7 and all(
+            v["age_mean"] == 1.0 and v["age_max"] == 1 for v in others.values()
+        )
+    plain = ScenarioOptions(
+        scenario="case2",
+        topology=str(TOPOLOGY_DIR / "ring4.yaml"),
+        seconds=seconds,
+        noise={"enabled": False},
+    )
+    assert summaries[0]["state_hash"] == run_inprocess(build_scenario(plain)).summary["state_hash"]
+    assert len({s["state_hash"] for s in summaries}) == len(delays_ms)

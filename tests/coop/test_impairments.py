@@ -3,6 +3,7 @@ from a seed, the zero-order hold, and their effect on a run (exactness when off,
 
 import numpy as np
 import pytest
+import yaml
 
 from coop.core.config import validated
 from coop.core.errors import ConfigError, TopologyError
@@ -168,7 +169,7 @@ def test_topology_files_may_carry_impairments():
 # ---- effect on runs --------------------------------------------------------------------------
 def _opts(**kw) -> ScenarioOptions:
     return ScenarioOptions(
-        scenario="case2", topology=str(TOPOLOGY_DIR / "ring4.yaml"), seconds=0.3, **kw
+        **{"scenario": "case2", "topology": str(TOPOLOGY_DIR / "ring4.yaml"), "seconds": 0.3, **kw}
     )
 
 
@@ -224,3 +225,188 @@ def test_a_link_override_must_name_an_edge():
     imp = ImpairmentConfig.model_validate({"links": [{"from": 1, "to": 3, "loss": 0.1}]})
     with pytest.raises(ConfigError, match="1->3 is not an edge"):
         build_scenario(_opts(impairments=imp))
+
+
+# ---- delays in milliseconds -------------------------------------------------------------------
+MS_PER_S = 1e3
+
+
+def _in_ms(spec, period_ms: float):
+    """A delay_steps spec written in ms at a control period of `period_ms`."""
+    if isinstance(spec, int):
+        return spec * period_ms
+    out = {**spec}
+    for key in ("low", "high", "base", "max"):
+        if key in out:
+            out[key] = out[key] * period_ms
+    return out
+
+
+STEP_SPECS = [
+    7,
+    {"dist": "uniform", "low": 2, "high": 9},
+    {"dist": "geometric", "base": 1, "p": 0.3, "max": 12},
+]
+
+
+@pytest.mark.parametrize("dt", [1e-3, 5e-4, 2e-3, 1e-4])
+@pytest.mark.parametrize("spec", STEP_SPECS, ids=["constant", "uniform", "geometric"])
+def test_a_delay_in_ms_is_the_delay_in_steps_of_the_same_duration(dt, spec):
+    """Everywhere a delay is given (the default, one link, sensing, command), delay_ms at dt
+    resolves to the delay_steps of the same duration: the same link, the same messages used."""
+    ms = _in_ms(spec, dt * MS_PER_S)
+
+    def config(key):
+        return ImpairmentConfig.model_validate(
+            {
+                "default": {key: spec if key == "delay_steps" else ms, "loss": 0.1},
+                "links": [{"from": 2, "to": 1, key: spec if key == "delay_steps" else ms}],
+                "sensing": {key: spec if key == "delay_steps" else ms},
+                "command": {key: spec if key == "delay_steps" else ms},
+            }
+        )
+
+    in_steps = config("delay_steps")
+    resolved = build_scenario(_opts(dt=dt, impairments=config("delay_ms"))).impairments
+    assert resolved == in_steps
+    for channel, (receiver, sender) in [("estimate", (1, 2)), ("estimate", (2, 1))] + [
+        (c, (1, 0)) for c in ("sensing", "command")
+    ]:
+        a = held_link(resolved, channel, 3, receiver, sender)
+        b = held_link(in_steps, channel, 3, receiver, sender)
+        first = a.impairment.first
+        assert [a.impairment.fate(s) for s in range(first + 1, 300)] == [
+            b.impairment.fate(s) for s in range(first + 1, 300)
+        ]
+
+
+def test_a_delay_in_ms_that_is_not_whole_control_periods_is_refused_naming_field_and_dt():
+    cases = [
+        ({"default": {"delay_ms": 2.5}}, 1e-3, "impairments.default.delay_ms", "2.5 ms", "1 ms"),
+        (
+            {"links": [{"from": 2, "to": 1, "delay_ms": 3}]},
+            2e-3,
+            "impairments.links.0.delay_ms",
+            "3 ms",
+            "2 ms",
+        ),
+        (
+            {"sensing": {"delay_ms": {"dist": "uniform", "low": 1, "high": 1.25}}},
+            5e-4,
+            "impairments.sensing.delay_ms.high",
+            "1.25 ms",
+            "0.5 ms",
+        ),
+        (
+            {"command": {"delay_ms": {"dist": "geometric", "base": 0.3, "p": 0.5, "max": 2}}},
+            1e-3,
+            "impairments.command.delay_ms.base",
+            "0.3 ms",
+            "1 ms",
+        ),
+    ]
+    for impairments, dt, field, value, period in cases:
+        with pytest.raises(ConfigError) as err:
+            build_scenario(_opts(dt=dt, impairments=impairments))
+        text = str(err.value)
+        assert text == (
+            f"options: field '{field}': {value} is not a whole number of control periods "
+            f"(dt = {period})"
+        )
+    # exactly a whole number, to rounding: 0.3 ms at dt = 0.1 ms is 2.9999999999999996 periods
+    opts = _opts(dt=1e-4, impairments={"default": {"delay_ms": 0.3}})
+    assert build_scenario(opts).impairments.default.delay_steps == 3
+
+
+def test_a_topology_files_delay_in_ms_is_resolved_at_the_runs_dt(tmp_path):
+    topo = tmp_path / "r3.yaml"
+    topo.write_text(yaml.safe_dump(_ring({"default": {"delay_ms": 4}})))
+    assert build_scenario(_opts(topology=str(topo))).impairments.default.delay_steps == 4
+    assert build_scenario(_opts(topology=str(topo), dt=2e-3)).impairments.default.delay_steps == 2
+    with pytest.raises(TopologyError) as err:
+        build_scenario(_opts(topology=str(topo), dt=3e-3))
+    assert str(err.value) == (
+        f"{topo}: field 'impairments.default.delay_ms': 4 ms is not a whole number of control "
+        "periods (dt = 3 ms)"
+    )
+
+
+@pytest.mark.parametrize(
+    ("data", "field", "text"),
+    [
+        ({"default": {"delay_steps": 0, "delay_ms": 5}}, "default.delay_ms", "not both"),
+        (
+            {"links": [{"from": 2, "to": 1, "delay_steps": 1, "delay_ms": 1}]},
+            "links.0.delay_ms",
+            "not both",
+        ),
+        ({"sensing": {"delay_ms": -1}}, "sensing.delay_ms", "must be >= 0 [ms], got -1"),
+        ({"command": {"delay_ms": True}}, "command.delay_ms", "expected a number"),
+        ({"default": {"delay_ms": "5"}}, "default.delay_ms", "valid number"),
+        ({"default": {"delay_ms": {"dist": "normal"}}}, "default.delay_ms", "'geometric'"),
+        (
+            {"default": {"delay_ms": {"dist": "geometric", "p": 0.5}}},
+            "default.delay_ms.geometric.max",
+            "Field required",
+        ),
+        (
+            {"default": {"delay_ms": {"dist": "uniform", "low": 5, "high": 2}}},
+            "default.delay_ms",
+            "high (2 ms) must be >= low (5 ms)",
+        ),
+    ],
+)
+def test_a_delay_is_in_steps_or_in_ms_and_errors_name_the_field(data, field, text):
+    with pytest.raises(ConfigError) as err:
+        validated(ImpairmentConfig, data, "exp.yaml: impairments")
+    msg = str(err.value)
+    assert "\n" not in msg and f"field '{field}" in msg and text in msg, msg
+
+
+def test_an_unconverted_delay_in_ms_is_never_taken_for_no_delay():
+    cfg = LinkConfig.model_validate({"delay_ms": 5})
+    assert not cfg.is_ideal and cfg.delay_steps == 0
+    loss_rng, delay_rng = link_generators(0, "estimate", 1, 2)
+    with pytest.raises(ValueError, match="in_steps"):
+        LinkImpairment(cfg, loss_rng, delay_rng, 1, -1)
+    assert LinkConfig.model_validate({"delay_ms": 0}).is_ideal
+
+
+def test_impairments_in_ms_read_back_from_their_dumps_and_steps_dump_as_before():
+    given = ImpairmentConfig.model_validate(
+        {
+            "default": {"delay_ms": {"dist": "uniform", "low": 0, "high": 8}, "loss": 0.1},
+            "links": [{"from": 2, "to": 1, "delay_ms": 20}, {"from": 1, "to": 2, "loss": 0.3}],
+            "sensing": {"delay_ms": 1},
+        }
+    )
+    for dump in (given.model_dump(mode="json"), given.model_dump(mode="json", exclude_unset=True)):
+        assert ImpairmentConfig.model_validate(dump) == given
+    steps = given.in_steps(1e-3, 1e-9)
+    dump = steps.model_dump(mode="json")
+    assert "delay_ms" not in str(dump)  # what records and config files held before delay_ms
+    assert ImpairmentConfig.model_validate(dump) == steps
+    assert steps.link(2, 1).delay_steps == 20 and steps.link(1, 2).delay_steps.high == 8
+
+
+def test_a_run_directory_of_delays_in_ms_reads_back_to_the_same_run(tmp_path):
+    """config.yaml holds the resolved delays (steps); read back, it builds the same run."""
+    from coop.results.rundir import create_run_dir, read_config, resolved_options
+
+    opts = _opts(
+        dt=5e-4,
+        impairments={
+            "default": {"delay_ms": {"dist": "geometric", "base": 1, "p": 0.4, "max": 5}},
+            "links": [{"from": 2, "to": 1, "delay_ms": 10}],
+            "command": {"delay_ms": 0.5, "loss": 0.1},
+        },
+    )
+    scenario = build_scenario(opts)
+    written = resolved_options(scenario)
+    out = create_run_dir(tmp_path / "run", written, "simulate")
+    back = read_config(out / "config.yaml")
+    assert back == written and back.model_dump_json() == written.model_dump_json()
+    again = build_scenario(back)
+    assert again.impairments == scenario.impairments
+    assert again.impairments.link(2, 1).delay_steps == 20  # 10 ms at 0.5 ms
+    assert resolved_options(again) == written
