@@ -958,8 +958,10 @@ def topology_check(path: Path) -> int:
     the gain report (alpha sampled over the team's robot types)."""
     import numpy as np
 
-    from agents.gains import friction_diagonal, gain_report, jacobian_bound
-    from coop.core.config import Gains
+    from agents.delay_margin import DELAY_BOUND
+    from agents.gains import friction_diagonal, gain_report, jacobian_bound, reference_delay_margin
+    from coop.core.config import REFERENCE_LAWS, Gains
+    from coop.scenario.scenarios import ScenarioOptions
     from coop.scenario.topology import load_topology, spectrum
 
     topo = load_topology(path)
@@ -977,6 +979,17 @@ def topology_check(path: Path) -> int:
     console.echo(f"lambda_L = {report.lambda_L:.4f}, alpha = {alpha:.3f}")
     for line in report.warnings() or ["all gain conditions met"]:
         console.echo(line)
+    in_use = Gains()
+    dt = ScenarioOptions.model_fields["dt"].default  # [s] the control period
+    console.echo(
+        f"layer 0 delay margin (linearised; dt = {dt * 1e3:g} ms; own state current, each "
+        f"neighbour d steps old; searched to {DELAY_BOUND} steps):"
+    )
+    for law in REFERENCE_LAWS:
+        gains = in_use.model_copy(update={"reference_law": law})
+        margin = reference_delay_margin(topo.laplacian(), topo.leader_mask(), gains, dt, curve=())
+        console.echo(f"  {margin.describe()}")
+    console.echo(f"  in use: {in_use.reference_law} (gains.reference_law)")
     return 0
 
 

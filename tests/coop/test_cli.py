@@ -62,6 +62,18 @@ def test_topology_check_prints_spectrum_lambda_and_the_gain_report():
     assert "condition (31) not met" in out  # the paper's gains do not meet it: warn, not refuse
 
 
+def test_topology_check_reports_the_layer_0_delay_margin_of_each_law():
+    """agents.delay_margin's predictions for the default gains (k_p = 1000, k_d = 100): ring4
+    is stable at every delay, ring8 up to 87 steps; the printed law has none to report."""
+    ring4 = runner.invoke(app, ["topology", "check", str(TOPOLOGY_DIR / "ring4.yaml")]).output
+    ring8 = runner.invoke(app, ["topology", "check", str(TOPOLOGY_DIR / "ring8.yaml")]).output
+    assert "layer 0 delay margin (linearised; dt = 1 ms;" in ring4
+    assert "  linear (k_p e_p + k_d e_v, k_p = 1000, k_d = 100): stable at every delay\n" in ring4
+    assert "  linear (k_p e_p + k_d e_v, k_p = 1000, k_d = 100): 87 steps (87 ms)" in ring8
+    assert "  paper: no linear margin: eq. (15) has no linearisation" in ring8
+    assert "  in use: " in ring8
+
+
 def test_simulate_json_has_the_documented_keys(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # its run directory goes to tmp_path/runs/
     result = runner.invoke(app, ["simulate", "case2", "--seconds", "0.05", "--json"])
