@@ -11,4 +11,4 @@ noise: true
 seed: 0
 # The printed gains (Section VII); K_pi = 150 I adapts too slowly to settle within the run
 # (docs/NOTES.md); the defaults use K_pi = 1 I.
-gains: {k_pi: 150.0}
+gains: {k_pi: 150.0, reference_law: paper}

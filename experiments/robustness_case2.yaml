@@ -14,7 +14,7 @@ control: interaction
 noise: true
 seeds: [0, 1, 2]
 # the gains of the measured sweep in README / docs/robustness_case2 (the printed ones)
-gains: {k_pi: 150.0}
+gains: {k_pi: 150.0, reference_law: paper}
 impairments:
   default: {delay_steps: 0, loss: 0.0}
 sweep:

@@ -86,9 +86,12 @@ class Gains(_Frozen):
     # k_p e_p + k_d e_v (k1, k2, boundary_layer unused). With k_d = 100, k_p = 1000 both hold
     # 50 ms + loss 0.2 there, every final figure within 0.93-1.05x of the no-delay run (issue
     # 22); linearised, "linear" is stable at every delay on ring4 and mixed4 and to 87 steps on
-    # ring8 (agents/delay_margin.py). The default stays the printed law.
+    # ring8 (agents/delay_margin.py). "linear" is the default: of the three it has the fewest
+    # torque saturations (case 2, ring4, 20 s: 71 with no delay, 232 at 50 ms + 0.2, against
+    # 947 for the printed law with no delay and 2100+ for "damped"), its estimate converges
+    # exactly, and its delay margin can be predicted. `--gains paper` selects the printed law.
     reference_law: ReferenceLaw = Field(
-        "paper",
+        "linear",
         description="layer 0's input: paper (eq. (15) as printed) | damped ((15) + k_d e_v) | "
         "linear (k_p e_p + k_d e_v)",
     )
