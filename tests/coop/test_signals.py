@@ -31,6 +31,27 @@ from coop.run.launcher import process_alive
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, build_scenario
 
 HANG_GUARD = 300.0  # [s] a run that should end and has not by then failed the test
+
+
+# A background job of a non-interactive shell (`pytest &` in a script, perhaps CI) inherits
+# SIGINT ignored, and the commands keep an ignored signal ignored (_signals_stop_the_run), as a
+# shell's background jobs expect. These tests are about what a signal does, so they give
+# SIGINT its default disposition: in this process while they run, in the processes they start.
+@pytest.fixture(autouse=True)
+def _sigint_handled():
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, before)
+
+
+def _sigint_default() -> None:
+    """In the child before exec: SIGINT to its default (its Python then raises
+    KeyboardInterrupt on it)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 ROOT = Path(__file__).resolve().parents[2]
 # The paper's figures of a summary: computed over the steps that ran (the link and timing
 # figures come from the agents' final states and the wall clock, which an interrupt has not).
@@ -142,6 +163,7 @@ def _signal_once_recording(argv: list[str], out: Path, sig: int, children: int):
         stderr=subprocess.PIPE,
         text=True,
         process_group=0,
+        preexec_fn=_sigint_default,
     )
     try:
         t_end = time.monotonic() + HANG_GUARD
