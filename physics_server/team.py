@@ -11,6 +11,16 @@ deadline (hung). The policy `on_agent_loss` decides:
   robot back: when it is alive and has said Ready, the server waits for it again from the next
   step. A robot held for more than `hold_steps` steps ends the run as under "abort".
 
+A waited hold (`hold_wait` > 0 [s], policy "hold", lockstep only) lasts exactly `hold_steps`
+steps whatever the machine, so that a rejoin can be reproduced: the lockstep does not step
+while a held robot has no new process alive and subscribed to its sensing (its rejoiner is
+starting: without the wait the team would run on, as many steps as the start takes), and the
+rejoiner, once ready, is taken back at the hold's end (from_step + hold_steps), not sooner; the
+lockstep waits there for its Ready if it has not come. A wait longer than `hold_wait` ends the
+run as under "abort". The agents must outlast the waits (their --server-timeout longer than
+`hold_wait`): no step comes meanwhile. A lost process that is stopped rather than gone keeps
+its subscription: then only the new token is waited for.
+
 Liveliness is per process: each process declares a token of its own incarnation
 (coop.wire.keys.liveliness_key). The server counts one incarnation per agent, the first it saw
 (the start) or the one it admitted (a rejoin); only that one's token vanishing is a loss. A lost
@@ -24,8 +34,10 @@ in-memory one in tests) and is told of liveliness changes (`on_liveliness`) by t
 
 from __future__ import annotations
 
+import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -36,6 +48,9 @@ from coop.wire.transport import Transport
 from physics_server.node import ServerNode
 
 POLICIES = ("abort", "hold")
+# [steps] the shortest waited hold (hold_wait): its rejoiner says Ready only once its
+# neighbours' estimates of steps after its subscription have reached it
+MIN_WAITED_HOLD = 10
 
 
 class AgentLost(CoopError):
@@ -60,7 +75,10 @@ class _Hold:
 
 class Team:
     """What the server knows of the agent processes: alive (liveliness), faults they
-    reported, Ready messages of rejoining ones, and the holds under the "hold" policy."""
+    reported, Ready messages of rejoining ones, and the holds under the "hold" policy.
+    `hold_wait` [s]: waited holds (module docstring; 0: off); `subscribed(i)`: whether robot
+    i's sensing reaches a subscriber now (the shell's publisher matching; None: not known, only
+    the tokens are waited for)."""
 
     def __init__(
         self,
@@ -69,10 +87,16 @@ class Team:
         run: str,
         on_agent_loss: str = "abort",
         hold_steps: int = 0,
+        hold_wait: float = 0.0,
+        subscribed: Callable[[int], bool] | None = None,
     ):
         self.node = node
         self.on_agent_loss = on_agent_loss
         self.hold_steps = hold_steps
+        self.hold_wait = hold_wait
+        self._subscribed = subscribed
+        self._ready_held: dict[int, str | None] = {}  # waited: held robot -> its Ready's sender
+        self._waiting_since: float | None = None  # waited: when the lockstep began to wait
         self.alive: dict[int, bool] = {}  # whether the incarnation counted for each is alive
         self.incarnation: dict[int, str] = {}  # the process counted for each agent
         self._tokens: dict[int, list[str]] = {}  # alive incarnations per agent, oldest first
@@ -184,10 +208,23 @@ class Team:
 
     def admit_rejoined(self) -> None:
         """A held agent that has said Ready, with the token of a new incarnation alive, counts
-        again from this step (that incarnation from now on)."""
-        for i in self.ready_senders():
+        again from this step (that incarnation from now on). A waited hold (hold_wait) ends
+        only at its end: the Ready is kept until then, with the incarnation it came from."""
+        ready = self.ready_senders()
+        if self.hold_wait:
+            for i in ready & self.node.held:
+                self._ready_held[i] = self._newcomer(i)
+            ready = {
+                i
+                for i, sender in self._ready_held.items()
+                if sender is not None
+                and sender == self._newcomer(i)
+                and self._held_for(i) >= self.hold_steps
+            }
+        for i in ready:
             newcomer = self._newcomer(i)
             if i in self.node.held and newcomer is not None:
+                self._ready_held.pop(i, None)
                 self.incarnation[i] = newcomer
                 self.alive[i] = True
                 self.node.held.discard(i)
@@ -197,6 +234,52 @@ class Team:
                 print(
                     f"server: agent {i} rejoined at step {self.node.k}", file=sys.stderr, flush=True
                 )
+
+    def ready_to_step(self) -> bool:
+        """Before each step's Sensing (policy hold): admit the rejoiners due (admit_rejoined),
+        and whether step k may go: always, unless waited holds (hold_wait) await a rejoiner
+        (module docstring; the agents lost meanwhile are held first); then the shell waits for
+        messages and asks again. AgentLost if the lockstep has waited longer than hold_wait."""
+        self.admit_rejoined()
+        if not self.hold_wait:
+            return True
+        # the losses seen meanwhile too: a robot whose agent died during a wait is held (and
+        # its rejoiner waited for) before a Sensing tells its rejoiner that it counts
+        self.lose_faulted()
+        awaited = self._awaited()
+        if not awaited:
+            self._waiting_since = None
+            return True
+        now = time.monotonic()
+        if self._waiting_since is None:
+            self._waiting_since = now
+        elif now - self._waiting_since > self.hold_wait:
+            hold, why = awaited[0]
+            raise AgentLost(
+                f"{hold.reason}; {why} within the {self.hold_wait:g} s --hold-wait "
+                f"(step {self.node.k})"
+            )
+        return False
+
+    def _awaited(self) -> list[tuple[_Hold, str]]:
+        """The open waited holds whose rejoiner the lockstep must wait for now, and why."""
+        out = []
+        for h in self.holds:
+            if h.to_step is not None:
+                continue
+            i = h.agent
+            if self._held_for(i) >= self.hold_steps:
+                out.append((h, f"no rejoiner of agent {i} ready at the end of its hold"))
+            elif self._newcomer(i) is None or (
+                self._subscribed is not None and not self._subscribed(i)
+            ):
+                out.append((h, f"no new process of agent {i} listening"))
+        return out
+
+    def _held_for(self, agent: int) -> int:
+        """Steps robot `agent` has been held so far (its open hold)."""
+        hold = next(h for h in reversed(self.holds) if h.agent == agent)
+        return self.node.k - hold.from_step
 
     def check_holds(self) -> None:
         """AgentLost if a robot has been held for more than `hold_steps` steps."""
@@ -233,7 +316,9 @@ class Team:
         return True
 
 
-def check_policy(on_agent_loss: str, hold_steps: int, realtime: float) -> None:
+def check_policy(
+    on_agent_loss: str, hold_steps: int, realtime: float, hold_wait: float = 0.0
+) -> None:
     """The server's fault and pacing options, or a ConfigError naming the bad one."""
     if on_agent_loss not in POLICIES:
         raise ConfigError(f"--on-agent-loss '{on_agent_loss}' (valid: {', '.join(POLICIES)})")
@@ -241,3 +326,17 @@ def check_policy(on_agent_loss: str, hold_steps: int, realtime: float) -> None:
         raise ConfigError(f"--hold-steps must be >= 0, got {hold_steps}")
     if not realtime >= 0:
         raise ConfigError(f"--realtime must be >= 0 (0: as fast as lockstep), got {realtime}")
+    if not (hold_wait >= 0 and math.isfinite(hold_wait)):
+        raise ConfigError(f"--hold-wait must be >= 0 [s] (0: off), got {hold_wait}")
+    if hold_wait > 0:
+        if on_agent_loss != "hold":
+            raise ConfigError(
+                "--hold-wait waits for a held robot's rejoiner: it needs --on-agent-loss hold"
+            )
+        if realtime > 0:
+            raise ConfigError("--hold-wait pauses the lockstep: not with --realtime")
+        if hold_steps < MIN_WAITED_HOLD:
+            raise ConfigError(
+                f"--hold-wait needs --hold-steps >= {MIN_WAITED_HOLD} (the held robot is taken "
+                f"back exactly then), got {hold_steps}"
+            )

@@ -7,6 +7,7 @@ Real processes on loopback (slow); each test checks that no child outlives it.
 """
 
 import os
+import select
 import signal
 import subprocess
 
@@ -23,6 +24,21 @@ from coop.run.launcher import (
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions
 
 pytestmark = pytest.mark.slow
+
+# The rejoin tests are deterministic: their agents fail at a known step (--fail-at-step: the
+# step raises, the agent reports it and exits) and are held exactly HOLD steps (a waited hold,
+# physics_server.team, --hold-wait: the lockstep waits while the rejoiner starts, at most
+# HOLD_WAIT, and the agents wait as long for their next step: AGENT_WAIT). Before, an agent
+# SIGKILLed on a progress report was lost a step or more later under load, and held as many
+# steps as its new process took to start: 310 (Intel Xeon, quiet) to 1500 (loaded); the
+# figures at 10 s follow both (lost at step 2300 instead of 2000, held 500: internal force
+# error 0.238 N instead of 0.209 with one loss, observer error 1.22e-2 instead of 1.40e-2
+# with two).
+LOSS_STEP = 2000  # t = 2 s of case 2
+HOLD = 500  # [steps] 0.5 s
+HOLD_WAIT = 60.0  # [s] the server's --hold-wait: a start-up here takes 1-3 s, loaded
+AGENT_WAIT = ["--server-timeout", "120"]  # [s] longer than HOLD_WAIT: no step comes meanwhile
+MARGIN = 1.5  # the thresholds over the figures measured (the docstrings)
 
 
 def _options(seconds: float, **kw) -> ScenarioOptions:
@@ -67,45 +83,91 @@ def test_hold_without_rejoin_aborts_after_the_hold_steps():
     assert not any(process_alive(p) for p in pids.values())
 
 
-def test_a_killed_agent_restarted_with_rejoin_takes_its_robot_back_and_the_team_converges():
-    """Kill agent 3 at t = 2 s of case 2 (K_pi = 1, noise off), restart it with --rejoin: the
-    server holds robot 3's torque meanwhile, the new process re-initialises its estimates from
-    its neighbours, and by t = 10 s the team is converged again. Measured (16 s): the hold
-    lasts ~310 steps; final observer error 5.4e-3 (7.5e-4 without the fault), task 2.0e-3
-    (2.8e-4), force 0.06 N (0.11 N): the rejoined robot restarts its adaptation from its prior
-    and its estimates from its neighbours', so it converges again, more slowly. At 10 s:
-    observer 1.4e-2.
+def test_a_waited_hold_whose_rejoiner_never_comes_ends_the_run_without_a_step_more():
+    """--hold-wait 2 and agent 3 killed, no rejoiner: the lockstep does not step while it waits
+    for a new process of agent 3 (the summary's steps end at the step after the loss), and
+    after 2 s (shorter than the agents' 5 s --server-timeout) the run ends naming the agent,
+    its loss and the wait."""
+    pids: dict[int, int] = {}
 
-    The numpy step, on purpose: the hold lasts as many steps as the lockstep makes while the
-    new process starts, and the thresholds are for a hold of ~310 steps. With the compiled step
-    (faster steps, and numba's import and cached kernels in the start-up) the hold measured
-    700-1500 steps under load, and the team had not recovered as far (once: 1196 held steps,
-    observer 5.0e-2 at 16 s; once ~1000 steps, 3.2e-2 at 10 s): a longer hold is a bigger
-    fault, not a different mechanism. Bounding the hold in steps (a faster agent start, or the
-    server pacing while it holds) is open."""
+    def kill_agent_3(k: int, _n: int) -> None:
+        if k >= 400 and process_alive(pids[3]):
+            os.kill(pids[3], signal.SIGKILL)
+
+    with pytest.raises(RunFailed) as info:
+        run_distributed(
+            _options(3.0),
+            on_started=pids.update,
+            progress=kill_agent_3,
+            server_args=["--on-agent-loss", "hold", "--hold-steps", "300", "--hold-wait", "2"],
+        )
+    summary = info.value.summary
+    (hold,) = summary["agent_holds"]
+    k = hold["from_step"]
+    assert hold["agent"] == 3 and hold["to_step"] is None and k >= 400
+    assert str(info.value) == (
+        f"agent 3 died at step {k} (its liveliness token vanished); no new process of agent 3 "
+        f"listening within the 2 s --hold-wait (step {k + 1})"
+    )
+    assert summary["steps"] == k + 1  # the held step itself, then none
+    assert not any(process_alive(p) for p in pids.values())
+
+
+def test_a_failed_agent_restarted_with_rejoin_takes_its_robot_back_and_the_team_converges():
+    """Agent 3 of case 2 (K_pi = 1, noise off) fails at step 2000 (t = 2 s) and is restarted
+    with --rejoin once its process has ended: the server holds robot 3's torque for exactly
+    HOLD = 500 steps (the lockstep waits while the new process starts, then takes it back at
+    the hold's end), the new process re-initialises its estimates from its neighbours, and by
+    t = 10 s the team is converged again (its adaptation restarts from its prior, so it
+    converges again, more slowly).
+
+    Measured at 10 s (6dfb9c3: layer 0's linear law) on a 2-core AMD EPYC VM, 6 runs (3 at
+    load average 6-10 from other work, 3 with two `coop simulate case2` beside: 8-11), each
+    held 2000-2500: observer error 1.0421e-2, task 3.815e-3, internal force 0.2094 N, the same
+    to the last digit in every run (deterministic: the loss step and the hold are).
+    Thresholds: MARGIN = 1.5 times those, for other CPUs and library versions (1.56e-2,
+    5.7e-3, 0.31 N; the task's is above the 5e-3 of the timed hold of ~310 steps and the
+    printed law: this hold is 500 steps). The numpy step: its process starts faster (the
+    lockstep waits for it)."""
     opts = _options(10.0, gains=Gains(k_pi=1.0), noise=NoiseConfig(enabled=False), backend="numpy")
     port = free_port_block(5, start=7900)
     run = f"rejoin{os.getpid()}"
     pids: dict[int, int] = {}
     restarted: dict[int, subprocess.Popen] = {}
 
-    def kill_and_restart(k: int, _n: int) -> None:
-        if k >= 2000 and not restarted:
-            os.kill(pids[3], signal.SIGKILL)
-            restarted[3] = _rejoiner(opts, 3, run, port)
+    def restart_agent_3(k: int, _n: int) -> None:
+        if k >= LOSS_STEP and not restarted:
+            _wait_exited(pids[3])  # lost: no Sensing left for it that counts robot 3
+            restarted[3] = _rejoiner(opts, 3, run, port, *AGENT_WAIT)
 
-    summary = _run_holding(
-        opts, restarted, port=port, run=run, on_started=pids.update, progress=kill_and_restart
+    summary = _run_waited_hold(
+        opts, restarted, (3,), port=port, run=run, on_started=pids.update, progress=restart_agent_3
     )
     assert restarted[3].returncode == 0  # it finished with the team
     (hold,) = summary["agent_holds"]
-    assert hold["agent"] == 3 and 2000 <= hold["from_step"] < hold["to_step"] < 10000
+    assert hold["reason"].startswith(f"agent 3 failed at step {LOSS_STEP}: RuntimeError"), hold
+    assert (hold["agent"], hold["from_step"], hold["to_step"]) == (3, LOSS_STEP, LOSS_STEP + HOLD)
     assert summary["steps"] == 10000 and summary["state_hash"] is not None
-    assert summary["torque_reused"] == hold["to_step"] - hold["from_step"]
-    assert summary["observer_error_final"] < 3e-2
-    assert summary["task_error_final"] < 5e-3
-    assert summary["internal_force_error_final"] < 1.0
+    assert summary["torque_reused"] == HOLD
+    _print_figures(summary)
+    assert summary["observer_error_final"] < MARGIN * 1.0421e-2
+    assert summary["task_error_final"] < MARGIN * 3.815e-3
+    assert summary["internal_force_error_final"] < MARGIN * 0.2094  # [N]
     assert not any(process_alive(p) for p in pids.values())
+
+
+def _wait_exited(pid: int, timeout: float = 20.0) -> None:
+    """Block until process `pid` (the launcher's child, not this process's) has exited: its
+    pidfd turns readable then (zombie or reaped)."""
+    try:
+        fd = os.pidfd_open(pid)
+    except ProcessLookupError:
+        return
+    try:
+        readable, _, _ = select.select([fd], [], [], timeout)
+    finally:
+        os.close(fd)
+    assert readable, f"process {pid} had not exited after {timeout:g} s"
 
 
 def _rejoiner(opts, agent_id: int, run: str, port: int, *endpoints: str) -> subprocess.Popen:
@@ -115,6 +177,45 @@ def _rejoiner(opts, agent_id: int, run: str, port: int, *endpoints: str) -> subp
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
+
+
+def _run_waited_hold(
+    opts, rejoiners: dict[int, subprocess.Popen], failing: tuple[int, ...], **kw
+) -> dict:
+    """run_distributed(opts, **kw) under the hold policy, each hold waited and HOLD steps
+    long, every agent waiting as long as the server may (AGENT_WAIT), the agents `failing`
+    failing at LOSS_STEP; the rejoiners the test's callbacks started meanwhile (`rejoiners`)
+    are waited for, however the run ends."""
+    fail = ["--fail-at-step", str(LOSS_STEP)]
+    try:
+        return run_distributed(
+            opts,
+            server_args=[
+                "--on-agent-loss",
+                "hold",
+                "--hold-steps",
+                str(HOLD),
+                "--hold-wait",
+                str(HOLD_WAIT),
+            ],
+            agent_args={i: AGENT_WAIT + (fail if i in failing else []) for i in (1, 2, 3, 4)},
+            **kw,
+        )
+    finally:
+        for proc in rejoiners.values():
+            proc.wait(timeout=20)
+
+
+def _print_figures(summary: dict) -> None:
+    """The figures the thresholds are set from (pytest -s shows them)."""
+    holds = {h["agent"]: (h["from_step"], h["to_step"]) for h in summary["agent_holds"]}
+    figures = (
+        "observer_error_final",
+        "task_error_final",
+        "internal_force_error_final",
+        "torque_reused",
+    )
+    print("holds", holds, {k: summary[k] for k in figures})
 
 
 def _run_holding(opts, rejoiners: dict[int, subprocess.Popen], **kw) -> dict:
@@ -129,44 +230,46 @@ def _run_holding(opts, rejoiners: dict[int, subprocess.Popen], **kw) -> dict:
             proc.wait(timeout=20)
 
 
-def test_two_neighbouring_agents_killed_at_once_both_rejoin_and_the_team_converges():
-    """Agents 1 (the leader) and 2, neighbours, SIGKILLed at the same observed step (t >= 2 s)
-    and both restarted with --rejoin: each is told by the server's Sensing that the other is
-    held, so neither waits for the other's estimate (agents.node: the absent neighbour's edge
-    adds nothing until its first estimate); both take their robots back and the team
-    converges with the one-loss test's thresholds (same options, numpy step: its docstring)."""
+def test_two_neighbouring_agents_failing_at_once_both_rejoin_and_the_team_converges():
+    """Agents 1 (the leader) and 2, neighbours, fail at the same step (2000) and are both
+    restarted with --rejoin: each is told by the server's Sensing that the other is held, so
+    neither waits for the other's estimate (agents.node: the absent neighbour's edge adds
+    nothing until its first estimate); both robots are held exactly HOLD = 500 steps and taken
+    back at the same step (2500: each rejoiner may have the other's first estimate before it
+    joins), and the team converges (same options as the one-loss test).
+
+    Measured at 10 s, 6 runs as the one-loss test's: observer error 1.3966e-2, task 5.117e-3,
+    internal force 0.4699 N in every run. Thresholds: MARGIN = 1.5 times those (2.09e-2,
+    7.7e-3, 0.70 N; the task's is above the 5e-3 of the timed holds, 560 / 575 steps with the
+    printed law, that it missed under load with 7.8e-3). Without agents.node's fix for
+    two robots taken back at the same step (their links' placeholder) one of the rejoiners
+    failed in 1 run of 2: "ValueError: step 2500: no message to hold"."""
     opts = _options(10.0, gains=Gains(k_pi=1.0), noise=NoiseConfig(enabled=False), backend="numpy")
     port = free_port_block(5, start=7900)
     run = f"rejoin2x{os.getpid()}"
     pids: dict[int, int] = {}
     restarted: dict[int, subprocess.Popen] = {}
 
-    def kill_two_and_restart(k: int, _n: int) -> None:
-        if k >= 2000 and not restarted:
-            os.kill(pids[1], signal.SIGKILL)
-            os.kill(pids[2], signal.SIGKILL)
-            restarted.update({i: _rejoiner(opts, i, run, port) for i in (1, 2)})
+    def restart_both(k: int, _n: int) -> None:
+        if k >= LOSS_STEP and not restarted:
+            for i in (1, 2):
+                _wait_exited(pids[i])
+            restarted.update({i: _rejoiner(opts, i, run, port, *AGENT_WAIT) for i in (1, 2)})
 
-    summary = _run_holding(
-        opts, restarted, port=port, run=run, on_started=pids.update, progress=kill_two_and_restart
+    summary = _run_waited_hold(
+        opts, restarted, (1, 2), port=port, run=run, on_started=pids.update, progress=restart_both
     )
     assert [p.returncode for p in restarted.values()] == [0, 0]  # both finished with the team
     holds = {h["agent"]: h for h in summary["agent_holds"]}
     assert sorted(holds) == [1, 2] and len(summary["agent_holds"]) == 2
     for h in holds.values():
-        assert 2000 <= h["from_step"] < h["to_step"] < 10000, h
+        assert (h["from_step"], h["to_step"]) == (LOSS_STEP, LOSS_STEP + HOLD), h
     assert summary["steps"] == 10000 and summary["state_hash"] is not None
-    held = sum(h["to_step"] - h["from_step"] for h in holds.values())
-    # a robot's Command of its first held step may have come before its death was seen: used
-    assert held - 2 <= summary["torque_reused"] <= held
-    print(
-        {h["agent"]: (h["from_step"], h["to_step"]) for h in holds.values()},
-        {k: summary[k] for k in ("observer_error_final", "task_error_final")},
-        summary["internal_force_error_final"],
-    )
-    assert summary["observer_error_final"] < 3e-2
-    assert summary["task_error_final"] < 5e-3
-    assert summary["internal_force_error_final"] < 1.0
+    assert summary["torque_reused"] == 2 * HOLD
+    _print_figures(summary)
+    assert summary["observer_error_final"] < MARGIN * 1.3966e-2
+    assert summary["task_error_final"] < MARGIN * 5.117e-3
+    assert summary["internal_force_error_final"] < MARGIN * 0.4699  # [N]
     assert not any(process_alive(p) for p in pids.values())
 
 
