@@ -225,6 +225,15 @@ HoldStepsOpt = Annotated[
         help="policy hold: steps a lost robot's torque is held before the run aborts",
     ),
 ]
+HoldWaitOpt = Annotated[
+    float,
+    typer.Option(
+        "--hold-wait",
+        help="policy hold: hold a lost robot exactly --hold-steps steps, the lockstep waiting "
+        "up to this long [s] for its rejoiner (while it starts, and for its Ready at the hold's "
+        "end); the agents' --server-timeout must be longer (0: off)",
+    ),
+]
 RealtimeOpt = Annotated[
     float,
     typer.Option(
@@ -420,6 +429,7 @@ def server(
     on_agent_loss: AgentLossOpt = "abort",
     hold_steps: HoldStepsOpt = 1000,
     realtime: RealtimeOpt = 0.0,
+    hold_wait: HoldWaitOpt = 0.0,
     as_json: JsonOpt = False,
     jsonl: Annotated[bool, typer.Option("--jsonl", hidden=True)] = False,
     options_json: OptionsJsonOpt = None,
@@ -466,6 +476,7 @@ def server(
         on_agent_loss=on_agent_loss,
         hold_steps=hold_steps,
         realtime=realtime,
+        hold_wait=hold_wait,
         as_json=as_json,
         jsonl=jsonl,
         record=record,

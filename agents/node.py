@@ -133,8 +133,9 @@ class AgentNode:
         self._absent = {int(j) for j in sensing.held} | {int(j) for j in sensing.silent}
         if not self._can_join():
             return False
-        for link in self.links.values():
-            if not link.received():
+        for j, link in self.links.items():
+            # absent at k: its Estimate(k) may be in already (a neighbour rejoining at k too)
+            if j in self._absent or not link.received():
                 link.offer(sensing.step - 1, _ABSENT)
             link.join()
         return True

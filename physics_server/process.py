@@ -61,13 +61,14 @@ def run_server(
     hold_steps: int = 1000,
     realtime: float = 0.0,
     stop: Stop | None = None,
+    hold_wait: float = 0.0,
 ) -> ServerResult:
     """Run the scenario's physics in lockstep with its agent processes; never raises for an
     agent fault or an interruption (`stop`, module docstring): the result carries the error
     and everything recorded up to it. `recorder` (a coop.results.record.StepRecorder) gets
     every step."""
     stop = stop or _never
-    check_policy(on_agent_loss, hold_steps, realtime)
+    check_policy(on_agent_loss, hold_steps, realtime, hold_wait)
     transport = ZenohTransport(settings)
     node = None
     try:
@@ -75,7 +76,15 @@ def run_server(
         node.recorder = recorder
         ids = node.ids
         finals = {i: transport.subscribe(keys.final_key(run, i)) for i in ids}
-        team = Team(transport, node, run, on_agent_loss, hold_steps)
+        team = Team(
+            transport,
+            node,
+            run,
+            on_agent_loss,
+            hold_steps,
+            hold_wait,
+            subscribed=lambda i: transport.matched(keys.sensing_key(run, i)),
+        )
         transport.watch_liveliness(keys.liveliness_key(run, "*"), team.on_liveliness)
         transport.declare_alive(keys.liveliness_key(run, SERVER_ID, keys.new_incarnation()))
         for i in ids:
@@ -94,7 +103,9 @@ def run_server(
             while node.k < steps:
                 _check_stop(stop, node.k)
                 if on_agent_loss == "hold":
-                    team.admit_rejoined()
+                    while not team.ready_to_step():  # a waited hold awaits its rejoiner
+                        _check_stop(stop, node.k)
+                        transport.wait(WAIT_SLICE)
                 node.publish_sensing()
                 ended_late = _await_commands(transport, node, team, pacer, deadline, stop)
                 if len(team.holds) > holds_seen:  # new losses: all of them, with the router?

@@ -463,6 +463,7 @@ def server(
     on_agent_loss: str,
     hold_steps: int,
     realtime: float,
+    hold_wait: float = 0.0,
     as_json: bool,
     jsonl: bool,
     record: bool,
@@ -517,6 +518,7 @@ def server(
                     on_agent_loss=on_agent_loss,
                     hold_steps=hold_steps,
                     realtime=realtime,
+                    hold_wait=hold_wait,
                     stop=stop,
                 )
         except CoopError as exc:
