@@ -895,11 +895,6 @@ def replay(run_dir: Path, *, as_json: bool, tolerance: float | None = None) -> i
     return 0 if result.match else 1
 
 
-def _clip_line(text: str, limit: int = 120) -> str:
-    text = " ".join(str(text).split())
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
 def _replay_lines(result: Any, recorded: Any) -> list[str]:
     """What `coop replay` prints of a ReplayResult (coop.run.replay)."""
     dev = result.deviation
@@ -932,7 +927,7 @@ def _replay_lines(result: Any, recorded: Any) -> list[str]:
         why = (recorded.summary or {}).get("error") or "no summary: the run was killed"
         lines.append(
             f"a partial record: {recorded.n} of the run's {recorded.options.steps} steps "
-            f"({_clip_line(why)}); replayed those steps"
+            f"({console.clip(why, 120)}); replayed those steps"
         )
     if result.recorded_hash is not None or result.replayed_hash is not None:
         lines.append(

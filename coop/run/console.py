@@ -25,6 +25,13 @@ _UNTABLED = (
 )
 
 
+def clip(text: str, limit: int = 200) -> str:
+    """`text` on one line (runs of whitespace as one space), cut to `limit` characters with
+    '...'."""
+    text = " ".join(str(text).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def echo(text: str = "", err: bool = False) -> None:
     """One line on stdout (stderr with `err`), flushed."""
     print(text, file=sys.stderr if err else sys.stdout, flush=True)

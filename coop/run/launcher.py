@@ -66,6 +66,7 @@ from typing import Any
 
 from agents import compiled
 from coop.core.errors import ConfigError, CoopError, Interrupted, signal_of
+from coop.run.console import clip
 from coop.scenario.scenarios import ScenarioOptions
 from coop.scenario.topology import Topology, load_topology
 from coop.wire.ports import (
@@ -350,7 +351,7 @@ def _router(
                 how = f"exited ({_how(code)})" if code is not None else "did not listen"
                 last = _tail(log, 1)
                 raise RunFailed(
-                    f"{name} {how} on {endpoint}" + (f": {_clip(last)}" if last else ""),
+                    f"{name} {how} on {endpoint}" + (f": {clip(last)}" if last else ""),
                     None,
                     _logs([child]),
                 )
@@ -580,7 +581,7 @@ class _Watch:
                 last = _tail(agent.log, 1)
                 raise RunFailed(
                     f"{agent.name} exited ({_how(code)}) before the run started"
-                    + (f": {_clip(last)}" if last else ""),
+                    + (f": {clip(last)}" if last else ""),
                     None,
                     _logs(self.children),
                 )
@@ -632,7 +633,7 @@ class _Watch:
         how = "closed its output" if code is None else _how(code)
         last = _tail(self.server.log, 1)
         return f"the physics server died ({how}) {self._at()}" + (
-            f": {_clip(last)}" if last and code is not None and code >= 0 else ""
+            f": {clip(last)}" if last and code is not None and code >= 0 else ""
         )
 
     def _at(self) -> str:
@@ -657,11 +658,6 @@ def _how(code: int) -> str:
         except ValueError:
             return f"killed by signal {-code}"
     return f"exit code {code}"
-
-
-def _clip(text: str, limit: int = 200) -> str:
-    text = " ".join(text.split())
-    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _process_state(pid: int) -> str | None:

@@ -73,33 +73,15 @@ class ReplayResult:
         return f"recorded steps within {self.deviation.tolerance:.0e}"
 
 
-def first_difference(
-    recorded: dict[str, np.ndarray], replayed: dict[str, np.ndarray]
-) -> tuple[int, int, str | None]:
-    """(steps compared, first differing step or -1, its field) over the common steps; values
-    compare bit for bit (NaN equals NaN)."""
-    n = min(recorded["k"].shape[0], replayed["k"].shape[0])
-    first, where = -1, None
-    if n == 0:
-        return 0, first, where
-    for name, a in recorded.items():
-        b = replayed.get(name)
-        if b is None or b.shape[1:] != a.shape[1:]:
-            return n, 0, name
-        diff = a[:n].reshape(n, -1).view(np.uint8) != b[:n].reshape(n, -1).view(np.uint8)
-        rows = np.flatnonzero(diff.any(axis=1))
-        if rows.size and (first < 0 or rows[0] < first):
-            first, where = int(rows[0]), name
-    return n, first, where
-
-
 @dataclass(frozen=True)
 class Deviation:
     """How far two records are apart over their common steps, each field's difference taken
     relative to that field's largest magnitude in the first record (absolute where it is all
     zero): `largest` the largest of those over every field and step, at step index `at` of
     `field`; `first_beyond` the first step index whose deviation exceeds `tolerance` (-1: none)
-    and its field; `bitwise`: every value equal bit for bit (NaN equals NaN)."""
+    and its field; `bitwise`: every value equal bit for bit (NaN equals NaN), else
+    `first_differ` the first step index where any bit differs and `first_differ_field` its field
+    (-1, None when bitwise)."""
 
     steps: int
     largest: float
@@ -109,6 +91,8 @@ class Deviation:
     first_beyond: int
     first_beyond_field: str | None
     bitwise: bool
+    first_differ: int = -1
+    first_differ_field: str | None = None
 
     @property
     def within(self) -> bool:
@@ -123,17 +107,20 @@ def deviation(
     n = min(next(iter(recorded.values())).shape[0], next(iter(replayed.values())).shape[0])
     largest, at, where = 0.0, 0, None
     first, first_field = -1, None
-    bitwise = True
+    differ, differ_field = -1, None
     for name, a in recorded.items():
         b = replayed.get(name)
         if b is None or b.shape[1:] != a.shape[1:]:
-            return Deviation(n, math.inf, 0, name, tolerance, 0, name, False)
+            return Deviation(n, math.inf, 0, name, tolerance, 0, name, False, 0, name)
+        bits = a[:n].reshape(n, -1).view(np.uint8) != b[:n].reshape(n, -1).view(np.uint8)
+        rows = np.flatnonzero(bits.any(axis=1))
+        if not rows.size:
+            continue
+        if differ < 0 or rows[0] < differ:
+            differ, differ_field = int(rows[0]), name
         x = a[:n].reshape(n, -1).astype(np.float64)
         y = b[:n].reshape(n, -1).astype(np.float64)
         same = (x == y) | (np.isnan(x) & np.isnan(y))
-        if same.all():
-            continue
-        bitwise = False
         with np.errstate(invalid="ignore"):
             finite = np.abs(x[np.isfinite(x)])
             scale = float(finite.max()) if finite.size else 0.0
@@ -145,7 +132,10 @@ def deviation(
         beyond = np.flatnonzero(d > tolerance)
         if beyond.size and (first < 0 or beyond[0] < first):
             first, first_field = int(beyond[0]), name
-    return Deviation(n, largest, at, where, tolerance, first, first_field, bitwise)
+    bitwise = differ < 0
+    return Deviation(
+        n, largest, at, where, tolerance, first, first_field, bitwise, differ, differ_field
+    )
 
 
 def replay_run(
@@ -171,7 +161,8 @@ def replay_run(
                 steps=run.n if partial else None,
             ).summary
         replayed = read_record(Path(tmp) / RECORD_FILE).arrays
-    n, step, field = first_difference(run.arrays, replayed)
+    dev = deviation(run.arrays, replayed, tolerance)
+    n, step, field = dev.steps, dev.first_differ, dev.first_differ_field
     now = package_versions()
     before = (run.versions or {}).get("versions", {})
     changes = {k: (before.get(k), now.get(k)) for k in now if before and before.get(k) != now[k]}
@@ -186,7 +177,7 @@ def replay_run(
         version_changes=changes,
         recorded_on=Platform.from_json((run.versions or {}).get("platform")),
         replayed_on=machine.current(),
-        deviation=deviation(run.arrays, replayed, tolerance),
+        deviation=dev,
         recorded_steps=run.n,
     )
     assert result.deviation is not None
