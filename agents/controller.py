@@ -48,6 +48,7 @@ from agents.linalg import right_pinv, right_pinv_dot
 from agents.model import add_offset_frame, build_model, tool_frame_id
 from agents.nullspace import joint_limits, null_space_velocity_from_limits
 from agents.observer import observer_rate_from_sum
+from agents.prediction import predicted_reference, predicted_state
 from agents.reference import (
     ReferenceState,
     reference_input_from_sums,
@@ -235,6 +236,7 @@ class Agent:
         q_dot: np.ndarray,
         wrench_tool: np.ndarray,
         neighbours: Sequence[EstimateOut],
+        ages: Sequence[int] | None = None,
     ) -> tuple[np.ndarray, EstimateOut, Telemetry]:
         """One control period.
 
@@ -246,12 +248,16 @@ class Agent:
                 the tool point [N, N m].
             neighbours: the neighbours' estimates published at step k-1, in `cfg.neighbours`
                 order.
+            ages: each neighbour's estimate's extra age [steps]: k - 1 - the step it was sent
+                at (0 when it is current; a late or lost message leaves an older one in use).
+                Used by the receiver-side prediction (gains.prediction_horizon > 0) only; None:
+                every estimate current.
 
         Returns:
             (tau, estimate for step k+1, telemetry).
         """
         if self.backend == "numba":
-            return self._compiled.step(k, q, q_dot, wrench_tool, neighbours)
+            return self._compiled.step(k, q, q_dot, wrench_tool, neighbours, ages)
         cfg, g = self.cfg, self.cfg.gains
         dt = cfg.dt
         ref = self.ref
@@ -263,7 +269,7 @@ class Agent:
 
         # Layer 0: the task reference.
         n_neighbours = len(neighbours)
-        x_hat_sum, zeta_hat_sum, zeta_hat_dot_sum = self._neighbour_sums(neighbours)
+        x_hat_sum, zeta_hat_sum, zeta_hat_dot_sum = self._neighbour_sums(neighbours, ages)
         leader_ref = None
         if cfg.reference is not None:
             leader_ref = zeta_reference(*cfg.reference(k * dt), g.k_sigma)
@@ -473,12 +479,20 @@ class Agent:
         self.tau_prev = None
 
     def _neighbour_sums(
-        self, neighbours: Sequence[EstimateOut]
+        self, neighbours: Sequence[EstimateOut], ages: Sequence[int] | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """sum_j x_hat^j, sum_j zeta_hat_j and sum_j zeta_hat_dot_j over the neighbours (zeros
-        without neighbours): all that layers 0 and 1 need of them (a_ij = 1), as new arrays."""
+        without neighbours): all that layers 0 and 1 need of them (a_ij = 1), as new arrays.
+        With gains.prediction_horizon > 0 and `ages`, each neighbour's estimate is first
+        predicted by its age (predicted_estimate)."""
         if not neighbours:
             return self._no_neighbours
+        horizon = self.cfg.gains.prediction_horizon
+        if horizon > 0 and ages is not None:
+            neighbours = [
+                self._predicted(e, a * self.cfg.dt) if 0 < a <= horizon else e
+                for e, a in zip(neighbours, ages, strict=True)
+            ]
         if len(neighbours) == 1:  # copies: new, writable arrays (the compiled step needs them)
             (e,) = neighbours
             return e.x_hat.copy(), e.zeta_hat.copy(), e.zeta_hat_dot.copy()
@@ -489,6 +503,15 @@ class Agent:
             zeta_hat_sum = zeta_hat_sum + e.zeta_hat
             zeta_hat_dot_sum = zeta_hat_dot_sum + e.zeta_hat_dot
         return x_hat_sum, zeta_hat_sum, zeta_hat_dot_sum
+
+    def _predicted(self, e: EstimateOut, h: float) -> EstimateOut:
+        """A neighbour's estimate extrapolated over h [s] (agents/prediction.py)."""
+        x_hat = predicted_state(
+            e.x_hat, e.zeta_hat, h, self.J_sigma, self.J_sigma_pinv, self.cfg.gains.k_sigma
+        )
+        return EstimateOut(
+            x_hat, predicted_reference(e.zeta_hat, e.zeta_hat_dot, h), e.zeta_hat_dot
+        )
 
     def _tool_position(self, ee: EndEffectorState) -> np.ndarray:
         """World position of the tool point, from the controlled frame's pose [m]."""
@@ -627,6 +650,7 @@ class _CompiledStep:
         q_dot: np.ndarray,
         wrench_tool: np.ndarray,
         neighbours: Sequence[EstimateOut],
+        ages: Sequence[int] | None = None,
     ) -> tuple[np.ndarray, EstimateOut, Telemetry]:
         agent = self.agent
         # The kernels are compiled for writable arrays only (agents.compiled.kernels): copies of
@@ -646,7 +670,7 @@ class _CompiledStep:
         J_geo = _frame_jacobian(model, data, frame, _WORLD_ALIGNED)
         J_geo_dot = _frame_jacobian_dot(model, data, frame, _WORLD_ALIGNED)
 
-        x_hat_sum, zeta_hat_sum, zeta_hat_dot_sum = agent._neighbour_sums(neighbours)
+        x_hat_sum, zeta_hat_sum, zeta_hat_dot_sum = agent._neighbour_sums(neighbours, ages)
         zeta_ref = self._zeros_2m
         if self._reference is not None:
             zeta_ref = self._piecewise_zeta(k * self._dt, self._k_sigma, *self._reference)

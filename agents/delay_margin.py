@@ -79,10 +79,20 @@ class RobotLoop:
     h: FloatArray
     state: tuple[str, ...]
     law: str  # the linear law analysed, in words
+    horizon: int = 0  # [steps] the receiver-side prediction's horizon (0: none)
 
     @property
     def n(self) -> int:
         return int(self.F.shape[0])
+
+    def neighbour_h(self, d: int) -> FloatArray:
+        """h of a neighbour's term at delay d [steps]. Within the prediction's horizon
+        (0 < d <= horizon) its state d steps old is predicted by the free loop, x_j(k) ~
+        F^d x_j(k - d) (agents/prediction.py), and enters as h . F^d x_j(k - d): h_d = (F^d)^T h.
+        Beyond it the state is used as received: h."""
+        if not 0 < d <= self.horizon:
+            return self.h
+        return np.linalg.matrix_power(self.F, d).T.dot(self.h)
 
 
 @dataclass(frozen=True)
@@ -151,7 +161,13 @@ def robot_loop(gains: Gains, dt: float) -> RobotLoop | None:
             g=np.array([0.0, dt]),
             h=np.array([gains.k_p, gains.k_d]),
             state=("zeta_hat", "zeta_hat_dot"),
-            law=f"k_p e_p + k_d e_v, k_p = {gains.k_p:g}, k_d = {gains.k_d:g}",
+            law=f"k_p e_p + k_d e_v, k_p = {gains.k_p:g}, k_d = {gains.k_d:g}"
+            + (
+                f", neighbours predicted up to {gains.prediction_horizon} steps"
+                if gains.prediction_horizon
+                else ""
+            ),
+            horizon=gains.prediction_horizon,
         )
     if gains.reference_law == "damped":
         return RobotLoop(
@@ -175,7 +191,7 @@ def transition_matrix(
     size = N * n
     T = np.zeros((size * (d + 1), size * (d + 1)))
     T[:size, :size] = np.kron(np.eye(N), loop.F) - np.kron(D, gain)
-    T[:size, size * d : size * (d + 1)] += np.kron(A, gain)
+    T[:size, size * d : size * (d + 1)] += np.kron(A, np.outer(loop.g, loop.neighbour_h(d)))
     T[size:, :-size] = np.eye(size * d)
     return T
 
@@ -214,10 +230,12 @@ def _root_counts(D: FloatArray, A: FloatArray, loop: RobotLoop) -> Iterator[int]
     p, c = _loop_polynomials(loop)
     inside_alone = _roots_inside(p, c, np.diag(D))
     theta = np.linspace(0.0, math.pi, MIN_SAMPLES)
-    nu = _g_eigenvalues(p, c, D, A, np.exp(1j * theta))
+    mu = _coupling_eigenvalues(p, c, D, A, np.exp(1j * theta))
     d = 0
     while True:
+        c_d = _neighbour_numerator(loop, p, d)
         while True:
+            nu = np.polyval(c_d, np.exp(1j * theta))[:, None] * mu
             factor = np.prod(1.0 - np.exp(-1j * d * theta)[:, None] * nu, axis=1)
             step = np.angle(factor[1:] * np.conj(factor[:-1]))
             coarse = np.flatnonzero(np.abs(step) > MAX_PHASE_STEP)
@@ -230,7 +248,9 @@ def _root_counts(D: FloatArray, A: FloatArray, loop: RobotLoop) -> Iterator[int]
                 )
             middle = 0.5 * (theta[coarse] + theta[coarse + 1])
             theta = np.insert(theta, coarse + 1, middle)
-            nu = np.insert(nu, coarse + 1, _g_eigenvalues(p, c, D, A, np.exp(1j * middle)), axis=0)
+            mu = np.insert(
+                mu, coarse + 1, _coupling_eigenvalues(p, c, D, A, np.exp(1j * middle)), axis=0
+            )
         turns = step.sum() / math.pi  # [0, pi] and its mirror image: twice the half turn
         if abs(turns - round(turns)) > WINDING_TOLERANCE:
             raise ArithmeticError(f"delay {d}: winding {turns} turns is not an integer")
@@ -287,10 +307,11 @@ def reference_delay_margin(
     counts = _root_counts(D, A, loop)
     stable_at_zero = next(counts) == 0
     margin = -1
-    if stable_at_zero and crossing is None:  # stable at every delay (module docstring)
-        margin = bound
-    elif stable_at_zero:
-        margin = next((d - 1 for d in range(1, bound + 1) if next(counts) > 0), bound)
+    if stable_at_zero:
+        # Without a crossing of G no delay beyond the prediction's horizon is unstable (module
+        # docstring): the delays up to it are counted, the others need not be.
+        last = bound if crossing is not None else min(loop.horizon, bound)
+        margin = next((d - 1 for d in range(1, last + 1) if next(counts) > 0), bound)
     delays = (
         _curve_delays(margin, bound, laplacian.shape[0] * loop.n)
         if curve is None
@@ -305,11 +326,29 @@ def reference_delay_margin(
         dt=dt,
         crossing_delay=None if crossing is None else crossing[0],
         crossing_frequency=None if crossing is None else crossing[1] / dt,
-        delay_independent=stable_at_zero and crossing is None,
+        delay_independent=stable_at_zero and crossing is None and margin == bound,
         delays=delays,
         radius=radius,
         note=DAMPED_NOTE if gains.reference_law == "damped" else "",
     )
+
+
+def prediction_horizon_limit(
+    laplacian: FloatArray,
+    leaders: Sequence[bool] | NDArray[np.bool_],
+    gains: Gains,
+    dt: float,
+    bound: int = DELAY_BOUND,
+) -> int | None:
+    """The largest Gains.prediction_horizon [steps] the graph allows: the largest d such that
+    layer 0 with every neighbour predicted (agents/prediction.py) is stable at every constant
+    delay 0..d (bound when none up to it is unstable; -1 when unstable without delay), for the
+    gains' k_p and k_d. Within it the prediction keeps the margin of the loop without one
+    (reference_delay_margin). None for the laws without a linearisation."""
+    predicted = gains.model_copy(update={"prediction_horizon": bound})
+    if robot_loop(predicted, dt) is None:
+        return None
+    return reference_delay_margin(laplacian, leaders, predicted, dt, bound, curve=()).margin
 
 
 PAPER_NOTE = (
@@ -358,13 +397,29 @@ def _roots_inside(p: FloatArray, c: FloatArray, pinning: FloatArray) -> int:
     return inside
 
 
+def _neighbour_numerator(loop: RobotLoop, p: FloatArray, d: int) -> FloatArray:
+    """c_d: h_d^T adj(lambda I - F) g of a neighbour's term at delay d (RobotLoop.neighbour_h),
+    from the determinant lemma det(lambda I - F + g h_d^T) = p + c_d; c_0 = c without a
+    prediction."""
+    return np.asarray(np.poly(loop.F - np.outer(loop.g, loop.neighbour_h(d))), dtype=float) - p
+
+
+def _coupling_eigenvalues(
+    p: FloatArray, c: FloatArray, D: FloatArray, A: FloatArray, z: ComplexArray
+) -> ComplexArray:
+    """(len(z), N) the eigenvalues of M(z)^-1 A, M = p(z) I + c(z) D: G(z) = c_d(z) M(z)^-1 A at
+    delay d (the neighbours' numerator c_d is a scalar common to every robot)."""
+    pz, cz = np.polyval(p, z), np.polyval(c, z)
+    weight = 1.0 / (pz[:, None] + cz[:, None] * np.diag(D)[None, :])
+    return np.linalg.eigvals(weight[:, :, None] * A[None, :, :])
+
+
 def _g_eigenvalues(
     p: FloatArray, c: FloatArray, D: FloatArray, A: FloatArray, z: ComplexArray
 ) -> ComplexArray:
-    """(len(z), N) the eigenvalues of G(z) = c(z) M(z)^-1 A, M = p(z) I + c(z) D."""
-    pz, cz = np.polyval(p, z), np.polyval(c, z)
-    weight = cz[:, None] / (pz[:, None] + cz[:, None] * np.diag(D)[None, :])
-    return np.linalg.eigvals(weight[:, :, None] * A[None, :, :])
+    """(len(z), N) the eigenvalues of G(z) = c(z) M(z)^-1 A: every delay's without a
+    prediction, the delays beyond its horizon with one."""
+    return np.polyval(c, z)[:, None] * _coupling_eigenvalues(p, c, D, A, z)
 
 
 def _first_crossing(D: FloatArray, A: FloatArray, loop: RobotLoop) -> tuple[float, float] | None:
@@ -393,7 +448,10 @@ def _first_crossing(D: FloatArray, A: FloatArray, loop: RobotLoop) -> tuple[floa
         nu = _g_eigenvalues(p, c, D, A, np.exp(1j * np.array([crossing])))[0]
         # every eigenvalue on the circle there (a bipartite graph's come in pairs nu, -nu)
         on_circle = nu[np.abs(np.abs(nu) - 1.0) < CROSSING_TOLERANCE]
-        delay = float((np.angle(on_circle) % (2.0 * math.pi)).min()) / crossing
+        phase = np.angle(on_circle) % (2.0 * math.pi)
+        # the first delay beyond the prediction's horizon with that phase (G is theirs)
+        turns = np.maximum(np.ceil((loop.horizon * crossing - phase) / (2.0 * math.pi)), 0.0)
+        delay = float((phase + 2.0 * math.pi * turns).min()) / crossing
         if best is None or delay < best[0]:
             best = (delay, crossing)
     return best

@@ -18,7 +18,8 @@ The conditions are sufficient, not necessary: the paper's own gains do not meet 
 Nothing here raises for an unmet condition; the report says which ones fail.
 
 Layer 0's delay margin (the largest constant estimate delay its linearisation stands) is computed
-in agents/delay_margin.py and exposed here: reference_delay_margin(laplacian, leaders, gains, dt).
+in agents/delay_margin.py and exposed here: reference_delay_margin(laplacian, leaders, gains, dt),
+and the largest receiver-side prediction horizon it allows: prediction_horizon_limit(...).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from agents.delay_margin import DelayMargin as DelayMargin
+from agents.delay_margin import prediction_horizon_limit as prediction_horizon_limit
 from agents.delay_margin import reference_delay_margin as reference_delay_margin
 from agents.model import build_model, tool_frame_id
 from agents.observer import lambda_L as observer_lambda_L

@@ -247,8 +247,9 @@ class AgentNode:
                 neighbours = [own if e is None else e for e in got]
             self.k = k
             t0 = time.perf_counter()
+            ages = [k - 1 - int(s) for s in used.tolist()]  # each estimate's extra age [steps]
             tau, estimate, tel = self.agent.step(
-                k, sensing.q, sensing.q_dot, sensing.wrench, neighbours
+                k, sensing.q, sensing.q_dot, sensing.wrench, neighbours, ages
             )
             self.step_us.add((time.perf_counter() - t0) * 1e6)
             cmd = Command(

@@ -106,6 +106,22 @@ class Gains(_Frozen):
         gt=0,
         description="gain on the position-consensus error e_p, law linear [1/s^2]",
     )
+    prediction_horizon: int = Field(
+        0,
+        ge=0,
+        description="receiver-side prediction of each neighbour's estimates by their age, "
+        "up to this many steps (0 = off; law linear, within its delay margin) [steps]",
+    )
+
+    @model_validator(mode="after")
+    def _prediction_needs_linear_law(self) -> Gains:
+        if self.prediction_horizon > 0 and self.reference_law != "linear":
+            raise ValueError(
+                f"prediction_horizon = {self.prediction_horizon} needs reference_law: linear "
+                f"(got {self.reference_law}: its sig^0.5 term has no linear delay margin to "
+                "bound the prediction by)"
+            )
+        return self
 
 
 PAPER_K_PI = 150.0  # K_pi = 150 I, Section VII

@@ -956,7 +956,13 @@ def topology_check(path: Path) -> int:
     import numpy as np
 
     from agents.delay_margin import DELAY_BOUND
-    from agents.gains import friction_diagonal, gain_report, jacobian_bound, reference_delay_margin
+    from agents.gains import (
+        friction_diagonal,
+        gain_report,
+        jacobian_bound,
+        prediction_horizon_limit,
+        reference_delay_margin,
+    )
     from coop.core.config import REFERENCE_LAWS, Gains
     from coop.scenario.scenarios import ScenarioOptions
     from coop.scenario.topology import load_topology, spectrum
@@ -986,7 +992,19 @@ def topology_check(path: Path) -> int:
         gains = in_use.model_copy(update={"reference_law": law})
         margin = reference_delay_margin(topo.laplacian(), topo.leader_mask(), gains, dt, curve=())
         console.echo(f"  {margin.describe()}")
-    console.echo(f"  in use: {in_use.reference_law} (gains.reference_law)")
+    linear = in_use.model_copy(update={"reference_law": "linear"})
+    limit = prediction_horizon_limit(topo.laplacian(), topo.leader_mask(), linear, dt)
+    if limit is not None and limit >= 0:
+        reach = "every delay searched" if limit >= DELAY_BOUND else f"{limit} steps of delay"
+        console.echo(
+            f"  linear, neighbours predicted by their age (agents/prediction.py): stable to "
+            f"{reach}; gains.prediction_horizon <= {limit} keeps the margin above"
+        )
+    console.echo(
+        f"  in use: {in_use.reference_law} (gains.reference_law), prediction "
+        + (f"to {in_use.prediction_horizon} steps" if in_use.prediction_horizon else "off")
+        + " (gains.prediction_horizon)"
+    )
     return 0
 
 

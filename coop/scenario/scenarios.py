@@ -43,6 +43,7 @@ from pydantic import Field, field_validator, model_validator
 from agents import tasks
 from agents.compiled import default_backend, import_numba, resolve_backend
 from agents.controller import AgentConfig
+from agents.delay_margin import prediction_horizon_limit, reference_delay_margin
 from agents.trajectory import PiecewiseReference, Segment
 from coop.core.config import (
     GAIN_SETS,
@@ -300,6 +301,7 @@ def build_scenario(options: ScenarioOptions) -> Scenario:
     if options.backend == "numba" and import_numba() is None:
         options = options.model_copy(update={"backend": resolve_backend("numba")})
     topology = load_topology(options.topology)
+    _check_prediction(options.gains, topology, options.dt)
     box = BoxGeometry()
     robots = [(a.id, a.robot, a.base) for a in topology.agents]
     impairments = scenario_impairments(options, topology)
@@ -312,6 +314,23 @@ def build_scenario(options: ScenarioOptions) -> Scenario:
     else:
         raise ConfigError(f"unknown scenario '{options.scenario}' (valid: {', '.join(SCENARIOS)})")
     return replace(scenario, impairments=impairments, h_int_d=_desired_internal_wrenches(scenario))
+
+
+def _check_prediction(gains: Gains, topology: Topology, dt: float) -> None:
+    """A receiver-side prediction (gains.prediction_horizon) only where layer 0's predicted
+    delay margin covers it (agents/prediction.py): a ConfigError naming the limit otherwise."""
+    horizon = gains.prediction_horizon
+    if horizon == 0:
+        return
+    laplacian, leaders = topology.laplacian(), topology.leader_mask()
+    margin = reference_delay_margin(laplacian, leaders, gains, dt, horizon, curve=()).margin
+    if margin is None or margin < horizon:  # None: no linear law (Gains refuses it before)
+        limit = prediction_horizon_limit(laplacian, leaders, gains, dt, horizon)
+        raise ConfigError(
+            f"gains.prediction_horizon = {horizon} steps: on {topology.name} layer 0 with its "
+            f"neighbours predicted is stable only to {limit} steps of delay (k_p = "
+            f"{gains.k_p:g}, k_d = {gains.k_d:g}; coop topology check): at most {limit}"
+        )
 
 
 def scenario_impairments(options: ScenarioOptions, topology: Topology) -> ImpairmentConfig:

@@ -37,27 +37,40 @@ STATE = ("x_hat", "ref", "pi_hat", "joint_estimate", "tau_prev", "momentum_obser
 
 
 def _record(
-    scenario_name: str, estimator: str = "kalman", law: str = "paper", steps: int = STEPS
+    scenario_name: str,
+    estimator: str = "kalman",
+    law: str = "paper",
+    steps: int = STEPS,
+    prediction_horizon: int = 0,
+    impairments: dict | None = None,
 ) -> tuple[object, dict]:
     """Every agent's step inputs of a numpy in-process run of mixed4 (UR5 1 leads, Panda 2)
-    with layer 0's law `law`."""
+    with layer 0's law `law` (and a receiver-side prediction, links impaired)."""
     options = ScenarioOptions(
         scenario=scenario_name,
         topology="topologies/mixed4.yaml",
         seconds=steps * 1e-3,
         backend="numpy",
         estimator={"kind": estimator},
-        gains={"reference_law": law},
+        gains={"reference_law": law, "prediction_horizon": prediction_horizon},
+        impairments=impairments,
     )
     scenario = build_scenario(options)
     inputs: dict[int, list] = {}
     step = Agent.step
 
-    def recording(self, k, q, q_dot, wrench, neighbours):  # type: ignore[no-untyped-def]
+    def recording(self, k, q, q_dot, wrench, neighbours, ages=None):  # type: ignore[no-untyped-def]
         inputs.setdefault(self.cfg.agent_id, []).append(
-            (k, q.copy(), q_dot.copy(), wrench.copy(), [dataclasses.replace(e) for e in neighbours])
+            (
+                k,
+                q.copy(),
+                q_dot.copy(),
+                wrench.copy(),
+                [dataclasses.replace(e) for e in neighbours],
+                ages,
+            )
         )
-        return step(self, k, q, q_dot, wrench, neighbours)
+        return step(self, k, q, q_dot, wrench, neighbours, ages)
 
     Agent.step = recording  # type: ignore[method-assign]
     try:
@@ -97,10 +110,10 @@ def _compare(scenario, inputs, agent_id: int) -> tuple[float, str]:
     fast = Agent(dataclasses.replace(cfg, backend="numba"))
     assert (ref.backend, fast.backend) == ("numpy", "numba")
     worst, where = 0.0, ""
-    for k, q, q_dot, wrench, neighbours in inputs[agent_id]:
+    for k, q, q_dot, wrench, neighbours, ages in inputs[agent_id]:
         _sync(ref, fast)
-        tau_a, est_a, tel_a = ref.step(k, q, q_dot, wrench, neighbours)
-        tau_b, est_b, tel_b = fast.step(k, q, q_dot, wrench, neighbours)
+        tau_a, est_a, tel_a = ref.step(k, q, q_dot, wrench, neighbours, ages)
+        tau_b, est_b, tel_b = fast.step(k, q, q_dot, wrench, neighbours, ages)
         pairs = {
             "tau": (tau_a, tau_b),
             **{f: (getattr(est_a, f), getattr(est_b, f)) for f in ("x_hat", "zeta_hat")},
@@ -150,6 +163,23 @@ def test_backends_agree_step_by_step_under_each_reference_law(law, agent_id):
 
 
 LAW_STEPS = 200  # 0.2 s: the start transient of layer 0 and the first moves
+
+
+@pytest.mark.parametrize("agent_id", [1, 2], ids=["ur5-leader", "panda-follower"])
+def test_backends_agree_step_by_step_with_the_neighbours_predicted(agent_id):
+    """The receiver-side prediction (agents/prediction.py, horizon 20 steps, mixed4's limit)
+    on links 10 ms late that lose 1 message in 5: ages 0-20+ every step."""
+    scenario, inputs = _record(
+        "case2",
+        law="linear",
+        steps=LAW_STEPS,
+        prediction_horizon=20,
+        impairments={"default": {"delay_ms": 10, "loss": 0.2}},
+    )
+    ages = {a for *_, step_ages in inputs[agent_id] for a in step_ages}
+    assert {0, 10, 11} <= ages, sorted(ages)  # the priors, and late and lost estimates in use
+    worst, where = _compare(scenario, inputs, agent_id)
+    assert worst <= TOL, f"largest relative difference {worst:.2e} ({where})"
 
 
 @functools.cache
@@ -223,7 +253,7 @@ def test_backends_agree_with_the_other_estimators(estimator):
 def test_the_compiled_step_names_a_non_finite_input_as_the_numpy_step_does(case2):
     scenario, inputs = case2
     cfg = agent_config(scenario, 2)
-    k, q, q_dot, wrench, neighbours = inputs[2][50]
+    k, q, q_dot, wrench, neighbours, _ = inputs[2][50]
     messages = []
     for backend in ("numpy", "numba"):
         agent = Agent(dataclasses.replace(cfg, backend=backend))

@@ -14,12 +14,14 @@ import pytest
 
 from agents.delay_margin import (
     DELAY_BOUND,
+    prediction_horizon_limit,
     robot_loop,
     spectral_radius,
     transition_matrix,
     unstable_roots,
 )
 from agents.gains import reference_delay_margin
+from agents.prediction import predicted_reference
 from agents.reference import ReferenceState, reference_input, reference_step
 from coop.core.config import Gains
 from coop.core.errors import ConfigError
@@ -237,7 +239,10 @@ RATE_RATIO = (0.7, 1.5)
 
 
 def _closed_loop_norms(L: np.ndarray, b: np.ndarray, gains: Gains, d: int) -> np.ndarray:
-    """||(zeta_hat, zeta_hat_dot)|| of the team at each step from a random start (m = 1)."""
+    """||(zeta_hat, zeta_hat_dot)|| of the team at each step from a random start (m = 1); with
+    gains.prediction_horizon >= d > 0 each neighbour's zeta_hat predicted by its age d
+    (agents/prediction.py)."""
+    h = d * DT if 0 < d <= gains.prediction_horizon else 0.0
     N = L.shape[0]
     neighbours = [np.flatnonzero(L[i] < 0.0) for i in range(N)]
     rng = np.random.default_rng(0)
@@ -252,7 +257,12 @@ def _closed_loop_norms(L: np.ndarray, b: np.ndarray, gains: Gains, d: int) -> np
                 own,
                 reference_input(
                     own,
-                    np.array([old[j].zeta_hat for j in neighbours[i]]),
+                    np.array(
+                        [
+                            predicted_reference(old[j].zeta_hat, old[j].zeta_hat_dot, h)
+                            for j in neighbours[i]
+                        ]
+                    ),
                     np.array([old[j].zeta_hat_dot for j in neighbours[i]]),
                     at_rest if b[i] else None,
                     gains.k1,
@@ -286,5 +296,62 @@ def test_the_closed_loop_decays_at_the_margin_and_grows_one_step_after():
         predicted = math.log(spectral_radius(transition_matrix(L, b, loop, d)))
         assert (rate < 0.0) == (d <= margin), f"delay {d}: growth rate {rate:.3g} per step"
         assert RATE_RATIO[0] <= rate / predicted <= RATE_RATIO[1], (
+            f"delay {d}: growth rate {rate:.3g} per step, predicted {predicted:.3g}"
+        )
+
+
+# ---- the receiver-side prediction (agents/prediction.py) ---------------------------------------
+EVERY_DELAY_PREDICTED = LINEAR.model_copy(
+    update={"prediction_horizon": DELAY_BOUND}
+)  # at every delay
+
+
+def test_a_predicted_neighbour_enters_with_h_of_the_free_loop_d_steps_on():
+    """Within the horizon x_j(k) ~ F^d x_j(k - d): h . F^d x = k_p (z + d dt z') + k_d z', so
+    h_d = (k_p, k_d + d dt k_p); beyond the horizon (and at d = 0) h itself."""
+    loop = robot_loop(LINEAR.model_copy(update={"prediction_horizon": 20}), DT)
+    assert loop is not None
+    np.testing.assert_allclose(loop.neighbour_h(7), [LINEAR.k_p, LINEAR.k_d + 7 * DT * LINEAR.k_p])
+    np.testing.assert_array_equal(loop.neighbour_h(0), loop.h)
+    np.testing.assert_array_equal(loop.neighbour_h(21), loop.h)
+
+
+def test_the_prediction_costs_margin_and_within_its_limit_keeps_the_margin_without_it():
+    """ring4: the predicted loop is stable to 20 steps (the unpredicted one at every delay), so a
+    horizon of 20 keeps every delay stable and 21 leaves 20; ring8: 17 against 87."""
+    for name, limit, unpredicted in (("ring4", 20, DELAY_BOUND), ("ring8", 17, 87)):
+        L, b = _graph(name)
+        assert prediction_horizon_limit(L, b, LINEAR, DT) == limit, name
+        for horizon, margin in ((limit, unpredicted), (limit + 1, limit)):
+            gains = LINEAR.model_copy(update={"prediction_horizon": horizon})
+            got = reference_delay_margin(L, b, gains, DT, curve=()).margin
+            assert got == margin, f"{name}, horizon {horizon}"
+    assert prediction_horizon_limit(*_graph("ring4"), Gains(reference_law="paper"), DT) is None
+
+
+@pytest.mark.slow
+def test_with_prediction_the_root_count_is_the_transitions_and_the_closed_loop_agrees():
+    """ring4, every neighbour predicted: the root count equals the transition's eigenvalues
+    outside the circle around the margin (20 steps), and the closed loop of reference_input with
+    predicted_reference decays at the margin and grows one step after, at the predicted rate."""
+    L, b = _graph("ring4")
+    loop = robot_loop(EVERY_DELAY_PREDICTED, DT)
+    assert loop is not None
+    margin = reference_delay_margin(L, b, EVERY_DELAY_PREDICTED, DT, curve=()).margin
+    assert margin == 20
+    counts = unstable_roots(L, b, loop, margin + 3)
+    for d in (*range(3), *range(margin - 2, margin + 4)):
+        outside = int(np.count_nonzero(_eigenvalues(transition_matrix(L, b, loop, d)) > 1.0))
+        assert counts[d] == outside, f"delay {d}"
+    # At the margin the slowest mode decays by 4.4e-5 per step: over the fitted 10 000 steps the
+    # next modes' beating still doubles the fitted rate (measured -8.8e-5), so only its sign is
+    # checked there; one step after, the growth is fitted to 0.96x the prediction.
+    half = CLOSED_LOOP_STEPS // 2
+    for d in (margin, margin + 1):
+        norms = _closed_loop_norms(L, b, EVERY_DELAY_PREDICTED, d)
+        rate = math.log(norms[-1] / norms[half]) / (CLOSED_LOOP_STEPS - 1 - half)
+        predicted = math.log(spectral_radius(transition_matrix(L, b, loop, d)))
+        assert (rate < 0.0) == (d <= margin), f"delay {d}: growth rate {rate:.3g} per step"
+        assert d <= margin or RATE_RATIO[0] <= rate / predicted <= RATE_RATIO[1], (
             f"delay {d}: growth rate {rate:.3g} per step, predicted {predicted:.3g}"
         )

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from coop.core.config import Gains
 from coop.core.errors import ConfigError
 from coop.run.inprocess import run_inprocess
 from coop.run.sweep import HEATMAPS, run_sweep, write_sweep
@@ -28,13 +29,54 @@ def test_every_shipped_experiment_validates(path):
 
 
 def test_the_robustness_experiment_is_the_grid_of_the_issue():
+    """Issue 22's map: delay 0-200 ms x loss 0-0.5 x seeds 0-2, every default gain (the printed
+    law is `--set gains.reference_law=paper`)."""
     exp = load_experiment(ROOT / "experiments/robustness_case2.yaml")
-    assert exp.axes == ("delay_steps", "loss") and exp.seeds == (0, 1, 2)
-    assert dict(exp.sweep)["delay_steps"][-1] == 50 and dict(exp.sweep)["loss"][-1] == 0.5
+    assert exp.axes == ("delay_ms", "loss") and exp.seeds == (0, 1, 2)
+    assert dict(exp.sweep)["delay_ms"] == (0, 5, 10, 20, 50, 100, 200)
+    assert dict(exp.sweep)["loss"] == (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
     points = exp.points()
-    assert len(points) == 6 * 6 * 3
-    last = points[-1].options.impairments.default
-    assert (last.delay_steps, last.loss, points[-1].seed) == (50, 0.5, 2)
+    assert len(points) == 7 * 6 * 3
+    last = points[-1].options
+    assert (last.impairments.default.delay_ms, last.impairments.default.loss) == (200, 0.5)
+    assert last.gains == Gains() and points[-1].seed == 2
+    paper = load_experiment(
+        ROOT / "experiments/robustness_case2.yaml", ["gains.reference_law=paper"]
+    ).points()[0]
+    assert paper.options.gains.reference_law == "paper"
+
+
+@pytest.mark.slow
+def test_a_delayed_experiment_runs_distributed_as_in_process_bit_for_bit(tmp_path):
+    """20 ms + loss 0.2 on every estimate link, the neighbours predicted: `coop run EXP.yaml`
+    (one process per robot over Zenoh) and `--mode inprocess` end in the same state."""
+    exp = tmp_path / "late.yaml"
+    exp.write_text(
+        yaml.safe_dump(
+            {
+                **BASE,
+                "seconds": 0.5,
+                "noise": True,
+                "gains": {"prediction_horizon": 20},
+                "impairments": {"default": {"delay_ms": 20, "loss": 0.2}},
+            }
+        )
+    )
+    outs = []
+    for mode in ("distributed", "inprocess"):
+        proc = subprocess.run(
+            [sys.executable, "-m", "cli", "run", str(exp), "--mode", mode, "--no-record", "--json"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert proc.returncode == 0, proc.stderr
+        outs.append(json.loads(proc.stdout))
+    distributed, inprocess = outs
+    assert distributed["steps"] == inprocess["steps"] == 500
+    assert distributed["messages_dropped"] > 0 and distributed["estimate_age_mean"] > 20
+    assert distributed["state_hash"] == inprocess["state_hash"]
 
 
 BASE = {"version": 1, "scenario": "case2", "topology": "ring4", "seconds": 0.1, "noise": False}
@@ -106,13 +148,13 @@ def test_a_reduced_robustness_sweep_runs_to_completion(tmp_path):
     """The shipped robustness experiment at 2 delays x 2 losses x 1 seed, 1 s each, 2 jobs:
     every point runs, the table and heatmaps are written, and the point with no delay and no
     loss is exactly the unimpaired run."""
-    sets = ["seconds=1", "seeds=[0]", "sweep.delay_steps=[0, 20]", "sweep.loss=[0, 0.4]"]
+    sets = ["seconds=1", "seeds=[0]", "sweep.delay_ms=[0, 20]", "sweep.loss=[0, 0.4]"]
     exp = load_experiment(ROOT / "experiments/robustness_case2.yaml", sets)
     result = run_sweep(exp, "inprocess", jobs=2)
     paths = write_sweep(result, tmp_path, tuple(sets))
     rows = list(csv.DictReader(paths["csv"].open()))
     assert len(rows) == 4 and not any(r["error"] for r in rows)
-    assert [(r["delay_steps"], r["loss"]) for r in rows] == [
+    assert [(r["delay_ms"], r["loss"]) for r in rows] == [
         ("0", "0"),
         ("0", "0.4"),
         ("20", "0"),
@@ -124,7 +166,7 @@ def test_a_reduced_robustness_sweep_runs_to_completion(tmp_path):
         scenario="case2",
         topology=str(TOPOLOGY_DIR / "ring4.yaml"),
         seconds=1,
-        gains=exp.options().gains,  # the experiment's (the printed ones)
+        gains=exp.options().gains,  # the experiment's (every default)
     )
     assert rows[0]["state_hash"] == run_inprocess(build_scenario(plain)).summary["state_hash"]
     assert int(rows[1]["messages_dropped"]) > 0 and float(rows[2]["estimate_age_mean"]) > 20
