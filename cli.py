@@ -723,6 +723,25 @@ def sweep(
     )
 
 
+@app.command()
+def compare(
+    ctx: typer.Context,
+    sweep_dirs: Annotated[list[Path], typer.Argument(help="finished sweep directories")],
+    out: Annotated[Path, typer.Option("--out", help="the figure to write (PNG)")] = Path(
+        "compare.png"
+    ),
+    dpi: Annotated[int, typer.Option("--dpi", min=20, help="PNG resolution")] = 90,
+    as_json: JsonOpt = False,
+) -> None:
+    """Finished sweeps side by side, with layer 0's predicted delay margin.
+
+    Sweeps over the same grid (e.g. --set gains.reference_law=paper against the default) on
+    shared colour scales: heatmaps of the final errors and torque saturations for two axes, each
+    seed against the delay for one axis; the first delay the linearised layer 0 is unstable at
+    (coop topology check) is drawn dashed."""
+    _call(ctx, commands.compare, sweep_dirs, out=out, dpi=dpi, as_json=as_json)
+
+
 # ---- results: figures, export, video, replay ---------------------------------------------------
 @app.command()
 def plot(

@@ -949,6 +949,36 @@ def _replay_lines(result: Any, recorded: Any) -> list[str]:
     return lines
 
 
+# ---- sweeps side by side -------------------------------------------------------------------------
+def compare(sweep_dirs: Sequence[Path], *, out: Path, dpi: int, as_json: bool) -> int:
+    """`coop compare`: finished sweeps side by side (coop.results.sweep_compare): heatmaps on
+    shared scales for grids of two axes, lines against the delay for one-axis sweeps, each with
+    layer 0's predicted break."""
+    from coop.results.sweep_compare import load_sweep, write_heatmaps, write_lines
+
+    tables = [load_sweep(d) for d in sweep_dirs]
+    shapes = {len(t.experiment.axes) for t in tables}
+    if len(shapes) != 1 or not shapes <= {1, 2}:
+        raise ConfigError(
+            "coop compare: give sweeps of one axis each or of two axes each, got "
+            + ", ".join(f"{t.directory} ({len(t.experiment.axes)} axes)" for t in tables)
+        )
+    path = (write_lines if shapes == {1} else write_heatmaps)(tables, out, dpi)
+    if as_json:
+        console.echo_json(
+            {
+                "out": str(path),
+                "sweeps": [
+                    {"dir": str(t.directory), "label": t.label, "margin_ms": t.margin_ms}
+                    for t in tables
+                ],
+            }
+        )
+    else:
+        console.echo(f"{len(tables)} sweeps compared: {path}")
+    return 0
+
+
 # ---- topology check -----------------------------------------------------------------------------
 def topology_check(path: Path) -> int:
     """`coop topology check`: validate a topology file; its Laplacian spectrum, lambda_L and
