@@ -1,7 +1,8 @@
+# yaml-language-server: $schema=../docs/topology.schema.json
 # line4: 4 UR5 mobile manipulators on a path 1-2-3-4, leader at one end
 # (the worst-connected graph of 4: smallest lambda_L).
 # Robot 1 alone knows sigma_d (b_1 = 1), as in the paper's Section VII.
-# Agent order is the stacking order of x. See coop/topology.py for the format.
+# Agent order is the stacking order of x. Format: coop/scenario/topology.py, docs/file-formats.md.
 version: 1
 name: line4
 agents:

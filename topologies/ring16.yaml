@@ -1,6 +1,7 @@
+# yaml-language-server: $schema=../docs/topology.schema.json
 # ring16: 16 UR5 mobile manipulators on a ring 1-2-...-16-1 (scaling case).
 # Robot 1 alone knows sigma_d (b_1 = 1), as in the paper's Section VII.
-# Agent order is the stacking order of x. See coop/topology.py for the format.
+# Agent order is the stacking order of x. Format: coop/scenario/topology.py, docs/file-formats.md.
 version: 1
 name: ring16
 agents:

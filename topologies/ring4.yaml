@@ -1,7 +1,8 @@
+# yaml-language-server: $schema=../docs/topology.schema.json
 # ring4: 4 UR5 mobile manipulators on a ring 1-2-3-4-1 (the paper's team size;
 # its Fig. 3 graph was lost in extraction, so ring and line graphs are shipped).
 # Robot 1 alone knows sigma_d (b_1 = 1), as in the paper's Section VII.
-# Agent order is the stacking order of x. See coop/topology.py for the format.
+# Agent order is the stacking order of x. Format: coop/scenario/topology.py, docs/file-formats.md.
 version: 1
 name: ring4
 agents:
