@@ -7,7 +7,8 @@ utility over the `coop` app in cli.py).
 - the schemas are valid JSON Schemas, every shipped topology and experiment file validates
   against its schema, and a file the loader refuses for an unknown or missing key or a wrong
   type is refused by the schema too;
-- the shipped topologies name the module that reads them, and it exists.
+- the shipped topologies name the module that reads them, and it exists;
+- the topology and experiment of docs/getting-started.md validate and load.
 """
 
 import json
@@ -150,3 +151,23 @@ def test_the_shipped_topologies_name_modules_that_exist(path):
     named = re.findall(r"coop/[\w/]+\.py", path.read_text())
     assert "coop/scenario/topology.py" in named
     assert all((ROOT / n).exists() for n in named), named
+
+
+def test_the_getting_started_files_validate_and_load(tmp_path):
+    """The topology and experiment of docs/getting-started.md, as a reader would save them:
+    valid against their schemas, and the loaders take them (every sweep point validated)."""
+    from coop.scenario.experiment import load_experiment
+    from coop.scenario.topology import load_topology
+
+    page = (ROOT / "docs" / "getting-started.md").read_text()
+    blocks = re.findall(r"```yaml\n(.*?)```", page, flags=re.S)
+    by_name = {parse_yaml(b)["name"]: b for b in blocks}
+    assert set(by_name) == {"triangle3", "squeeze3"}, sorted(by_name)
+    for name, text in by_name.items():
+        (tmp_path / f"{name}.yaml").write_text(text)
+    topo = parse_yaml(by_name["triangle3"])
+    assert _validator(schema.TOPOLOGY_SCHEMA).is_valid(topo)
+    assert load_topology(tmp_path / "triangle3.yaml").n == 3
+    exp = parse_yaml(by_name["squeeze3"])
+    assert _validator(schema.EXPERIMENT_SCHEMA).is_valid(exp)
+    assert len(load_experiment(tmp_path / "squeeze3.yaml").points()) == 6  # 3 delays x 2 seeds
