@@ -61,9 +61,9 @@ from agents.trajectory import PiecewiseReference
 from coop.core.config import EstimatorConfig, Gains
 from coop.core.errors import ConfigError, NumericalFault
 from coop.core.robots import get_robot_type
+from coop.core.types import POSE as POSE  # agents.node reads it here
 from coop.core.types import BasePose, ControlMode
 
-POSE = 6  # p: size of x_i
 IDENTIFIABLE_SEED = 0  # the states sampled for the identifiable directions (telemetry only)
 
 Reference = Callable[[float], tuple[np.ndarray, np.ndarray, np.ndarray]]

@@ -5,6 +5,8 @@
 - `coop.wire`: what crosses the network: message schemas, key expressions, the Transport
   protocol and its in-memory and Zenoh implementations, the router's ACL, link impairments.
   Imports coop.core.
+- `coop.model`: the model of the task both sides share: a robot type's Pinocchio model and its
+  frames, the task reference sigma_d(t). Imports coop.core.
 - `coop.scenario`: what a run is: topology files, the layout of the robots around the box, the
   paper's scenarios, experiment files. Imports coop.core, coop.wire, agents (the task library
   and the robot model, for the layout's inverse kinematics).
@@ -14,6 +16,6 @@
   sweeps, replay, benchmarks, and the body of every CLI command. Imports everything.
 
 agents/ and physics_server/ sit between coop.scenario and coop.results: each may import
-coop.core and coop.wire (physics_server also coop.scenario); nothing below them imports them
-(tests/test_architecture.py).
+coop.core, coop.wire and coop.model (physics_server also coop.scenario, never agents); nothing
+below them imports them (tests/test_architecture.py).
 """

@@ -10,6 +10,7 @@
   rejoin); `pacer`: the wall-clock pacing. Plain classes, testable without Zenoh.
 - `process`: the thin Zenoh shell of the server process.
 
-May import: coop.core, coop.wire, coop.scenario, agents (its math: the metrics use the
-controller's kinematics), mujoco.
+May import: coop.core, coop.wire, coop.model (the robot model and the task reference, which the
+metrics share with the controller), coop.scenario, mujoco. Never agents: the server knows the
+robots and the task, not the controller (tests/test_architecture.py).
 """

@@ -37,12 +37,12 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 import pinocchio as pin
 
-from agents.model import add_offset_frame, build_model, tool_frame_id
 from coop.core.rotations import _unwrap
+from coop.model.robot import add_offset_frame, build_model, tool_frame_id
 from physics_server.stats import FinalWindow
 
 if TYPE_CHECKING:
-    from agents.trajectory import PiecewiseReference
+    from coop.model.trajectory import PiecewiseReference
     from coop.scenario.scenarios import Scenario
     from coop.wire.messages import Command
     from physics_server.core import Truth

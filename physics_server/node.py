@@ -33,10 +33,10 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from agents.controller import POSE
 from coop.core.errors import LockstepTimeout, SchemaError
 from coop.core.robots import get_robot_type
 from coop.core.stats import LogHistogram
+from coop.core.types import POSE
 from coop.wire import keys
 from coop.wire.impairments import LinkStats, held_link
 from coop.wire.messages import DROP_REASONS, SERVER_ID, Command, Final, Sensing, check_sizes

@@ -23,10 +23,9 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from coop.core.errors import CoopError, Interrupted, LockstepTimeout
-from coop.scenario.scenarios import Scenario
 from coop.wire import keys
 from coop.wire.messages import SERVER_ID, Control, Final
 from coop.wire.transport import Inbox
@@ -35,6 +34,9 @@ from physics_server.node import ServerNode, StepSink
 from physics_server.pacer import Pacer
 from physics_server.summary import finish_summary
 from physics_server.team import AgentLost, Team, check_policy
+
+if TYPE_CHECKING:
+    from coop.scenario.scenarios import Scenario
 
 WAIT_SLICE = 0.05  # [s] longest uninterrupted wait (liveliness changes wake it earlier)
 Stop = Callable[[], int | None]  # None: go on; a signal's number: stop the run at this step

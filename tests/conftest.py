@@ -4,8 +4,8 @@ import dataclasses
 
 import pinocchio as pin
 
-from agents.model import build_model
 from coop.core.robots import get_robot_type
+from coop.model.robot import build_model
 
 
 def mobile_ur5_model(armature: float = 0.1) -> pin.Model:

@@ -23,31 +23,20 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # Each unit and the units it may import (coop/__init__.py; agents/ and physics_server/ sit
 # between coop.scenario and coop.results). The order is strict, so this also rules out cycles.
+# what the results, the runs and the command line stand on
+_BOTH_SIDES = {"coop.core", "coop.wire", "coop.model", "coop.scenario", "agents", "physics_server"}
 ALLOWED: dict[str, set[str]] = {
     "coop.core": set(),
     "coop.wire": {"coop.core"},
-    "agents": {"coop.core", "coop.wire"},
-    "coop.scenario": {"coop.core", "coop.wire", "agents"},
-    "physics_server": {"coop.core", "coop.wire", "coop.scenario", "agents"},
-    "coop.results": {"coop.core", "coop.wire", "coop.scenario", "agents", "physics_server"},
-    "coop.run": {
-        "coop.core",
-        "coop.wire",
-        "coop.scenario",
-        "agents",
-        "physics_server",
-        "coop.results",
-    },
+    "coop.model": {"coop.core"},
+    "agents": {"coop.core", "coop.wire", "coop.model"},
+    "coop.scenario": {"coop.core", "coop.wire", "coop.model", "agents"},
+    # the server: never the controller (test_the_physics_server_imports_nothing_from_agents)
+    "physics_server": {"coop.core", "coop.wire", "coop.model", "coop.scenario"},
+    "coop.results": _BOTH_SIDES,
+    "coop.run": _BOTH_SIDES | {"coop.results"},
     # the command line sits under everything; nothing imports it
-    "cli": {
-        "coop.core",
-        "coop.wire",
-        "coop.scenario",
-        "agents",
-        "physics_server",
-        "coop.results",
-        "coop.run",
-    },
+    "cli": _BOTH_SIDES | {"coop.results", "coop.run"},
 }
 # agents/ modules that are the robot's shell, not its math (agents/__init__.py)
 AGENT_SHELL = {"node", "process"}
@@ -177,6 +166,26 @@ def test_each_unit_imports_only_the_units_its_docstring_allows():
     graphlib.TopologicalSorter(graph).prepare()  # raises CycleError naming the cycle
 
 
+# ---- physics_server -----------------------------------------------------------------------------
+def test_the_physics_server_imports_nothing_from_agents():
+    """The server knows the robots (coop.core.robots), their model and the task (coop.model),
+    never the controller: no physics_server module imports agents, and importing all of them
+    in a fresh interpreter loads no agents module (the scenario, which does, is only a type
+    there: the caller builds it)."""
+    server = sorted((ROOT / "physics_server").rglob("*.py"))
+    bad = [
+        f"{_where(path, line)}: {name}"
+        for path in server
+        for line, name in _imports(path)
+        if _unit(name) == "agents"
+    ]
+    assert not bad, "physics_server imports agents:\n" + "\n".join(bad)
+    loaded = _modules_loaded_by([_module_name(p) for p in server])
+    assert {"physics_server.node", "physics_server.process"} <= loaded  # the check saw them
+    agents = sorted(m for m in loaded if _unit(m) == "agents")
+    assert not agents, f"importing physics_server loads {agents}"
+
+
 # ---- coop.core -------------------------------------------------------------------------------
 def test_coop_core_imports_no_other_part_of_the_project():
     core = sorted((ROOT / "coop" / "core").rglob("*.py"))
@@ -212,7 +221,7 @@ def test_the_controller_math_modules_import_no_io_library():
             elif unit == "agents" and name != "agents":
                 if ".".join(name.split(".")[:2]) not in math_modules:  # the shell is not math
                     bad.append(f"{_where(path, line)}: {name} (the agent's shell)")
-            elif unit not in (None, "coop", "coop.core", "agents"):
+            elif unit not in (None, "coop", "coop.core", "coop.model", "agents"):
                 bad.append(f"{_where(path, line)}: {name} ({unit})")
     assert not bad, "the controller's math imports IO or other layers:\n" + "\n".join(bad)
 
@@ -229,7 +238,7 @@ def test_importing_the_controller_math_loads_no_io_library():
         for m in loaded
         if m.split(".")[0] in MATH_FORBIDDEN
         or m in shell
-        or _unit(m) not in (None, "coop", "coop.core", "agents")
+        or _unit(m) not in (None, "coop", "coop.core", "coop.model", "agents")
     )
     if forbidden:  # name the modules that bring them in
         culprits = {}

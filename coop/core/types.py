@@ -7,6 +7,7 @@ from typing import Literal
 
 import numpy as np
 
+POSE = 6  # p: the size of a robot's x_i = [p_i; phi_i] (position [m], ZYX Euler angles [rad])
 ControlMode = Literal["kinematic", "interaction"]  # pure kinematic control | interaction control
 
 

@@ -144,17 +144,17 @@ def bench(
     ratio, the agents' control-step time (median, p99), the server's step, the real-time factor
     (distributed steps/s x dt); and the Zenoh floor (coop.wire.floor: the same exchange with no
     compute) per Zenoh profile, the server's own work per step in-process
-    (physics_server.profile), and the native floor (coop.run.native: the compiled libraries'
+    (coop.run.profile), and the native floor (coop.run.native: the compiled libraries'
     calls of a step alone, the bound they put on any design that keeps them). All in one
     invocation, so that every figure comes from the same machine under the same load
     (`machine`, before and after)."""
     from coop.run.inprocess import run_inprocess
     from coop.run.launcher import run_distributed
     from coop.run.native import native_floor
+    from coop.run.profile import server_step_us
     from coop.scenario.experiment import load_experiment
     from coop.wire.floor import zenoh_floor
     from coop.wire.zenoh_transport import profile_named
-    from physics_server.profile import server_step_us
 
     result: dict = {
         "agents": agents,

@@ -27,10 +27,10 @@ from agents.estimator import (
     steady_state_prior_covariance,
     velocity_response,
 )
-from agents.model import build_model, tool_frame_id
 from agents.regressor import SlotineLiRegressor, parameter_vector
 from coop.core.config import EstimatorConfig
 from coop.core.robots import get_robot_type
+from coop.model.robot import build_model, tool_frame_id
 from coop.scenario.scenarios import ScenarioOptions, agent_config, build_scenario
 
 DT = 1e-3  # [s] the 1 kHz control period

@@ -11,7 +11,6 @@ from agents.kinematics import (
     geometric_twist_from_analytic,
     shift_wrench,
 )
-from agents.model import build_model, tool_frame_id
 from coop.core.robots import get_robot_type
 from coop.core.rotations import (
     euler_rate_matrix,
@@ -24,6 +23,7 @@ from coop.core.rotations import (
     quat_from_matrix,
     unwrap_near,
 )
+from coop.model.robot import build_model, tool_frame_id
 
 
 def _state(name, seed):

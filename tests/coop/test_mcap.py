@@ -19,9 +19,9 @@ import pytest
 from mcap.reader import make_reader
 from typer.testing import CliRunner
 
-from agents.model import build_model, tool_frame_id
 from cli import app
 from coop.core.rotations import matrix_from_quat
+from coop.model.robot import build_model, tool_frame_id
 from coop.results.mcap import MCAP_FILE, NS_PER_S
 from coop.results.rundir import load_run, replay_options
 from coop.scenario.scenarios import build_scenario

@@ -5,10 +5,10 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from agents.model import build_model, tool_frame_id
 from coop.core.errors import RobotModelError
 from coop.core.robots import get_robot_type, robot_type_names
 from coop.core.types import BasePose
+from coop.model.robot import build_model, tool_frame_id
 from physics_server.robot import robot_spec
 
 TYPES = robot_type_names()

@@ -10,11 +10,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from agents.model import build_model, tool_frame_id
 from coop.core.config import NoiseConfig
 from coop.core.errors import ConfigError, CoopError, PhysicsError, RobotModelError
 from coop.core.robots import get_robot_type
 from coop.core.types import BasePose
+from coop.model.robot import build_model, tool_frame_id
 from physics_server.robot import robot_spec
 from physics_server.workcell import (
     CellConfig,

@@ -1,9 +1,11 @@
 """Measurements of the server itself: its own work per lockstep step in-process (the agents'
 compute excluded), by phase, and its resident memory over a long run. Benchmarks print figures;
-the tests do not time things (coop bench wires these in).
+the tests do not time things (coop bench wires these in). Here, in coop.run, not in
+physics_server: it builds the agents too (as coop.run.inprocess), and the physics server imports
+nothing of agents.
 
-    python -m physics_server.profile step --topology ring4 --seconds 2 [--phases]
-    python -m physics_server.profile footprint --topology ring16 --seconds 120
+    python -m coop.run.profile step --topology ring4 --seconds 2 [--phases]
+    python -m coop.run.profile footprint --topology ring16 --seconds 120
 
 - `server_step_us`: case 2 in-process (ServerNode and N AgentNodes over the in-memory
   transport, as coop.run.inprocess), the wall time of the server's two calls of each step
@@ -32,9 +34,10 @@ from typing import Any
 
 import numpy as np
 
-from agents.controller import POSE, Agent
+from agents.controller import Agent
 from agents.node import AgentNode
 from coop.core.config import NoiseConfig
+from coop.core.types import POSE
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, agent_config, build_scenario
 from coop.wire import keys
 from coop.wire.messages import Command, Sensing
@@ -251,7 +254,7 @@ def server_footprint(
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m physics_server.profile")
+    parser = argparse.ArgumentParser(prog="python -m coop.run.profile")
     parser.add_argument("what", choices=("step", "footprint"))
     parser.add_argument("--topology", default=None, help="default: ring4 (step), ring16")
     parser.add_argument("--seconds", type=float, default=None, help="default: 2 (step), 120")
