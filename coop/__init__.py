@@ -10,12 +10,15 @@
 - `coop.scenario`: what a run is: topology files, the layout of the robots around the box, the
   paper's scenarios, experiment files. Imports coop.core, coop.wire, agents (the task library
   and the robot model, for the layout's inverse kinematics).
+- `coop.evaluation`: what a run is judged by: the errors against the true state and the
+  summary's figures, over blocks of steps (the record's rows). Fed by the server node through a
+  protocol; imports coop.core, coop.wire, coop.model and coop.scenario (as types).
 - `coop.results`: what a run leaves: the record, run directories, export, figures, video.
   Imports the above and physics_server (the work-cell, to render).
 - `coop.run`: how a run is made: the in-process loop, the launcher of the distributed run,
   sweeps, replay, benchmarks, and the body of every CLI command. Imports everything.
 
 agents/ and physics_server/ sit between coop.scenario and coop.results: each may import
-coop.core, coop.wire and coop.model (physics_server also coop.scenario, never agents); nothing
-below them imports them (tests/test_architecture.py).
+coop.core, coop.wire and coop.model (physics_server also coop.scenario and coop.evaluation, never
+agents); nothing below them imports them (tests/test_architecture.py).
 """

@@ -4,13 +4,13 @@
   force/torque sensors), no IO.
 - `core`: PhysicsCore, the server's step with no IO: sensing of step k (with the seeded noise),
   torques applied, physics advanced.
-- `metrics`, `summary`: the run's errors from the true state, and its summary.
+- `summary`: the run's summary (its metrics from the evaluation, coop.evaluation, which the
+  node feeds each step's truth through its StepEvaluator protocol).
 - `node`: ServerNode, the server's message logic over a coop.wire Transport.
 - `team`: what the server decides about the agent processes (alive, lost, abort or hold,
   rejoin); `pacer`: the wall-clock pacing. Plain classes, testable without Zenoh.
 - `process`: the thin Zenoh shell of the server process.
 
-May import: coop.core, coop.wire, coop.model (the robot model and the task reference, which the
-metrics share with the controller), coop.scenario, mujoco. Never agents: the server knows the
-robots and the task, not the controller (tests/test_architecture.py).
+May import: coop.core, coop.wire, coop.model, coop.scenario, coop.evaluation, mujoco. Never
+agents: the server knows the robots and the task, not the controller (tests/test_architecture.py).
 """

@@ -17,7 +17,7 @@ its key's owner, or is not the first for step k is dropped and counted per reaso
 Lean and flat: a link without impairments (LinkConfig.is_ideal) is not simulated (it always
 delivers at once: age 0, nothing lost, the statistics HeldLink would report); each payload is
 encoded and decoded once; a step only keeps references to what it saw, and the metrics and the
-record are computed and written a block of steps at a time (physics_server.metrics, `flush`:
+record are computed and written a block of steps at a time (coop.evaluation.metrics, `flush`:
 at most BLOCK_STEPS steps, or when the record is due), with array operations over the block,
 while the code and data are in the caches, and after the next Sensing is out, while the agents
 compute (in a distributed run the lockstep does not wait for it); the wall times (step,
@@ -37,20 +37,43 @@ from coop.core.errors import LockstepTimeout, SchemaError
 from coop.core.robots import get_robot_type
 from coop.core.stats import LogHistogram
 from coop.core.types import POSE
+from coop.evaluation.block import BLOCK_STEPS, StepBlock
+from coop.evaluation.metrics import MetricsRecorder
 from coop.wire import keys
 from coop.wire.impairments import LinkStats, held_link
 from coop.wire.messages import DROP_REASONS, SERVER_ID, Command, Final, Sensing, check_sizes
 from coop.wire.transport import Transport
-from physics_server.core import PhysicsCore
-from physics_server.metrics import BLOCK_STEPS, MetricsRecorder, StepBlock
+from physics_server.core import PhysicsCore, Truth
 
 if TYPE_CHECKING:
     from coop.scenario.scenarios import Scenario
 
 
+class StepEvaluator(Protocol):
+    """What judges the run (coop.evaluation.metrics.MetricsRecorder): each step's truth, the
+    agents' Commands, their torques and the box pose in (`add`, references kept), a block of
+    steps out (`flush`: its errors computed, for the record), the summary's metrics at the end."""
+
+    @property
+    def pending(self) -> int: ...
+
+    def add(
+        self,
+        k: int,
+        truth: Truth,
+        commands: list[Command],
+        tau: np.ndarray,
+        box_pose: np.ndarray,
+    ) -> None: ...
+
+    def flush(self) -> StepBlock | None: ...
+
+    def summary(self) -> dict[str, Any]: ...
+
+
 class StepSink(Protocol):
     """Where the lockstep steps go (coop.results.record.StepRecorder): `begin` at the first
-    step (with its Commands), then blocks of steps (physics_server.metrics.StepBlock), written
+    step (with its Commands), then blocks of steps (coop.evaluation.block.StepBlock), written
     when `due` says so and when the run ends."""
 
     def begin(self, scenario: Scenario, commands: list[Command]) -> None: ...
@@ -62,19 +85,27 @@ class StepSink(Protocol):
 
 class ServerNode:
     """The server's message logic: sensing out, commands in, physics stepped in lockstep.
-    `keep_series`: the metrics also keep every step's errors in memory (MetricsRecorder; for
-    tests that look at them: the memory then grows with the run, ~2.2 kB a step at N = 16);
-    off by default, as the summary and the record do not need them."""
+    `metrics`: what each step's truth goes to (a StepEvaluator; by default the evaluation's
+    MetricsRecorder of the scenario). `keep_series`: that default also keeps every step's
+    errors in memory (for tests that look at them: the memory then grows with the run, ~2.2 kB
+    a step at N = 16); off by default, as the summary and the record do not need them."""
 
     def __init__(
-        self, scenario: Scenario, transport: Transport, run: str, keep_series: bool = False
+        self,
+        scenario: Scenario,
+        transport: Transport,
+        run: str,
+        keep_series: bool = False,
+        metrics: StepEvaluator | None = None,
     ) -> None:
         self.scenario = scenario
         self.core = PhysicsCore(scenario)
         self.ids = self.core.ids
         self.transport = transport
         self.run = run
-        self.metrics = MetricsRecorder(scenario, keep_series=keep_series)
+        self.metrics: StepEvaluator = (
+            MetricsRecorder(scenario, keep_series=keep_series) if metrics is None else metrics
+        )
         self.recorder: StepSink | None = None  # the per-step record, in blocks of steps
         self._recording = False  # the recorder has begun
         self._commands = {i: transport.subscribe(keys.command_key(run, i)) for i in self.ids}

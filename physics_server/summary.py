@@ -1,10 +1,12 @@
 """The run's summary (the `--json` object): what the server reports when a run ends, the same
-keys in-process and distributed. The metrics come from physics_server.metrics; the link and
-drop counts from the server node and the agents' Final messages.
+keys in-process and distributed. The metrics come from the evaluation (coop.evaluation, the
+node's StepEvaluator); the link and drop counts from the server node and the agents' Final
+messages; the state hash from the final states.
 """
 
 from __future__ import annotations
 
+import hashlib
 from collections import Counter
 from typing import TYPE_CHECKING, Any
 
@@ -12,7 +14,6 @@ import numpy as np
 
 from coop.wire.impairments import LinkStats, link_name
 from coop.wire.messages import DROP_REASONS, Final, drop_report
-from physics_server.metrics import state_hash
 from physics_server.node import ServerNode
 
 if TYPE_CHECKING:
@@ -122,3 +123,11 @@ def link_summary(scenario: Scenario, finals: list[Final]) -> dict[str, Any]:
 def _mean_age(stats: list[LinkStats]) -> float:
     uses = sum(s.uses for s in stats)
     return sum(s.age_sum for s in stats) / uses if uses else 0.0
+
+
+def state_hash(physics_bytes: bytes, agent_bytes: list[bytes]) -> str:
+    """sha256 over the final physics state and every agent's state, in topology order."""
+    h = hashlib.sha256(physics_bytes)
+    for b in agent_bytes:
+        h.update(b)
+    return h.hexdigest()

@@ -24,15 +24,25 @@ ROOT = Path(__file__).resolve().parents[1]
 # Each unit and the units it may import (coop/__init__.py; agents/ and physics_server/ sit
 # between coop.scenario and coop.results). The order is strict, so this also rules out cycles.
 # what the results, the runs and the command line stand on
-_BOTH_SIDES = {"coop.core", "coop.wire", "coop.model", "coop.scenario", "agents", "physics_server"}
+_BOTH_SIDES = {
+    "coop.core",
+    "coop.wire",
+    "coop.model",
+    "coop.scenario",
+    "coop.evaluation",
+    "agents",
+    "physics_server",
+}
 ALLOWED: dict[str, set[str]] = {
     "coop.core": set(),
     "coop.wire": {"coop.core"},
     "coop.model": {"coop.core"},
     "agents": {"coop.core", "coop.wire", "coop.model"},
     "coop.scenario": {"coop.core", "coop.wire", "coop.model", "agents"},
+    # what a run is judged by: the truth through a protocol (physics_server.node.StepEvaluator)
+    "coop.evaluation": {"coop.core", "coop.wire", "coop.model", "coop.scenario"},
     # the server: never the controller (test_the_physics_server_imports_nothing_from_agents)
-    "physics_server": {"coop.core", "coop.wire", "coop.model", "coop.scenario"},
+    "physics_server": {"coop.core", "coop.wire", "coop.model", "coop.scenario", "coop.evaluation"},
     "coop.results": _BOTH_SIDES,
     "coop.run": _BOTH_SIDES | {"coop.results"},
     # the command line sits under everything; nothing imports it

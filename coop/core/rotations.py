@@ -62,6 +62,23 @@ def _unwrap(angle: float, reference: float) -> float:
     return reference + (angle - reference + math.pi) % _TWO_PI - math.pi
 
 
+def euler_zyx_along(R: np.ndarray, near: np.ndarray) -> np.ndarray:
+    """(steps, N, 3) euler_zyx_from_matrix(R[j, k], near=phi[j - 1, k]) of rotations R
+    (steps, N, 3, 3), phi[-1] = `near` (N, 3): each robot's angles along a block of steps, each
+    unwrapped near the previous one; the same math on the same floats (that function's ~4 us of
+    array handling per call, once per block)."""
+    out = []
+    for rotations, (n1, n2, n3) in zip(R.swapaxes(0, 1).tolist(), near.tolist(), strict=True):
+        phis = []
+        for (r00, _, _), (r10, _, _), (r20, r21, r22) in rotations:
+            n1 = _unwrap(math.atan2(r10, r00), n1)
+            n2 = _unwrap(math.atan2(-r20, math.hypot(r21, r22)), n2)
+            n3 = _unwrap(math.atan2(r21, r22), n3)
+            phis.append((n1, n2, n3))
+        out.append(phis)
+    return np.array(out).swapaxes(0, 1)
+
+
 def euler_rate_matrix(phi: np.ndarray) -> np.ndarray:
     """T(phi) with omega = T(phi) phi_dot, for ZYX angles."""
     c1, s1, c2, s2 = _cos_sin_12(phi)
@@ -72,6 +89,29 @@ def euler_rate_matrix_inv(phi: np.ndarray) -> np.ndarray:
     """T(phi)^-1 in closed form (np.linalg.inv costs ~15 us on a 3x3; this ~2 us)."""
     c1, s1, c2, s2 = _cos_sin_12(phi)
     return np.array([[c1 * s2 / c2, s1 * s2 / c2, 1.0], [-s1, c1, 0.0], [c1 / c2, s1 / c2, 0.0]])
+
+
+def euler_rate_matrix_inv_stacked(phi: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) euler_rate_matrix_inv of every phi (..., 3): its closed form elementwise
+    (cos and sin by math, as there), bit for bit."""
+    c1, s1, c2, s2 = (
+        np.array([f(a) for a in angles]).reshape(phi.shape[:-1])
+        for f, angles in (
+            (math.cos, phi[..., 0].ravel().tolist()),
+            (math.sin, phi[..., 0].ravel().tolist()),
+            (math.cos, phi[..., 1].ravel().tolist()),
+            (math.sin, phi[..., 1].ravel().tolist()),
+        )
+    )
+    out = np.zeros((*phi.shape[:-1], 3, 3))
+    out[..., 0, 0] = c1 * s2 / c2
+    out[..., 0, 1] = s1 * s2 / c2
+    out[..., 0, 2] = 1.0
+    out[..., 1, 0] = -s1
+    out[..., 1, 1] = c1
+    out[..., 2, 0] = c1 / c2
+    out[..., 2, 1] = s1 / c2
+    return out
 
 
 def euler_rate_matrix_inv_dot(phi: np.ndarray, phi_dot: np.ndarray) -> np.ndarray:

@@ -22,7 +22,7 @@ Fields per step (N agents in topology order, n_i joints of robot i):
   h_int_hat (6) [N, N m], u_f (6), kappa, s_norm, gravity_mismatch (||Y_g(q)(pi_hat - pi)||
   [N m, N]), pi_error_identifiable; h_int_true (N, 6) [N, N m] the true internal wrenches
   (eq. 34);
-- the paper's error norms as physics_server.metrics computes them: observer_error, task_error,
+- the paper's error norms as coop.evaluation.metrics computes them: observer_error, task_error,
   task_rate_error, reference_error;
 - box_pos (3) [m], box_quat (4) wxyz of the box COM;
 - message delivery per link l = (j -> i) of `links`: link_sent (the sent step of j's estimate
@@ -50,23 +50,23 @@ import msgpack
 import numpy as np
 
 from coop.core.errors import RecordError, RecordWriteError
+from coop.evaluation.block import BLOCK_STEPS as BLOCK_STEPS  # steps per chunk at most
 
 if TYPE_CHECKING:  # annotations only (the server loads this module to record)
+    from coop.evaluation.block import StepBlock
     from coop.scenario.scenarios import Scenario
     from coop.wire.messages import Command
-    from physics_server.metrics import StepBlock
 
 MAGIC = b"COOPREC1"
 FORMAT = "coop-record"
 VERSION = 1
 RECORD_FILE = "record.bin"
 _FRAME = struct.Struct("<II")  # payload length, crc32
-BLOCK_STEPS = 100  # steps per chunk at most
 FLUSH_INTERVAL = 0.1  # [s] wall time between chunk writes at most
 FSYNC_INTERVAL = 1.0  # [s] wall time between fsyncs at most (a flush alone survives SIGKILL)
 
 # Team-shaped fields taken from each agent's Command of the step (the Command attributes); the
-# scalars in the order of physics_server.metrics.TELEMETRY_SCALARS (the rows of its telemetry).
+# scalars in the order of coop.evaluation.block.TELEMETRY_SCALARS (the rows of its telemetry).
 _AGENT_VECTORS = ("x_hat", "zeta_hat", "h_int_hat", "u_f")
 _AGENT_SCALARS = (
     "pi_error",
@@ -215,7 +215,7 @@ def _frame(payload: bytes) -> bytes:
 
 class StepRecorder:
     """Appends a run's steps to `path` in chunks (module docstring), from the server's blocks
-    of steps (physics_server.metrics.StepBlock: the server stacks and computes a block's
+    of steps (coop.evaluation.block.StepBlock: the server stacks and computes a block's
     errors at once). The server node calls `begin` at its first step (the header, from that
     step's Commands: an existing record is refused then), asks `due` after every step whether
     its pending steps should be written (every `block_steps` steps or `flush_interval`

@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from coop.core.errors import ConfigError
+from coop.evaluation.block import BLOCK_STEPS  # the record's chunk: a killed server loses one
 from coop.run.launcher import process_alive
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions
 
@@ -63,7 +64,6 @@ SECONDS = 1.0  # [s] simulated per run (REJOIN_SECONDS for a rejoin: the new pro
 REJOIN_SECONDS = 4.0  # [s]
 DEADLINE = 3.0  # [s] the runs' step deadline (a stopped agent is lost after it; under load)
 REPORT_STEPS = 100  # the server reports its progress every this many steps
-RECORD_CHUNK = 100  # [steps] the record's chunk: a killed server loses at most its last
 GARBAGE_MESSAGES = 200  # payloads of random bytes per garbage fault
 GARBAGE_PERIOD = 0.002  # [s] between two of them
 EXIT_WAIT = 30.0  # [s] longest wait for a restarted agent to exit after its run
@@ -180,7 +180,7 @@ def verdict(fault: Fault, outcome: Outcome, pids: dict[str, int], steps: int) ->
     elif want is None and outcome.recorded != steps:
         failed.append(f"the record has {outcome.recorded} of {steps} steps")
     elif want is not None and outcome.struck_at is not None:
-        lost = RECORD_CHUNK if fault.kind in ("server-kill", "server-stop") else 0
+        lost = BLOCK_STEPS if fault.kind in ("server-kill", "server-stop") else 0
         if outcome.recorded < outcome.struck_at - lost:
             failed.append(
                 f"the record stops at {outcome.recorded}, the fault at {outcome.struck_at}"

@@ -19,8 +19,7 @@ from agents.node import AgentNode
 from coop.core.errors import CoopError, Interrupted, LockstepTimeout
 from coop.scenario.scenarios import agent_config
 from coop.wire.transport import InMemoryTransport
-from physics_server.metrics import MetricsRecorder
-from physics_server.node import ServerNode, StepSink
+from physics_server.node import ServerNode, StepEvaluator, StepSink
 from physics_server.summary import finish_summary
 
 if TYPE_CHECKING:
@@ -30,7 +29,7 @@ if TYPE_CHECKING:
 @dataclass
 class RunResult:
     summary: dict[str, Any]
-    metrics: MetricsRecorder = field(repr=False)
+    metrics: StepEvaluator = field(repr=False)  # coop.evaluation.metrics.MetricsRecorder
 
 
 def team(

@@ -237,7 +237,7 @@ def test_a_killed_run_leaves_a_record_readable_up_to_the_kill(tmp_path):
 
 
 def test_the_recorder_writes_only_between_begin_and_close(tmp_path):
-    from physics_server.metrics import MetricsRecorder
+    from coop.evaluation.metrics import MetricsRecorder
 
     scenario = build_scenario(ScenarioOptions(seconds=0.002))
     recorder = StepRecorder(tmp_path / RECORD_FILE)

@@ -13,7 +13,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-import physics_server.metrics as metrics_module
+import coop.evaluation.metrics as metrics_module
 from agents.controller import Agent
 from agents.interaction import true_internal_wrenches
 from agents.kinematics import analytic_map, shift_wrench
@@ -21,21 +21,21 @@ from agents.node import AgentNode
 from coop.core.errors import NumericalFault, PhysicsError
 from coop.core.rotations import euler_zyx_from_matrix
 from coop.core.stats import BINS_PER_DECADE, LogHistogram
-from coop.run.inprocess import run_inprocess
-from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, agent_config, build_scenario
-from coop.wire.transport import InMemoryTransport
-from physics_server.core import PhysicsCore
-from physics_server.metrics import (
+from coop.evaluation.block import TELEMETRY_SCALARS
+from coop.evaluation.metrics import (
     FINAL_WINDOW,
     SETTLE_THRESHOLD_FORCE,
     SETTLE_THRESHOLD_POSE,
-    TELEMETRY_SCALARS,
     MetricsRecorder,
     TrueFrames,
     _internal_wrenches,
 )
+from coop.evaluation.stats import FinalWindow
+from coop.run.inprocess import run_inprocess
+from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, agent_config, build_scenario
+from coop.wire.transport import InMemoryTransport
+from physics_server.core import PhysicsCore
 from physics_server.node import ServerNode
-from physics_server.stats import FinalWindow
 from physics_server.summary import finish_summary
 
 
@@ -435,7 +435,7 @@ def test_a_non_finite_torque_is_refused_before_it_reaches_mujoco(bad):
 def test_the_reference_along_a_block_is_the_reference_step_by_step(scenario_name):
     """sigma_d and sigma_d_dot over a block of times, every segment's start and end and the
     times around them included, are reference(t)'s numbers bit for bit."""
-    from physics_server.metrics import _reference_along
+    from coop.evaluation.metrics import _reference_along
 
     reference = build_scenario(ScenarioOptions(scenario=scenario_name)).reference
     _, t0, duration, _ = reference.arrays()
@@ -446,3 +446,32 @@ def test_the_reference_along_a_block_is_the_reference_step_by_step(scenario_name
     for j, t_j in enumerate(t.tolist()):
         expected = reference(t_j)
         assert np.array_equal(sigma[j], expected[0]) and np.array_equal(sigma_dot[j], expected[1])
+
+
+def test_the_block_rotations_are_the_single_ones_bit_for_bit():
+    """coop.core.rotations' block forms (the evaluation's true frames) against the functions of
+    one rotation: the unwrapped ZYX angles along a block and T(phi)^-1, equal bit for bit."""
+    from coop.core.rotations import (
+        euler_rate_matrix_inv,
+        euler_rate_matrix_inv_stacked,
+        euler_zyx_along,
+        matrix_from_euler_zyx,
+    )
+
+    rng = np.random.default_rng(3)
+    steps, n = 7, 3
+    phis = np.cumsum(rng.uniform(-1.5, 1.5, (steps, n, 3)), axis=0)  # across the +-pi cut
+    phis[..., 1] = np.clip(phis[..., 1], -1.4, 1.4)
+    R = np.array([[matrix_from_euler_zyx(p) for p in row] for row in phis])
+    near = rng.uniform(-3.0, 3.0, (n, 3))
+    along = euler_zyx_along(R, near)
+    for k in range(n):
+        previous = near[k]
+        for j in range(steps):
+            one = euler_zyx_from_matrix(R[j, k], near=previous)
+            assert np.array_equal(along[j, k], one)
+            previous = one
+    stacked = euler_rate_matrix_inv_stacked(along)
+    for j in range(steps):
+        for k in range(n):
+            assert np.array_equal(stacked[j, k], euler_rate_matrix_inv(along[j, k]))

@@ -18,42 +18,41 @@ the agents' Commands, the box pose: references, no copies, no arithmetic); every
 (`flush`: at most `BLOCK_STEPS`, or when the record is due) is stacked into team arrays
 (`StepBlock`), its errors computed with one array operation per quantity over the block (the
 true frames robot by robot, Pinocchio), folded into what the summary reports (the last second
-of every "final" series in a physics_server.stats.FinalWindow, running peaks, the last step
+of every "final" series in a coop.evaluation.stats.FinalWindow, running peaks, the last step
 above each settle threshold, the carry window's sum), and handed to the record
 (coop.results.record, the per-step series on disk). Every number is the per-step formula's,
 bit for bit: the block operations are elementwise, reductions along the same axis, or stacked
 BLAS products that run the per-step kernel item by item (tests/physics_server/
 test_lean_server.py compares the summary with the formulas over the full series).
 `keep_series` also keeps the full series in memory (tests, short runs).
+
+The evaluation layer: the server node (physics_server.node) hands each step's truth to it
+through its StepEvaluator protocol, as it hands the record its StepSink; it reads the robot
+model and the reference from coop.model, as the controllers do, and nothing of physics_server.
 """
 
 from __future__ import annotations
 
-import hashlib
 import math
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
 import numpy as np
 import pinocchio as pin
 
-from coop.core.rotations import _unwrap
+from coop.core.rotations import euler_rate_matrix_inv_stacked, euler_zyx_along
+from coop.evaluation.block import TELEMETRY_SCALARS, StepBlock
+from coop.evaluation.stats import FinalWindow
 from coop.model.robot import add_offset_frame, build_model, tool_frame_id
-from physics_server.stats import FinalWindow
 
 if TYPE_CHECKING:
     from coop.model.trajectory import PiecewiseReference
     from coop.scenario.scenarios import Scenario
     from coop.wire.messages import Command
-    from physics_server.core import Truth
 
 SETTLE_THRESHOLD_POSE = 1e-3  # [m, rad] observer and task errors
 SETTLE_THRESHOLD_FORCE = 0.1  # [N] internal-force error
 FINAL_WINDOW = 1.0  # [s]
-BLOCK_STEPS = 100  # steps per block at most (the record's chunk, coop.results.record)
-
-# The per-agent scalars of a Command, in the order of coop.results.record's fields.
-TELEMETRY_SCALARS = ("pi_error", "kappa", "s_norm", "gravity_mismatch", "pi_error_identifiable")
 # The series whose last second the summary reports ("final" and "rms"), one column each.
 FINAL_SERIES = (
     "observer_error",
@@ -71,6 +70,36 @@ _SCALAR = {name: c for c, name in enumerate(TELEMETRY_SCALARS)}
 # m + r x f row by row as m + r[..., _NEXT] f[..., _AFTER] - r[..., _AFTER] f[..., _NEXT]: the
 # operations, in their order, of agents.kinematics.shift_wrench
 _NEXT, _AFTER = np.array([1, 2, 0]), np.array([2, 0, 1])
+
+
+class TeamTruth(Protocol):
+    """The true (noise-free) team state the robots' sensors read at a step (physics_server.core.
+    TeamReading): q, q_dot stacked [m, rad], [m/s, rad/s], wrench (N, 6) [N, N m] at the tools,
+    tool_pos (N, 3) [m]."""
+
+    @property
+    def q(self) -> np.ndarray: ...
+    @property
+    def q_dot(self) -> np.ndarray: ...
+    @property
+    def wrench(self) -> np.ndarray: ...
+    @property
+    def tool_pos(self) -> np.ndarray: ...
+
+
+class Truth(Protocol):
+    """What the evaluation reads of a step's truth (physics_server.core.Truth, which the server
+    node hands to `MetricsRecorder.add`): the team reading, the box COM position [m] and each
+    robot's joint state."""
+
+    @property
+    def reading(self) -> TeamTruth: ...
+    @property
+    def box_pos(self) -> np.ndarray: ...
+    @property
+    def qs(self) -> list[np.ndarray]: ...
+    @property
+    def q_dots(self) -> list[np.ndarray]: ...
 
 
 class TrueFrames:
@@ -108,12 +137,12 @@ class TrueFrames:
             poses.append(pose)
             twists.append(twist)
         T = np.array(poses).swapaxes(0, 1)  # (steps, N, 4, 4)
-        phi = _euler_zyx_along(T[..., :3, :3], self._phi)
+        phi = euler_zyx_along(T[..., :3, :3], self._phi)
         self._phi = phi[-1].copy()
         x = np.concatenate([T[..., :3, 3], phi], axis=-1)
         E = np.zeros((*phi.shape[:2], 6, 6))  # analytic_map: blkdiag(I_3, T(phi)^-1)
         E[..., [0, 1, 2], [0, 1, 2]] = 1.0
-        E[..., 3:, 3:] = _euler_rate_matrix_inv(phi)
+        E[..., 3:, 3:] = euler_rate_matrix_inv_stacked(phi)
         x_dot = (E @ np.array(twists).swapaxes(0, 1)[..., None])[..., 0]  # stacked E.dot(twist)
         return x, x_dot
 
@@ -123,78 +152,6 @@ class TrueFrames:
         """(x, x_dot), each (N, 6), of one step."""
         x, x_dot = self.block([q_list], [q_dot_list])
         return x[0], x_dot[0]
-
-
-def _euler_zyx_along(R: np.ndarray, near: np.ndarray) -> np.ndarray:
-    """(steps, N, 3) coop.core.rotations.euler_zyx_from_matrix(R[j, k], near=phi[j - 1, k])
-    of rotations R (steps, N, 3, 3), phi[-1] = `near` (N, 3): the same math on the same
-    floats, over a block (that function's ~4 us of array handling per call, once)."""
-    out = []
-    for rotations, (n1, n2, n3) in zip(R.swapaxes(0, 1).tolist(), near.tolist(), strict=True):
-        phis = []  # one robot along the block, each angle unwrapped near the previous one
-        for (r00, _, _), (r10, _, _), (r20, r21, r22) in rotations:
-            n1 = _unwrap(math.atan2(r10, r00), n1)
-            n2 = _unwrap(math.atan2(-r20, math.hypot(r21, r22)), n2)
-            n3 = _unwrap(math.atan2(r21, r22), n3)
-            phis.append((n1, n2, n3))
-        out.append(phis)
-    return np.array(out).swapaxes(0, 1)
-
-
-def _euler_rate_matrix_inv(phi: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) coop.core.rotations.euler_rate_matrix_inv of every phi (..., 3): its closed
-    form elementwise (cos and sin by math, as there)."""
-    c1, s1, c2, s2 = (
-        np.array([f(a) for a in angles]).reshape(phi.shape[:-1])
-        for f, angles in (
-            (math.cos, phi[..., 0].ravel().tolist()),
-            (math.sin, phi[..., 0].ravel().tolist()),
-            (math.cos, phi[..., 1].ravel().tolist()),
-            (math.sin, phi[..., 1].ravel().tolist()),
-        )
-    )
-    out = np.zeros((*phi.shape[:-1], 3, 3))
-    out[..., 0, 0] = c1 * s2 / c2
-    out[..., 0, 1] = s1 * s2 / c2
-    out[..., 0, 2] = 1.0
-    out[..., 1, 0] = -s1
-    out[..., 1, 1] = c1
-    out[..., 2, 0] = c1 / c2
-    out[..., 2, 1] = s1 / c2
-    return out
-
-
-class StepBlock(NamedTuple):
-    """A block of consecutive steps as team arrays, first axis the step (agents in topology
-    order): what the record holds. From the agents' Commands: tau the commanded torques
-    stacked [N, N m] (TeamIndex order), x_hat (N, N p), zeta_hat (N, m), h_int_hat (N, 6),
-    u_f (N, 6), scalars (5, N) one row per TELEMETRY_SCALARS name, estimate_step and
-    estimate_dropped (L,) per directed link (None when the agents do not report them); from
-    the physics: q, q_dot (true, stacked), box_pose (7,) [m, quaternion wxyz]; computed:
-    t [s], the errors and h_int_true (N, 6) [N, N m] (eq. 34)."""
-
-    k: np.ndarray
-    t: np.ndarray
-    q: np.ndarray
-    q_dot: np.ndarray
-    tau: np.ndarray
-    x_hat: np.ndarray
-    zeta_hat: np.ndarray
-    h_int_hat: np.ndarray
-    u_f: np.ndarray
-    scalars: np.ndarray
-    estimate_step: np.ndarray | None
-    estimate_dropped: np.ndarray | None
-    box_pose: np.ndarray
-    observer_error: np.ndarray
-    task_error: np.ndarray
-    task_rate_error: np.ndarray
-    reference_error: np.ndarray
-    h_int_true: np.ndarray
-
-    @property
-    def n(self) -> int:
-        return int(self.k.shape[0])
 
 
 class _Step(NamedTuple):
@@ -541,11 +498,3 @@ def _norms(V: np.ndarray) -> np.ndarray:
 def _row_norms(a: np.ndarray) -> np.ndarray:
     """np.linalg.norm(a, axis=-1), bit for bit (its own formula), without its wrapper."""
     return np.sqrt(np.add.reduce(a * a, axis=-1))
-
-
-def state_hash(physics_bytes: bytes, agent_bytes: list[bytes]) -> str:
-    """sha256 over the final physics state and every agent's state, in topology order."""
-    h = hashlib.sha256(physics_bytes)
-    for b in agent_bytes:
-        h.update(b)
-    return h.hexdigest()

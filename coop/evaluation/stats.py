@@ -1,5 +1,5 @@
 """On-line statistics of per-step series in bounded memory, so that a server's footprint does not
-grow with the length of its run (physics_server.metrics). No IO.
+grow with the length of its run (coop.evaluation.metrics). No IO.
 
 `FinalWindow`: the last `size` rows of a series of rows (a ring buffer); the summary's "final"
 (maximum) and "rms" values over the last second are computed from it exactly as from the full
