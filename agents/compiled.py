@@ -39,8 +39,8 @@ from typing import Any, Literal
 
 import numpy as np
 
-from agents import trajectory
 from coop.core.errors import ConfigError
+from coop.model import trajectory
 
 Backend = Literal["numpy", "numba"]
 BACKENDS: tuple[Backend, ...] = ("numpy", "numba")
@@ -78,7 +78,7 @@ _smoothstep7 = trajectory.smoothstep7
 
 
 def piecewise_zeta(t, k_sigma, sigma0, t0, duration, delta):  # type: ignore[no-untyped-def]
-    """[zeta_d; zeta_d_dot] of agents.trajectory.PiecewiseReference(t) (its `arrays()`), as
+    """[zeta_d; zeta_d_dot] of coop.model.trajectory.PiecewiseReference(t) (its `arrays()`), as
     agents.reference.zeta_reference forms them."""
     m = sigma0.shape[0]
     sigma = sigma0.copy()

@@ -45,7 +45,6 @@ from agents.adaptive import (
 from agents.estimator import JointStateEstimate, JointStateEstimator, PriorDynamics
 from agents.kinematics import EndEffectorKinematics, EndEffectorState, shift_wrench
 from agents.linalg import right_pinv, right_pinv_dot
-from agents.model import add_offset_frame, build_model, tool_frame_id
 from agents.nullspace import joint_limits, null_space_velocity_from_limits
 from agents.observer import observer_rate_from_sum
 from agents.prediction import predicted_reference, predicted_state
@@ -57,12 +56,13 @@ from agents.reference import (
 )
 from agents.regressor import SlotineLiRegressor, identifiable_basis, parameter_vector
 from agents.tasks import pseudo_inverse
-from agents.trajectory import PiecewiseReference
 from coop.core.config import EstimatorConfig, Gains
 from coop.core.errors import ConfigError, NumericalFault
 from coop.core.robots import get_robot_type
 from coop.core.types import POSE as POSE  # agents.node reads it here
 from coop.core.types import BasePose, ControlMode
+from coop.model.robot import add_offset_frame, build_model, tool_frame_id
+from coop.model.trajectory import PiecewiseReference
 
 IDENTIFIABLE_SEED = 0  # the states sampled for the identifiable directions (telemetry only)
 

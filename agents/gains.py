@@ -35,11 +35,11 @@ from numpy.typing import NDArray
 from agents.delay_margin import DelayMargin as DelayMargin
 from agents.delay_margin import prediction_horizon_limit as prediction_horizon_limit
 from agents.delay_margin import reference_delay_margin as reference_delay_margin
-from agents.model import build_model, tool_frame_id
 from agents.observer import lambda_L as observer_lambda_L
 from coop.core.config import Gains
 from coop.core.errors import ConfigError
 from coop.core.robots import get_robot_type
+from coop.model.robot import build_model, tool_frame_id
 
 FloatArray = NDArray[np.float64]
 

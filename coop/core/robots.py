@@ -2,8 +2,8 @@
 
 Each type is an arm on a holonomic base (two prismatic joints, X then Y, as in the paper's
 Section VII). The URDF is generated here once, as text, and that same text is loaded by Pinocchio
-(the controller, `agents.model`) and by MuJoCo (the work-cell, `physics_server.robot`), so the two
-engines see one model.
+(`coop.model.robot`, for the controller) and by MuJoCo (the work-cell, `physics_server.robot`),
+so the two engines see one model.
 
 What the generated URDF adds to the arm's file:
 - the base: link `base_x_link` on prismatic joint `base_x`, link `base_link_platform` on

@@ -441,7 +441,7 @@ class MetricsRecorder:
 
 def _reference_along(reference: PiecewiseReference, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(sigma_d, sigma_d_dot), each (n, m), at the times t (n,) [s]: reference(t_j)'s numbers
-    step by step (agents.trajectory: the same operations, elementwise, segment after segment,
+    step by step (coop.model.trajectory: the same operations, elementwise, segment after segment,
     on its plain arrays, as agents.compiled evaluates them too)."""
     sigma0, t0, duration, delta = reference.arrays()
     sigma = np.tile(sigma0, (t.size, 1))

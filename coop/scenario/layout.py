@@ -17,11 +17,11 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from agents.model import build_model, solve_ik, tool_frame_id
 from coop.core.errors import ConfigError
 from coop.core.robots import get_robot_type
 from coop.core.rotations import euler_zyx_from_matrix
 from coop.core.types import BasePose
+from coop.model.robot import build_model, solve_ik, tool_frame_id
 from coop.scenario.topology import BasePlacement
 
 

@@ -44,7 +44,6 @@ from agents import tasks
 from agents.compiled import default_backend, import_numba, resolve_backend
 from agents.controller import AgentConfig
 from agents.delay_margin import prediction_horizon_limit, reference_delay_margin
-from agents.trajectory import PiecewiseReference, Segment
 from coop.core.config import (
     GAIN_SETS,
     GRASP_WELD_TIMECONST,
@@ -57,6 +56,7 @@ from coop.core.config import (
 from coop.core.errors import ConfigError, TopologyError
 from coop.core.rotations import euler_zyx_from_matrix, unwrap_near
 from coop.core.types import ControlMode
+from coop.model.trajectory import PiecewiseReference, Segment
 from coop.scenario.layout import BoxGeometry, Layout, plan_layout, tool_euler_reference
 from coop.scenario.topology import Topology, load_topology
 from coop.wire.impairments import NO_IMPAIRMENTS, ImpairmentConfig
