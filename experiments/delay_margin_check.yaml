@@ -6,7 +6,7 @@
 #     coop topology check topologies/ring4.yaml            (the margins of the default gains)
 #     coop sweep experiments/delay_margin_check.yaml --jobs 2
 #     coop sweep experiments/delay_margin_check.yaml --jobs 2 --set topology=ring8 \
-#         --set gains.k_d=100 --set 'sweep.delay_ms=[0,50,70,80,84,87,88,90,95,100,110]'
+#         --set gains.k_d=100 --set 'sweep.delay_ms=[0,70,80,87,88,95,110]'
 #       (the default gains on ring8: margin 87 steps)
 version: 1
 name: delay_margin_check
@@ -21,4 +21,4 @@ gains: {k_d: 30.0}
 impairments:
   default: {loss: 0.0}
 sweep:
-  delay_ms: [0, 20, 30, 34, 36, 38, 39, 40, 42, 46, 50]
+  delay_ms: [0, 30, 36, 38, 39, 40, 42, 46, 50]

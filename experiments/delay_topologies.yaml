@@ -14,9 +14,6 @@ control: interaction
 noise: true
 seeds: [0, 1, 2]
 gains: {}
-impairments:
-  default: {loss: 0.0}
 sweep:
   topology: [mixed4, ring8]
-  delay_ms: [0, 20]
-  loss: [0.0, 0.2]
+  impairments.default: [{loss: 0.0}, {delay_ms: 20, loss: 0.2}]
