@@ -44,7 +44,7 @@ from agents.adaptive import (
 )
 from agents.estimator import JointStateEstimate, JointStateEstimator, PriorDynamics
 from agents.kinematics import EndEffectorKinematics, EndEffectorState, shift_wrench
-from agents.linalg import right_pinv, right_pinv_dot
+from agents.linalg import RANK_DEFICIENT, right_pinv, right_pinv_dot
 from agents.nullspace import joint_limits, null_space_velocity_from_limits
 from agents.observer import observer_rate_from_sum
 from agents.prediction import predicted_reference, predicted_state
@@ -57,7 +57,7 @@ from agents.reference import (
 from agents.regressor import SlotineLiRegressor, identifiable_basis, parameter_vector
 from agents.tasks import pseudo_inverse
 from coop.core.config import EstimatorConfig, Gains
-from coop.core.errors import ConfigError, NumericalFault
+from coop.core.errors import ConfigError, NumericalFault, SingularityError
 from coop.core.robots import get_robot_type
 from coop.core.types import POSE as POSE  # agents.node reads it here
 from coop.core.types import BasePose, ControlMode
@@ -333,7 +333,10 @@ class Agent:
             v_ref, v_ref_dot = v_task, v_task_dot
 
         # Layer 2: reference joint motion, the regressor and the torque.
-        J_pinv = right_pinv(ee.J)
+        try:
+            J_pinv = right_pinv(ee.J)
+        except SingularityError as exc:
+            raise SingularityError(f"robot {cfg.agent_id}: {exc} at step {k}") from None
         J_pinv_dot = right_pinv_dot(ee.J, J_pinv, ee.J_dot)
         qn_dot, qn_ddot = null_space_velocity_from_limits(
             ee.J, J_pinv, ee.J_dot, J_pinv_dot, q, q_dot, self.limits, g.k_n
@@ -719,7 +722,7 @@ class _CompiledStep:
         agent.kin._phi_prev = out[self._at_phi]
         if not pinv_ok:
             agent._raise_if_not_finite(k, q, q_dot, wrench_tool, neighbours, None, None)
-            raise np.linalg.LinAlgError("J J^T is not positive definite: J is rank deficient")
+            raise SingularityError(f"robot {agent.cfg.agent_id}: {RANK_DEFICIENT} at step {k}")
         interacting = self._interacting
         if interacting:
             self._momentum_flat = momentum_next = out[self._at_momentum]

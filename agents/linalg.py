@@ -23,9 +23,14 @@ import eigenpy
 import numpy as np
 from numpy.typing import NDArray
 
+from coop.core.errors import SingularityError
+
 FloatArray = NDArray[np.float64]
 
 _SUCCESS = eigenpy.ComputationInfo.Success
+RANK_DEFICIENT = (
+    "rank-deficient Jacobian (J J^T is not positive definite: a singular configuration)"
+)
 
 
 def right_pinv(J: FloatArray) -> FloatArray:
@@ -38,12 +43,12 @@ def right_pinv(J: FloatArray) -> FloatArray:
         (n, p) matrix J^+ with J J^+ = I_p; it equals the Moore-Penrose pseudo-inverse.
 
     Raises:
-        numpy.linalg.LinAlgError: if J J^T is not positive definite (J rank deficient).
+        SingularityError: if J J^T is not positive definite (J rank deficient).
     """
     # (J J^T)^{-1} is symmetric, so J^+ = (solve(J J^T, J))^T.
     llt = eigenpy.LLT(J.dot(J.T))
     if llt.info() != _SUCCESS:
-        raise np.linalg.LinAlgError("J J^T is not positive definite: J is rank deficient")
+        raise SingularityError(RANK_DEFICIENT)
     return llt.solve(J).T
 
 

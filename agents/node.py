@@ -29,7 +29,7 @@ from collections import Counter, deque
 import numpy as np
 
 from agents.controller import POSE, Agent, EstimateOut
-from coop.core.errors import CoopError, SchemaError
+from coop.core.errors import AgentHeldOut, SchemaError
 from coop.core.stats import LogHistogram
 from coop.wire import keys
 from coop.wire.impairments import FIRST_STEP, NO_IMPAIRMENTS, HeldLink, ImpairmentConfig, held_link
@@ -45,10 +45,6 @@ from coop.wire.messages import (
 from coop.wire.transport import Transport
 
 _ABSENT = object()  # a joining robot's placeholder for an absent neighbour's estimate
-
-
-class AgentHeldOut(CoopError):
-    """The server holds this agent's robot (it was lost): a new process must --rejoin."""
 
 
 class AgentNode:

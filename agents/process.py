@@ -30,7 +30,7 @@ from typing import Any, TypeVar
 
 from agents.controller import Agent, AgentConfig
 from agents.node import AgentNode
-from coop.core.errors import CoopError, LockstepTimeout, SchemaError
+from coop.core.errors import AgentFailed, LockstepTimeout, SchemaError
 from coop.wire import keys
 from coop.wire.impairments import NO_IMPAIRMENTS, ImpairmentConfig
 from coop.wire.messages import SERVER_ID, Control, Ready
@@ -38,10 +38,6 @@ from coop.wire.zenoh_transport import ZenohSettings, ZenohTransport, router_lost
 
 HANDSHAKE_PERIOD = 0.05  # [s] priors and Ready are re-sent this often until the run starts
 HEARTBEAT_PERIOD = 0.25  # [s] a running agent waiting this long for a step says it is alive
-
-
-class AgentFailed(CoopError):
-    """This agent's step raised or produced a non-finite value; the server has been told."""
 
 
 @dataclass

@@ -25,7 +25,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from coop.core.errors import CoopError, Interrupted, LockstepTimeout
+from coop.core.errors import AgentLost, CoopError, Interrupted, LockstepTimeout
 from coop.wire import keys
 from coop.wire.messages import SERVER_ID, Control, Final
 from coop.wire.transport import Inbox
@@ -33,7 +33,7 @@ from coop.wire.zenoh_transport import ZenohSettings, ZenohTransport, router_lost
 from physics_server.node import ServerNode, StepSink
 from physics_server.pacer import Pacer
 from physics_server.summary import finish_summary
-from physics_server.team import AgentLost, Team, check_policy
+from physics_server.team import Team, check_policy
 
 if TYPE_CHECKING:
     from coop.scenario.scenarios import Scenario

@@ -41,7 +41,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from coop.core.errors import ConfigError, CoopError, SchemaError
+from coop.core.errors import AgentLost, ConfigError, CoopError, SchemaError
 from coop.wire import keys
 from coop.wire.messages import SERVER_ID, Control, Ready
 from coop.wire.transport import Transport
@@ -51,10 +51,6 @@ POLICIES = ("abort", "hold")
 # [steps] the shortest waited hold (hold_wait): its rejoiner says Ready only once its
 # neighbours' estimates of steps after its subscription have reached it
 MIN_WAITED_HOLD = 10
-
-
-class AgentLost(CoopError):
-    """An agent process died, failed or stopped answering during the run."""
 
 
 @dataclass

@@ -49,6 +49,12 @@ class NumericalFault(PhysicsError):
     The run stops there (exit code 1); what was recorded up to the fault is kept."""
 
 
+class SingularityError(NumericalFault):
+    """A matrix the controller inverts is singular: a robot's Jacobian lost rank (a singular
+    configuration, which Assumption 3.2 excludes). The message names the robot and the step
+    where the controller knows them, e.g. "robot 3: rank-deficient Jacobian at step 1234"."""
+
+
 class LockstepTimeout(CoopError):
     """An agent did not answer within the step deadline."""
 
@@ -65,6 +71,28 @@ class RecordWriteError(RecordError):
     reason and the step; the record keeps every step before it (exit code 1: a failed run)."""
 
     exit_code = 1
+
+
+class AgentFailed(CoopError):
+    """This agent's step raised or produced a non-finite value; the server has been told."""
+
+
+class AgentHeldOut(CoopError):
+    """The server holds this agent's robot (it was lost): a new process must --rejoin."""
+
+
+class AgentLost(CoopError):
+    """An agent process died, failed or stopped answering during the run."""
+
+
+class RunFailed(CoopError):
+    """A distributed run ended on a fault; `summary` has everything recorded up to it, `logs`
+    the processes' last output."""
+
+    def __init__(self, message: str, summary: dict[str, Any] | None = None, logs: str = ""):
+        super().__init__(message)
+        self.summary = summary
+        self.logs = logs
 
 
 class RenderError(CoopError):

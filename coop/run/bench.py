@@ -404,7 +404,8 @@ def load(
     expected_mb_per_min is the growth explained by what the processes keep per step: nothing
     (the distributed server keeps no series, keep_series=False; the server's and the agents'
     step times are fixed-size histograms, coop.core.stats), so a slope is all excess."""
-    from coop.run.launcher import RunFailed, run_distributed
+    from coop.core.errors import RunFailed
+    from coop.run.launcher import run_distributed
 
     scenario = build_scenario(options)
     steps_expected = options.steps

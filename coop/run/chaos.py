@@ -240,8 +240,9 @@ def run_one(
     fault: Fault, workdir: Path, options: ScenarioOptions, reference_hash: str | None
 ) -> dict[str, Any]:
     """Run `fault`'s distributed run, inject it, and judge it (verdict)."""
+    from coop.core.errors import RunFailed
     from coop.results.record import read_record
-    from coop.run.launcher import RunFailed, agent_argv, run_distributed
+    from coop.run.launcher import agent_argv, run_distributed
     from coop.scenario.topology import load_topology
     from coop.wire.ports import free_port_block
 

@@ -65,7 +65,7 @@ from pathlib import Path
 from typing import Any
 
 from agents import compiled
-from coop.core.errors import ConfigError, CoopError, Interrupted, signal_of
+from coop.core.errors import ConfigError, Interrupted, RunFailed, signal_of
 from coop.run.console import clip
 from coop.scenario.scenarios import ScenarioOptions
 from coop.scenario.topology import Topology, load_topology
@@ -95,15 +95,6 @@ INTERRUPT_GRACE = SERVER_FINALS_TIMEOUT + SERVER_SILENCE_MARGIN  # [s]
 # numba's kernels are compiled (or loaded from its cache) once per process; two threads that
 # start runs at once must not do it at the same time (agents.compiled is not thread-safe).
 _COMPILE_LOCK = threading.Lock()
-
-
-class RunFailed(CoopError):
-    """A distributed run ended on a fault; `summary` has everything recorded up to it."""
-
-    def __init__(self, message: str, summary: dict | None = None, logs: str = ""):
-        super().__init__(message)
-        self.summary = summary
-        self.logs = logs
 
 
 @dataclass

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pinocchio as pin
+import pytest
 from conftest import mobile_ur5_model
 
 from agents.adaptive import (
@@ -13,9 +14,10 @@ from agents.adaptive import (
     reference_joint_velocity,
     slotine_li_torque,
 )
-from agents.linalg import right_pinv, right_pinv_dot
+from agents.linalg import RANK_DEFICIENT, right_pinv, right_pinv_dot
 from agents.nullspace import null_space_velocity
 from agents.regressor import SlotineLiRegressor, parameter_vector
+from coop.core.errors import NumericalFault, SingularityError
 
 ARMATURE = 0.1  # [kg m^2, kg]
 TOOL_FRAME = "tool0"
@@ -250,3 +252,34 @@ def test_adaptation_reduces_residual_tracking_error() -> None:
     assert rms_adaptive < 0.6 * rms_frozen, (
         f"rms |e| over the last 1 s: adaptive {rms_adaptive:.3e}, frozen {rms_frozen:.3e}"
     )
+
+
+def test_a_rank_deficient_jacobian_is_a_one_line_project_error():
+    """Assumption 3.2 excludes singular configurations; where one happens anyway the
+    pseudo-inverse raises the project's SingularityError (a NumericalFault: the run stops with
+    one line and exit code 1), not numpy's LinAlgError, which no command catches."""
+    J = np.zeros((6, 8))
+    J[:5, :5] = np.eye(5)  # rank 5
+    with pytest.raises(SingularityError, match="^rank-deficient Jacobian") as err:
+        right_pinv(J)
+    assert isinstance(err.value, NumericalFault) and "\n" not in str(err.value)
+
+
+def test_the_controller_names_the_robot_and_the_step_of_a_singularity(monkeypatch):
+    """The numpy step wraps the pseudo-inverse's error with the robot and the step."""
+    from agents import controller
+    from coop.scenario.scenarios import ScenarioOptions, agent_config, build_scenario
+
+    options = ScenarioOptions(topology="topologies/ring4.yaml", seconds=0.01, backend="numpy")
+    scenario = build_scenario(options)
+    agent = controller.Agent(agent_config(scenario, 3))
+
+    def singular(J):  # type: ignore[no-untyped-def]
+        raise SingularityError(RANK_DEFICIENT)
+
+    monkeypatch.setattr(controller, "right_pinv", singular)
+    q = np.asarray(agent.cfg.q_start, dtype=float)
+    neighbours = [agent.estimate()] * len(agent.cfg.neighbours)
+    with pytest.raises(SingularityError) as err:
+        agent.step(7, q, np.zeros_like(q), np.zeros(6), neighbours)
+    assert str(err.value) == f"robot 3: {RANK_DEFICIENT} at step 7"

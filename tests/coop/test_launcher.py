@@ -21,9 +21,9 @@ from pathlib import Path
 
 import pytest
 
-from coop.core.errors import ConfigError
+from coop.core.errors import ConfigError, RunFailed
 from coop.run.inprocess import run_inprocess
-from coop.run.launcher import RunFailed, check_distributed, process_alive, run_distributed
+from coop.run.launcher import check_distributed, process_alive, run_distributed
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, build_scenario
 from coop.scenario.topology import parse_topology
 from coop.wire.ports import PortBlock, free_port_block, search_stop

@@ -17,7 +17,8 @@ import time
 
 import pytest
 
-from coop.run.launcher import RunFailed, plain_router, process_alive, run_distributed
+from coop.core.errors import RunFailed
+from coop.run.launcher import plain_router, process_alive, run_distributed
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions
 from coop.wire.ports import free_port_block
 

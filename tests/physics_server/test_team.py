@@ -6,11 +6,11 @@ from collections import Counter
 
 import pytest
 
-from coop.core.errors import ConfigError
+from coop.core.errors import AgentLost, ConfigError
 from coop.wire import keys
 from coop.wire.messages import SERVER_ID, Control, Ready
 from coop.wire.transport import InMemoryTransport
-from physics_server.team import AgentLost, Team, check_policy
+from physics_server.team import Team, check_policy
 
 RUN = "t"
 

@@ -4,11 +4,11 @@ rejoiner starts and takes it back at the hold's end (physics_server.team; test_t
 import pytest
 from test_team import RUN, FakeNode, token  # noqa: E402 (beside test_team.py)
 
-from coop.core.errors import ConfigError
+from coop.core.errors import AgentLost, ConfigError
 from coop.wire import keys
 from coop.wire.messages import Ready
 from coop.wire.transport import InMemoryTransport
-from physics_server.team import AgentLost, Team, check_policy
+from physics_server.team import Team, check_policy
 
 
 def waited(hold_steps=20, wait=5.0):
