@@ -231,11 +231,15 @@ def _root_counts(D: FloatArray, A: FloatArray, loop: RobotLoop) -> Iterator[int]
     inside_alone = _roots_inside(p, c, np.diag(D))
     theta = np.linspace(0.0, math.pi, MIN_SAMPLES)
     mu = _coupling_eigenvalues(p, c, D, A, np.exp(1j * theta))
+    c_nu = c  # the numerator nu = c_d mu is computed with: every delay's beyond the horizon
+    nu = np.polyval(c_nu, np.exp(1j * theta))[:, None] * mu
     d = 0
     while True:
         c_d = _neighbour_numerator(loop, p, d)
+        if not np.array_equal(c_d, c_nu):  # within the prediction's horizon, and just past it
+            c_nu = c_d
+            nu = np.polyval(c_nu, np.exp(1j * theta))[:, None] * mu
         while True:
-            nu = np.polyval(c_d, np.exp(1j * theta))[:, None] * mu
             factor = np.prod(1.0 - np.exp(-1j * d * theta)[:, None] * nu, axis=1)
             step = np.angle(factor[1:] * np.conj(factor[:-1]))
             coarse = np.flatnonzero(np.abs(step) > MAX_PHASE_STEP)
@@ -248,9 +252,10 @@ def _root_counts(D: FloatArray, A: FloatArray, loop: RobotLoop) -> Iterator[int]
                 )
             middle = 0.5 * (theta[coarse] + theta[coarse + 1])
             theta = np.insert(theta, coarse + 1, middle)
-            mu = np.insert(
-                mu, coarse + 1, _coupling_eigenvalues(p, c, D, A, np.exp(1j * middle)), axis=0
-            )
+            mu_middle = _coupling_eigenvalues(p, c, D, A, np.exp(1j * middle))
+            mu = np.insert(mu, coarse + 1, mu_middle, axis=0)
+            nu_middle = np.polyval(c_nu, np.exp(1j * middle))[:, None] * mu_middle
+            nu = np.insert(nu, coarse + 1, nu_middle, axis=0)
         turns = step.sum() / math.pi  # [0, pi] and its mirror image: twice the half turn
         if abs(turns - round(turns)) > WINDING_TOLERANCE:
             raise ArithmeticError(f"delay {d}: winding {turns} turns is not an integer")

@@ -283,17 +283,24 @@ def _closed_loop_norms(L: np.ndarray, b: np.ndarray, gains: Gains, d: int) -> np
     return norms
 
 
+def _growth_rates(L: np.ndarray, b: np.ndarray, gains: Gains, d: int) -> tuple[float, float]:
+    """(the closed loop's growth rate per step, fitted on the second half of the run; log of
+    the transition's spectral radius, the linearisation's) at delay d."""
+    norms = _closed_loop_norms(L, b, gains, d)
+    half = CLOSED_LOOP_STEPS // 2
+    rate = math.log(norms[-1] / norms[half]) / (CLOSED_LOOP_STEPS - 1 - half)
+    loop = robot_loop(gains, DT)
+    assert loop is not None
+    return rate, math.log(spectral_radius(transition_matrix(L, b, loop, d)))
+
+
 @pytest.mark.slow
 def test_the_closed_loop_decays_at_the_margin_and_grows_one_step_after():
     L, b = _graph("ring4")
     margin = reference_delay_margin(L, b, SHORT_MARGIN, DT, curve=()).margin
     assert margin is not None
-    loop = robot_loop(SHORT_MARGIN, DT)
-    half = CLOSED_LOOP_STEPS // 2
     for d in (margin, margin + 1):
-        norms = _closed_loop_norms(L, b, SHORT_MARGIN, d)
-        rate = math.log(norms[-1] / norms[half]) / (CLOSED_LOOP_STEPS - 1 - half)
-        predicted = math.log(spectral_radius(transition_matrix(L, b, loop, d)))
+        rate, predicted = _growth_rates(L, b, SHORT_MARGIN, d)
         assert (rate < 0.0) == (d <= margin), f"delay {d}: growth rate {rate:.3g} per step"
         assert RATE_RATIO[0] <= rate / predicted <= RATE_RATIO[1], (
             f"delay {d}: growth rate {rate:.3g} per step, predicted {predicted:.3g}"
@@ -346,11 +353,8 @@ def test_with_prediction_the_root_count_is_the_transitions_and_the_closed_loop_a
     # At the margin the slowest mode decays by 4.4e-5 per step: over the fitted 10 000 steps the
     # next modes' beating still doubles the fitted rate (measured -8.8e-5), so only its sign is
     # checked there; one step after, the growth is fitted to 0.96x the prediction.
-    half = CLOSED_LOOP_STEPS // 2
     for d in (margin, margin + 1):
-        norms = _closed_loop_norms(L, b, EVERY_DELAY_PREDICTED, d)
-        rate = math.log(norms[-1] / norms[half]) / (CLOSED_LOOP_STEPS - 1 - half)
-        predicted = math.log(spectral_radius(transition_matrix(L, b, loop, d)))
+        rate, predicted = _growth_rates(L, b, EVERY_DELAY_PREDICTED, d)
         assert (rate < 0.0) == (d <= margin), f"delay {d}: growth rate {rate:.3g} per step"
         assert d <= margin or RATE_RATIO[0] <= rate / predicted <= RATE_RATIO[1], (
             f"delay {d}: growth rate {rate:.3g} per step, predicted {predicted:.3g}"
