@@ -102,13 +102,24 @@ class CompiledStep:
         self._at_zeta_hat, self._at_zeta_hat_dot = slice(o_z, o_z + m), slice(o_zd, o_zd + m)
         self._at_momentum = slice(o_mo, o_mo + 18)
         self._at_h_int, self._at_u_f = slice(o_h, o_h + POSE), slice(o_uf, o_uf + POSE)
-        # The joint-state estimator's parts the Kalman step reads (the others: its `step`)
+        # The joint-state estimator's parts the Kalman step reads (the others: its `step`); the
+        # gain schedule as a list of its (nv, 3, 2) gains (one view each, made once)
         estimator = agent.state_estimator
         self._kalman = estimator.cfg.kind == "kalman"
-        self._kalman_gains: np.ndarray = estimator.gains
+        self._kalman_gains: list[np.ndarray] = list(estimator.gains)
         dynamics = estimator.dynamics
         self._prior = dynamics if isinstance(dynamics, PriorDynamics) else None
         self._dynamics = dynamics
+        # What each step reads of the agent, bound once (the Pinocchio calls are read from
+        # `pin_calls` at each call, where a benchmark may have replaced them)
+        self._model, self._data, self._frame = agent.model, agent.kin.data, agent.kin.frame_id
+        self._tool_frame, self._regressor_data = agent.tool_frame, agent.regressor.data
+        self._neighbour_sums = agent.neighbour_sums
+        self._leader_reference = agent.cfg.reference
+        self._task = (agent.J_sigma, agent.J_sigma_pinv, agent.task_rows, agent.p_frame_tool)
+        self._object = (agent.object_inertia, agent.w_gravity)
+        self._no_h_int_hat = np.zeros(POSE)  # kinematic mode's h_int_hat (never written)
+        self._no_h_int_hat.flags.writeable = False
         # The momentum observer's state as the kernel keeps it, [integral, theta, momentum0],
         # and the MomentumObserverState of views into it that the last state returned holds.
         self._momentum_flat = self._empty
@@ -118,29 +129,28 @@ class CompiledStep:
         self, state: AgentState, q: np.ndarray, q_dot: np.ndarray, wrench_tool: np.ndarray
     ) -> JointStateEstimate:
         """The Kalman step of JointStateEstimator.step (the other kinds: that method)."""
-        agent = self.agent
         prev, tau_prev = state.joint_estimate, state.tau_prev
         if not self._kalman or prev is None:
-            return agent.state_estimator.step(prev, q, q_dot, wrench_tool, tau_prev)
+            return self.agent.state_estimator.step(prev, q, q_dot, wrench_tool, tau_prev)
         a_model = self._zeros_nv
         prior = self._prior
         if prior is not None and tau_prev is not None:
             # The tool Jacobian at the previous estimate: the kinematics of the previous step
             # are still in the controller's Data (PriorDynamics computes it afresh).
-            J_tool = self.pin_calls.frame_jacobian(
-                agent.model, agent.kin.data, agent.tool_frame, _WORLD_ALIGNED
-            )
+            calls = self.pin_calls
+            J_tool = calls.frame_jacobian(self._model, self._data, self._tool_frame, _WORLD_ALIGNED)
             tau_net = self.prior_torque(
                 tau_prev, prior.effort, prior.friction, prev.q_dot, J_tool, wrench_tool
             )
-            a_model = self.pin_calls.aba(prior.model, prior.data, prev.q, prev.q_dot, tau_net)
+            a_model = calls.aba(prior.model, prior.data, prev.q, prev.q_dot, tau_net)
         elif self._dynamics is not None and tau_prev is not None:
             a_model = self._dynamics(prev.q, prev.q_dot, tau_prev, wrench_tool)
+        n = prev.n
         gains = self._kalman_gains
-        L = gains[min(prev.n - 1, len(gains) - 1)]
+        L = gains[n - 1] if n < len(gains) else gains[-1]
         x = self.kalman_correct(prev.q, prev.q_dot, prev.d, a_model, self._dt, L, q, q_dot)
         nv = self._nv
-        return JointStateEstimate(x[:nv], x[nv : 2 * nv], x[2 * nv :], prev.n + 1)
+        return JointStateEstimate(x[:nv], x[nv : 2 * nv], x[2 * nv :], n + 1)
 
     def __call__(
         self,
@@ -152,7 +162,7 @@ class CompiledStep:
         neighbours: Sequence[EstimateOut],
         ages: Sequence[int] | None = None,
     ) -> StepResult:
-        agent, calls = self.agent, self.pin_calls
+        calls = self.pin_calls
         # The kernels are compiled for writable arrays only (agents.compiled.kernels): copies of
         # read-only inputs (decoded messages are read-only views of their payload).
         if not q.flags.writeable:
@@ -162,20 +172,21 @@ class CompiledStep:
         if not wrench_tool.flags.writeable:
             wrench_tool = wrench_tool.copy()
         joint = self._joint_state(state, q, q_dot, wrench_tool)
+        q_hat, q_dot_hat = joint.q, joint.q_dot
 
-        model, data, frame = agent.model, agent.kin.data, agent.kin.frame_id
-        calls.joint_jacobians_time_variation(model, data, joint.q, joint.q_dot)
+        model, data, frame = self._model, self._data, self._frame
+        calls.joint_jacobians_time_variation(model, data, q_hat, q_dot_hat)
         T_world_frame = calls.frame_placement(model, data, frame).homogeneous
         J_geo = calls.frame_jacobian(model, data, frame, _WORLD_ALIGNED)
         J_geo_dot = calls.frame_jacobian_dot(model, data, frame, _WORLD_ALIGNED)
 
-        x_hat_sum, zeta_hat_sum, zeta_hat_dot_sum = agent.neighbour_sums(neighbours, ages)
+        x_hat_sum, zeta_hat_sum, zeta_hat_dot_sum = self.agent.neighbour_sums(neighbours, ages)
         zeta_ref = self._zeros_2m
         if self._reference is not None:
             zeta_ref = self.piecewise_zeta(k * self._dt, self._k_sigma, *self._reference)
-        elif agent.cfg.reference is not None:
+        elif self._leader_reference is not None:
             t = k * self._dt
-            zeta_ref = np.concatenate(zeta_reference(*agent.cfg.reference(t), self._k_sigma))
+            zeta_ref = np.concatenate(zeta_reference(*self._leader_reference(t), self._k_sigma))
         params = self._params
         params[compiled.P_N_NEIGHBOURS] = len(neighbours)
         momentum = state.momentum_observer
@@ -187,10 +198,12 @@ class CompiledStep:
             momentum_flat = np.concatenate((momentum.integral, momentum.theta, momentum.momentum0))
         ref = state.ref
         u_f = state.force_integral.u_f
+        J_sigma, J_sigma_pinv, task_rows, p_frame_tool = self._task
+        object_inertia, w_gravity = self._object
         out, kappa_i, pinv_ok, screen = self.control(
             params,
-            joint.q,
-            joint.q_dot,
+            q_hat,
+            q_dot_hat,
             T_world_frame,
             J_geo,
             J_geo_dot,
@@ -202,13 +215,13 @@ class CompiledStep:
             zeta_hat_sum,
             zeta_hat_dot_sum,
             zeta_ref,
-            agent.J_sigma,
-            agent.J_sigma_pinv,
-            agent.task_rows,
-            agent.p_frame_tool,
+            J_sigma,
+            J_sigma_pinv,
+            task_rows,
+            p_frame_tool,
             wrench_tool,
-            agent.object_inertia,
-            agent.w_gravity,
+            object_inertia,
+            w_gravity,
             momentum_flat,
             self._h_int_d,
             u_f,
@@ -216,24 +229,14 @@ class CompiledStep:
             self._limit_weight,
         )
         if not pinv_ok:
+            agent = self.agent
             agent.raise_if_not_finite(state, k, q, q_dot, wrench_tool, neighbours, None, None)
             raise SingularityError(f"robot {agent.cfg.agent_id}: {RANK_DEFICIENT} at step {k}")
-        interacting = self._interacting
-        momentum_next = state.momentum_observer
-        if interacting:
-            self._momentum_flat = flat = out[self._at_momentum]
-            momentum_next = self._momentum_state = interaction.MomentumObserverState(
-                flat[:6], flat[6:12], flat[12:]
-            )
 
-        regressor_data = agent.regressor.data
+        regressor_data = self._regressor_data
         q_sigma_ddot = out[self._at_q_sigma_ddot]
-        regressor_1 = calls.regressor(
-            model, regressor_data, joint.q, out[self._at_v1], q_sigma_ddot
-        )
-        regressor_2 = calls.regressor(
-            model, regressor_data, joint.q, out[self._at_v2], q_sigma_ddot
-        )
+        regressor_1 = calls.regressor(model, regressor_data, q_hat, out[self._at_v1], q_sigma_ddot)
+        regressor_2 = calls.regressor(model, regressor_data, q_hat, out[self._at_v2], q_sigma_ddot)
         tau_pi, tau_pi_sq, s_sq = self.finish(
             regressor_1,
             regressor_2,
@@ -246,32 +249,33 @@ class CompiledStep:
         )
         nv = self._nv
         tau = tau_pi[:nv]
-        force_integral = state.force_integral
-        if interacting:
+        if self._interacting:
+            self._momentum_flat = flat = out[self._at_momentum]
+            momentum = self._momentum_state = interaction.MomentumObserverState(
+                flat[:6], flat[6:12], flat[12:]
+            )
             u_f = out[self._at_u_f]
             force_integral = interaction.ForceIntegralState(u_f=u_f)
             h_int_hat = out[self._at_h_int]
         else:
-            h_int_hat = np.zeros(POSE)
+            force_integral = state.force_integral
+            h_int_hat = self._no_h_int_hat
         s_norm = math.sqrt(s_sq)
         telemetry = Telemetry(
-            state.x_hat, ref.zeta_hat, h_int_hat, u_f, kappa_i, s_norm, state.pi_hat, joint.q
+            state.x_hat, ref.zeta_hat, h_int_hat, u_f, kappa_i, s_norm, state.pi_hat, q_hat
         )
+        x_hat = out[self._at_x_hat]
+        ref = ReferenceState(out[self._at_zeta_hat], out[self._at_zeta_hat_dot])
         new = AgentState(
-            x_hat=out[self._at_x_hat],
-            ref=ReferenceState(out[self._at_zeta_hat], out[self._at_zeta_hat_dot]),
-            pi_hat=tau_pi[nv:],
-            phi=out[self._at_phi],
-            force_integral=force_integral,
-            momentum_observer=momentum_next,
-            joint_estimate=joint,
-            tau_prev=tau,
+            x_hat, ref, tau_pi[nv:], out[self._at_phi], force_integral, momentum, joint, tau
         )
-        estimate = new.estimate()
+        estimate = EstimateOut(x_hat, ref.zeta_hat, ref.zeta_hat_dot)  # new.estimate()
         # The numpy step's screen: the squares `control` and `finish` summed and the
         # telemetry's. The joint estimate is in it through s = q_sigma_dot - q_dot and the
         # kinematics of q; its disturbance d is finite while q_dot is (d_k = d_k-1 + L e_k).
         screen += tau_pi_sq + s_norm
         if not math.isfinite(screen):
-            agent.raise_if_not_finite(new, k, q, q_dot, wrench_tool, neighbours, tau, telemetry)
+            self.agent.raise_if_not_finite(
+                new, k, q, q_dot, wrench_tool, neighbours, tau, telemetry
+            )
         return tau, estimate, telemetry, new

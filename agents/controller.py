@@ -237,15 +237,17 @@ class Agent:
                 self._predicted(e, a * self.cfg.dt) if 0 < a <= horizon else e
                 for e, a in zip(neighbours, ages, strict=True)
             ]
+        first = neighbours[0]
         if len(neighbours) == 1:  # copies: new, writable arrays (the compiled step needs them)
-            (e,) = neighbours
-            return e.x_hat.copy(), e.zeta_hat.copy(), e.zeta_hat_dot.copy()
-        first, *others = neighbours
-        x_hat_sum, zeta_hat_sum, zeta_hat_dot_sum = first.x_hat, first.zeta_hat, first.zeta_hat_dot
-        for e in others:
-            x_hat_sum = x_hat_sum + e.x_hat
-            zeta_hat_sum = zeta_hat_sum + e.zeta_hat
-            zeta_hat_dot_sum = zeta_hat_dot_sum + e.zeta_hat_dot
+            return first.x_hat.copy(), first.zeta_hat.copy(), first.zeta_hat_dot.copy()
+        second = neighbours[1]
+        x_hat_sum = first.x_hat + second.x_hat
+        zeta_hat_sum = first.zeta_hat + second.zeta_hat
+        zeta_hat_dot_sum = first.zeta_hat_dot + second.zeta_hat_dot
+        for e in neighbours[2:]:  # in place into the new sums: the same additions in order
+            x_hat_sum += e.x_hat
+            zeta_hat_sum += e.zeta_hat
+            zeta_hat_dot_sum += e.zeta_hat_dot
         return x_hat_sum, zeta_hat_sum, zeta_hat_dot_sum
 
     def _predicted(self, e: EstimateOut, h: float) -> EstimateOut:

@@ -80,7 +80,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
@@ -101,8 +101,7 @@ DOUBLING_TOL = 1e-13  # relative change at which the Riccati doubling has conver
 DOUBLING_MAX_STEPS = 100
 
 
-@dataclass(frozen=True)
-class JointStateEstimate:
+class JointStateEstimate(NamedTuple):
     """One robot's estimate of its joint state.
 
     Attributes:

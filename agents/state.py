@@ -5,11 +5,13 @@ state at step k+1 with the torque, the estimate it publishes and its telemetry.
 
 The states are never written in place: a step returns new arrays (or views into the new arrays
 of a compiled kernel), so the published estimate and the telemetry share them without copies.
+They are named tuples, immutable as frozen dataclasses are and made in a quarter of the time
+(each step makes several: ~0.4 us against ~1.4-1.8 us for eight fields).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -21,8 +23,7 @@ from agents.reference import ReferenceState
 FloatArray = NDArray[np.float64]
 
 
-@dataclass(frozen=True)
-class EstimateOut:
+class EstimateOut(NamedTuple):
     """What robot i sends its neighbours: its estimates for the next step."""
 
     x_hat: FloatArray
@@ -30,8 +31,7 @@ class EstimateOut:
     zeta_hat_dot: FloatArray
 
 
-@dataclass(frozen=True)
-class Telemetry:
+class Telemetry(NamedTuple):
     """What robot i reports each step besides its torque (for records and metrics): its own
     estimates, nothing of the plant's truth (coop.evaluation compares them with it)."""
 
@@ -45,8 +45,7 @@ class Telemetry:
     q_hat: FloatArray  # (nv,) the joint positions the step used (its joint-state estimate)
 
 
-@dataclass(frozen=True)
-class AgentState:
+class AgentState(NamedTuple):
     """Every number one robot's controller carries from step to step.
 
     Attributes:

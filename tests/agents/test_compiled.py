@@ -63,7 +63,7 @@ def _record(
                 q.copy(),
                 q_dot.copy(),
                 wrench.copy(),
-                [dataclasses.replace(e) for e in neighbours],
+                [e._replace() for e in neighbours],
                 ages,
             )
         )
@@ -112,10 +112,7 @@ def _compare(scenario, inputs, agent_id: int) -> tuple[float, str]:
             "tau": (tau_a, tau_b),
             **{f: (getattr(est_a, f), getattr(est_b, f)) for f in ("x_hat", "zeta_hat")},
             "zeta_hat_dot": (est_a.zeta_hat_dot, est_b.zeta_hat_dot),
-            **{
-                f.name: (getattr(tel_a, f.name), getattr(tel_b, f.name))
-                for f in dataclasses.fields(tel_a)
-            },
+            **{f: (getattr(tel_a, f), getattr(tel_b, f)) for f in tel_a._fields},
             "pi_hat": (ref.state.pi_hat, fast.state.pi_hat),
             "joint estimate": (
                 ref.state.joint_estimate.as_array(),
