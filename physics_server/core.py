@@ -151,7 +151,7 @@ class PhysicsCore:
         readings = np.concatenate([true.q, true.q_dot, true.wrench.ravel()])
         if self.noise.enabled:
             e = self.rng.standard_normal(self._draws)
-            readings = readings + self._noise_sd * e[self._noise_at]
+            readings += self._noise_sd * e[self._noise_at]  # a new vector: added in place
         return {
             i: Sensing(
                 sender=SERVER_ID, step=k, q=readings[q], q_dot=readings[q_dot], wrench=readings[w]
@@ -193,7 +193,7 @@ class PhysicsCore:
             )
             raise NumericalFault(f"robot {bad}: non-finite torque at step {k}") from None
         self._truth = None  # the state moves
-        if clipped.any():
+        if np.count_nonzero(clipped):
             for i, n in zip(self.ids, clipped.tolist(), strict=True):
                 self.saturations[i] += n
         cell = self.cell

@@ -106,8 +106,10 @@ class TeamIndex:
     ctrl: np.ndarray | slice  # (sum n_r,) ctrl addresses (a slice when contiguous)
     effort: np.ndarray  # (sum n_r,) [N or N m]
     effort_low: np.ndarray  # -effort
-    wrench: np.ndarray  # (N, 6) sensordata addresses of the tool force and torque
-    site: np.ndarray  # (N,) tool sites
+    # (N, 6) sensordata addresses of the tool force and torque, and (N,) the tool sites (each a
+    # slice when contiguous: a view instead of a gather)
+    wrench: np.ndarray | slice
+    site: np.ndarray | slice
 
     joints: tuple[slice, ...]  # robot r's joints in a stacked joint vector
 
@@ -126,6 +128,13 @@ class TeamReading(NamedTuple):
     q_dot: np.ndarray
     wrench: np.ndarray
     tool_pos: np.ndarray
+
+
+def _slice_if_contiguous(addresses: np.ndarray) -> np.ndarray | slice:
+    """The slice of consecutive addresses, else the addresses themselves."""
+    if addresses.size and bool(np.all(np.diff(addresses) == 1)):
+        return slice(int(addresses[0]), int(addresses[-1]) + 1)
+    return addresses
 
 
 def _contiguous(ids: list[int], what: str) -> slice:
@@ -329,25 +338,25 @@ class WorkCell:
                 [np.arange(getattr(ix, part).start, getattr(ix, part).stop) for ix in ixs]
             )
 
-        ctrl = gather("ctrl")
-        contiguous = bool(np.all(np.diff(ctrl) == 1))
         offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
         o = offsets.tolist()
+        wrench = np.array(
+            [
+                np.r_[ix.force_adr : ix.force_adr + 3, ix.torque_adr : ix.torque_adr + 3]
+                for ix in ixs
+            ]
+        )
+        wrench_at = _slice_if_contiguous(wrench.ravel())
         return TeamIndex(
             ids=tuple(ids),
             offsets=offsets,
             qpos=gather("qpos"),
             qvel=gather("qvel"),
-            ctrl=slice(int(ctrl[0]), int(ctrl[-1]) + 1) if contiguous else ctrl,
+            ctrl=_slice_if_contiguous(gather("ctrl")),
             effort=np.concatenate([ix.effort for ix in ixs]),
             effort_low=-np.concatenate([ix.effort for ix in ixs]),
-            wrench=np.array(
-                [
-                    np.r_[ix.force_adr : ix.force_adr + 3, ix.torque_adr : ix.torque_adr + 3]
-                    for ix in ixs
-                ]
-            ),
-            site=np.array([ix.tool_site for ix in ixs]),
+            wrench=wrench if isinstance(wrench_at, np.ndarray) else wrench_at,
+            site=_slice_if_contiguous(np.array([ix.tool_site for ix in ixs])),
             joints=tuple(slice(a, b) for a, b in zip(o[:-1], o[1:], strict=True)),
         )
 
@@ -362,8 +371,9 @@ class WorkCell:
         clipped = applied != tau  # an infinite torque is clipped too: checked with them
         # a NaN stays NaN through the clip and the sum of squares of bounded values does not
         # overflow: one dot product tells whether the torques are finite
+        # (np.count_nonzero: ndarray.any costs ~1.2 us, through a Python-level wrapper)
         if not math.isfinite(applied.dot(applied)) or (
-            clipped.any() and not np.isfinite(tau).all()
+            np.count_nonzero(clipped) and not np.isfinite(tau).all()
         ):
             raise PhysicsError("non-finite torque command")
         self._ctrl[team.ctrl] = applied
@@ -434,7 +444,7 @@ class WorkCell:
         """MuJoCo's warnings raised so far ('CNSTRFULL: 1 time(s), last info 1234', ...): empty
         unless the simulation is in trouble (a full arena drops constraints; a bad control is
         zeroed). About 1 us when empty."""
-        if not self._warning_counts.any():
+        if not np.count_nonzero(self._warning_counts):
             return []
         return [
             f"{w.name.removeprefix('mjWARN_')}: {int(self.data.warning[int(w)].number)} "
@@ -457,11 +467,12 @@ class WorkCell:
         # to the box: the wrench the robot exerts on the object (verified in the tests).
         R = self._site_xmat[team.site].reshape(-1, 1, 3, 3)  # tool site -> world
         site_wrench = self._sensordata[team.wrench].reshape(-1, 2, 3, 1)  # force, torque
+        tool_pos = self._site_xpos[team.site]
         return TeamReading(
             self._qpos[team.qpos],
             self._qvel[team.qvel],
             (R @ site_wrench).reshape(-1, 6),
-            self._site_xpos[team.site],
+            tool_pos.copy() if isinstance(team.site, slice) else tool_pos,  # new arrays
         )
 
     def box_pose(self) -> np.ndarray:
