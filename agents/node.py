@@ -5,9 +5,11 @@ The same node runs over the in-memory transport (coop.run.inprocess) and over Ze
 (agents.process); payloads are the same bytes, so the two are bit-identical.
 
 Protocol of step k (docs/architecture in README): the server publishes each robot's Sensing(k)
-on that robot's key; agent i waits for it and for every neighbour's Estimate(k-1), steps,
-publishes Estimate(k) and Command(k). Before step 0 every agent publishes its priors as
-Estimate(-1).
+on that robot's key; agent i waits for it and for every neighbour's estimate of step k-1 (the
+`next_*` fields of its Command(k-1)), steps, and publishes Command(k) on its step key, one
+publication that the server and the neighbours read. Before step 0 every agent publishes its
+priors as Estimate(-1) on the same key. "Estimate(s)" below is sender j's estimate sent at
+step s: the priors for s = -1, Command(s)'s next_* fields after.
 
 Impairments (coop.wire.impairments) are applied at the receiving side, in simulation time: the
 sender always sends; agent i still waits until it has *received* every neighbour's Estimate(k-1),
@@ -31,6 +33,7 @@ import numpy as np
 from agents.controller import POSE, Agent, EstimateOut
 from coop.core.errors import AgentHeldOut, SchemaError
 from coop.core.stats import LogHistogram
+from coop.core.timeline import Timeline
 from coop.wire import keys
 from coop.wire.impairment_config import NO_IMPAIRMENTS, ImpairmentConfig
 from coop.wire.impairments import FIRST_STEP, HeldLink, held_link
@@ -40,12 +43,14 @@ from coop.wire.messages import (
     Estimate,
     Final,
     Sensing,
+    canonical_prefix,
     check_sizes,
     drop_counts,
 )
 from coop.wire.transport import Transport
 
 _ABSENT = object()  # a joining robot's placeholder for an absent neighbour's estimate
+_PRIORS = canonical_prefix(Estimate)  # the step key's payloads before step 0
 
 
 class AgentNode:
@@ -74,18 +79,19 @@ class AgentNode:
             "zeta_hat": e.zeta_hat.size,
             "zeta_hat_dot": e.zeta_hat_dot.size,
         }
+        self._step_sizes = {f"next_{name}": n for name, n in self._estimate_sizes.items()}
         self._sensing_sizes = {"q": agent.model.nq, "q_dot": agent.model.nv, "wrench": POSE}
-        self._sensing = transport.subscribe(keys.sensing_key(run, self.id))
+        self._sensing = transport.subscribe(keys.sensing_key(run, self.id), lockstep=True)
         self._estimates = {
-            j: transport.subscribe(keys.estimate_key(run, j)) for j in self.neighbours
+            j: transport.subscribe(keys.step_key(run, j), lockstep=True) for j in self.neighbours
         }
-        self._estimate_key = keys.estimate_key(run, self.id)
-        self._command_key = keys.command_key(run, self.id)
+        self._step_key = keys.step_key(run, self.id)
         self.links: dict[int, HeldLink] = {
             j: held_link(impairments, "estimate", seed, self.id, j) for j in self.neighbours
         }
         self._sensing_queue: deque[Sensing] = deque()
         self.step_us = LogHistogram()  # [us] each step's controller time, in fixed memory
+        self.timeline: Timeline | None = None  # each step's marks (coop.core.timeline)
         self.k = -1  # the last step taken
         # Joining a running team (agents.process, rejoin): no priors; the first step not held
         # for this robot re-initialises the controller from the neighbours' newest estimates.
@@ -141,7 +147,18 @@ class AgentNode:
         msg = Estimate(
             sender=self.id, step=k, x_hat=e.x_hat, zeta_hat=e.zeta_hat, zeta_hat_dot=e.zeta_hat_dot
         )
-        self.transport.publish(self._estimate_key, msg.encode())
+        self.transport.publish(self._step_key, msg.encode())
+
+    def awaiting(self) -> object:
+        """The inbox the next step waits for: this robot's sensing, else the first neighbour
+        whose estimate it still needs (a process loop may wait on it alone: the others queue)."""
+        if not self._sensing_queue:
+            return self._sensing
+        k = self._sensing_queue[0].step
+        for j, link in self.links.items():
+            if not link.ready(k):
+                return self._estimates[j]
+        return self._sensing
 
     def _receive(self) -> None:
         """Queue the usable sensing, offer the usable estimates to their links; drop and count
@@ -153,6 +170,8 @@ class AgentNode:
                 self.dropped[exc.reason] += 1
                 continue
             self._sensing_queue.append(sensing)
+            if self.timeline is not None:
+                self.timeline.mark(sensing.step, 0)
             if self._joining:
                 self._absent = {int(j) for j in sensing.held} | {int(j) for j in sensing.silent}
         for j, inbox in self._estimates.items():
@@ -178,17 +197,27 @@ class AgentNode:
         return msg
 
     def _offer_estimate(self, j: int, payload: bytes) -> None:
-        """Offer the Estimate in `payload` to neighbour j's link if it is j's, of the team's
-        sizes, and of a step the link can still use; else SchemaError with the reason.
+        """Offer the estimate in `payload` (neighbour j's priors, an Estimate, or its
+        Command's next_* fields) to j's link if it is j's, of the team's sizes, and of a step
+        the link can still use; else SchemaError with the reason.
 
         The lockstep bounds the step from above: j's Estimate(s) needs the server's Sensing(s),
         which needs this robot's Command(s - 1), so s <= self.k + 1 (a joining robot does not
         know the team's step yet). The priors Estimate(-1) are re-sent until the run starts
         (agents.process): their copies are not counted."""
-        msg = Estimate.decode(payload)
+        estimate: EstimateOut
+        if payload.startswith(_PRIORS):
+            prior = Estimate.decode(payload)
+            msg: Estimate | Command = prior
+            check_sizes(prior, self._estimate_sizes)
+            estimate = EstimateOut(prior.x_hat, prior.zeta_hat, prior.zeta_hat_dot)
+        else:
+            cmd = Command.decode(payload)
+            msg = cmd
+            check_sizes(cmd, self._step_sizes)
+            estimate = EstimateOut(cmd.next_x_hat, cmd.next_zeta_hat, cmd.next_zeta_hat_dot)
         if msg.sender != j:
             raise SchemaError(f"estimate on agent {j}'s key claims sender {msg.sender}", "sender")
-        check_sizes(msg, self._estimate_sizes)
         s, priors = msg.step, FIRST_STEP["estimate"]
         if s < priors:
             raise SchemaError(f"estimate of agent {j} for step {s}", "stale")
@@ -196,7 +225,9 @@ class AgentNode:
             raise SchemaError(
                 f"estimate of agent {j} for step {s}, this robot's last step is {self.k}", "future"
             )
-        if not self.links[j].offer(s, msg) and s != priors:
+        if (s == priors) != (type(msg) is Estimate):
+            raise SchemaError(f"{msg.TYPE} of agent {j} for step {s}", "type")
+        if not self.links[j].offer(s, estimate) and s != priors:
             raise SchemaError(f"estimate of agent {j} for step {s}: already received", "stale")
 
     def poll(self) -> int:
@@ -233,8 +264,7 @@ class AgentNode:
                 link = self.links[j]
                 used[n], e = link.use(k)
                 dropped[n] = link.stats.dropped
-                absent = e is _ABSENT
-                got.append(None if absent else EstimateOut(e.x_hat, e.zeta_hat, e.zeta_hat_dot))
+                got.append(None if e is _ABSENT else e)
             if rejoining:  # from the neighbours present only
                 self.agent.rejoin(sensing.q, sensing.q_dot, [e for e in got if e is not None])
                 self._joining = False
@@ -243,12 +273,17 @@ class AgentNode:
                 own = self.agent.estimate()
                 neighbours = [own if e is None else e for e in got]
             self.k = k
+            timeline = self.timeline
+            if timeline is not None:
+                timeline.mark(k, 1)
             t0 = time.perf_counter()
             ages = [k - 1 - int(s) for s in used.tolist()]  # each estimate's extra age [steps]
             tau, estimate, tel = self.agent.step(
                 k, sensing.q, sensing.q_dot, sensing.wrench, neighbours, ages
             )
             self.step_us.add((time.perf_counter() - t0) * 1e6)
+            if timeline is not None:
+                timeline.mark(k, 2)
             cmd = Command(
                 sender=self.id,
                 step=k,
@@ -259,16 +294,21 @@ class AgentNode:
                 u_f=tel.u_f,
                 pi_hat=tel.pi_hat,
                 q_hat=tel.q_hat,
+                next_x_hat=estimate.x_hat,
+                next_zeta_hat=estimate.zeta_hat,
+                next_zeta_hat_dot=estimate.zeta_hat_dot,
                 kappa=tel.kappa,
                 s_norm=tel.s_norm,
                 estimate_step=used,
                 estimate_dropped=dropped,
             )
-            # The estimate before the command: a server that used Command(k) may then count on
-            # Estimate(k) having been sent (a robot killed between the two is silent at k + 1,
-            # and its neighbours do not wait for an estimate that never comes).
-            self._publish_estimate(k, estimate)
-            self.transport.publish(self._command_key, cmd.encode())
+            # One publication: a server that used Command(k) knows that the estimate of step k
+            # was sent with it (a robot killed before it is silent at k + 1, and its
+            # neighbours do not wait for an estimate that never comes).
+            payload = cmd.encode()
+            if timeline is not None:
+                timeline.mark(k, 3)
+            self.transport.publish(self._step_key, payload)
             done += 1
         return done
 

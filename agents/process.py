@@ -4,7 +4,8 @@ Lifecycle: open the session, declare this process's liveliness token (its own in
 coop.wire.keys), subscribe to the control key and the server's liveliness, build the controller
 (the slow part), subscribe to its own sensing and each neighbour's estimate, then keep
 publishing the priors (Estimate(-1)) until every neighbour's priors have arrived, and `Ready`
-until the first sensing arrives. Then step whenever the inbox allows (agents.node.AgentNode).
+until the first sensing arrives. Then step whenever the inbox allows (agents.node.AgentNode),
+waiting on the one input the next step needs (coop.wire.zenoh_transport).
 The run ends on the server's `finish` (reply with `Final`), its `abort`, the loss of its
 liveliness token, or no message from it for `server_timeout` seconds (a hung server keeps its
 token for Zenoh's 10 s lease). An agent that has waited HEARTBEAT_PERIOD for its next step (for
@@ -30,6 +31,7 @@ from typing import Any, TypeVar
 
 from agents.controller import Agent, AgentConfig
 from agents.node import AgentNode
+from coop.core import timeline
 from coop.core.errors import AgentFailed, LockstepTimeout, SchemaError
 from coop.wire import keys
 from coop.wire.impairment_config import NO_IMPAIRMENTS, ImpairmentConfig
@@ -38,6 +40,7 @@ from coop.wire.zenoh_transport import ZenohSettings, ZenohTransport, router_lost
 
 HANDSHAKE_PERIOD = 0.05  # [s] priors and Ready are re-sent this often until the run starts
 HEARTBEAT_PERIOD = 0.25  # [s] a running agent waiting this long for a step says it is alive
+STEPS_KEPT = timeline.MAX_STEPS  # an agent does not know the run's length: the most kept
 
 
 @dataclass
@@ -62,6 +65,7 @@ def run_agent(
     `fail_at_step` (fault drills and tests) makes the controller raise at that step."""
     agent_id = config.agent_id
     transport = ZenohTransport(settings)
+    node: AgentNode | None = None
     try:
         # The token first, before the controller's start-up (the model, the gain schedule:
         # the slow part): a process killed during it is then named by the server at once
@@ -80,7 +84,8 @@ def run_agent(
         if fail_at_step is not None:
             agent.step = _failing_at(agent.step, fail_at_step)  # type: ignore[method-assign]
         node = AgentNode(agent, transport, run, impairments, seed, joining=rejoin)
-        command_key = keys.command_key(run, agent_id)
+        node.timeline = timeline.from_env(f"agent{agent_id}", timeline.AGENT_POINTS, STEPS_KEPT)
+        step_key = keys.step_key(run, agent_id)
         transport.publisher(keys.fault_key(run, agent_id))  # declared early: ready when needed
         ready = Ready(sender=agent_id, step=-1).encode()
         started = False
@@ -91,10 +96,10 @@ def run_agent(
             if not started and now - last_handshake >= HANDSHAKE_PERIOD:
                 if not rejoin:
                     node.announce()
-                if node.has_priors() and transport.matched(command_key):
+                if node.has_priors() and transport.matched(step_key):
                     transport.publish(ready_key, ready)
                 last_handshake = now
-            transport.wait(HANDSHAKE_PERIOD)
+            transport.wait(HANDSHAKE_PERIOD, node.awaiting())  # a signal wakes it too
             for payload in control.drain():
                 try:
                     msg = Control.decode(payload)
@@ -142,6 +147,8 @@ def run_agent(
                 )
     finally:
         transport.close()
+        if node is not None:
+            timeline.save_to_env(node.timeline)
 
 
 _R = TypeVar("_R")

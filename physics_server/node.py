@@ -36,6 +36,7 @@ import numpy as np
 from coop.core.errors import LockstepTimeout, SchemaError
 from coop.core.robots import get_robot_type
 from coop.core.stats import LogHistogram
+from coop.core.timeline import Timeline
 from coop.core.types import POSE
 from coop.evaluation.block import BLOCK_STEPS, StepBlock
 from coop.evaluation.metrics import MetricsRecorder
@@ -43,12 +44,24 @@ from coop.evaluation.summary import RunMetrics
 from coop.model.regressor import parameter_count
 from coop.wire import keys
 from coop.wire.impairments import LinkStats, held_link
-from coop.wire.messages import DROP_REASONS, SERVER_ID, Command, Final, Sensing, check_sizes
+from coop.wire.messages import (
+    DROP_REASONS,
+    SERVER_ID,
+    Command,
+    Estimate,
+    Final,
+    Sensing,
+    canonical_prefix,
+    check_sizes,
+)
 from coop.wire.transport import Transport
 from physics_server.core import PhysicsCore, Truth
 
 if TYPE_CHECKING:
     from coop.scenario.scenarios import Scenario
+
+# An agent's step key carries its priors before step 0 (for its neighbours): not the server's
+_PRIORS = canonical_prefix(Estimate)
 
 
 class StepEvaluator(Protocol):
@@ -110,7 +123,9 @@ class ServerNode:
         )
         self.recorder: StepSink | None = None  # the per-step record, in blocks of steps
         self._recording = False  # the recorder has begun
-        self._commands = {i: transport.subscribe(keys.command_key(run, i)) for i in self.ids}
+        self._commands = {
+            i: transport.subscribe(keys.step_key(run, i), lockstep=True) for i in self.ids
+        }
         self._sensing_keys = {i: keys.sensing_key(run, i) for i in self.ids}
         self._received: dict[int, Command] = {}
         impairments = scenario.impairments
@@ -139,6 +154,7 @@ class ServerNode:
         self.dropped: Counter[str] = Counter()  # messages dropped, per reason (DROP_REASONS)
         self._command_sizes, self._final_sizes = _expected_sizes(scenario)
         self.step_us = LogHistogram()  # wall time of each lockstep step [us]
+        self.timeline: Timeline | None = None  # each step's marks (coop.core.timeline)
         self._t_step = 0.0
 
     @property
@@ -148,6 +164,9 @@ class ServerNode:
     def publish_sensing(self) -> None:
         self._t_step = time.perf_counter()
         k = self.k
+        timeline = self.timeline
+        if timeline is not None:
+            timeline.mark(k, 0)
         lost = (
             {
                 "held": np.array(sorted(self.held), float),
@@ -174,10 +193,20 @@ class ServerNode:
                     **lost,
                 )
             self.transport.publish(self._sensing_keys[i], msg.encode())
+        if timeline is not None:
+            timeline.mark(k, 1)
         # the steps kept so far, while the agents compute (a distributed run does not wait)
         pending = self.metrics.pending
         if pending >= BLOCK_STEPS or (self.recorder is not None and self.recorder.due(pending)):
             self.flush()
+
+    def awaiting(self) -> object:
+        """The inbox of the first robot whose Command(k) the step still waits for (a process
+        loop may wait on it alone: the others queue meanwhile); None if none is missing."""
+        for i in self.ids:
+            if i not in self._received and i not in self.held:
+                return self._commands[i]
+        return None
 
     def missing(self) -> tuple[int, ...]:
         """The robots whose Command(k) the step still waits for."""
@@ -251,6 +280,8 @@ class ServerNode:
         """Collect commands of step k; when all are in, record, step the physics, k += 1."""
         for i, inbox in self._commands.items():
             for payload in inbox.drain():
+                if payload.startswith(_PRIORS):  # its neighbours' (agents.node)
+                    continue
                 try:
                     self._received[i] = self._usable_command(i, payload)
                 except SchemaError as exc:
@@ -273,6 +304,9 @@ class ServerNode:
         self._last_command.update(self._received)
         commands = [self._received[i] for i in self.ids]
         k = self.k
+        timeline = self.timeline
+        if timeline is not None:
+            timeline.mark(k, 2)
         tau = np.concatenate([c.tau for c in commands])  # commanded, stacked
         metrics, recorder = self.metrics, self.recorder
         metrics.add(k, self.core.truth(), commands, tau, self.core.cell.box_pose().copy())
@@ -287,6 +321,8 @@ class ServerNode:
             self._filled.clear()
         self.k = k + 1
         self.step_us.add((time.perf_counter() - self._t_step) * 1e6)
+        if timeline is not None:
+            timeline.mark(k, 3)
         return True
 
     def flush(self) -> None:
@@ -328,6 +364,9 @@ def _expected_sizes(
             "u_f": POSE,
             "pi_hat": parameter_count(get_robot_type(r.robot).nv),
             "q_hat": get_robot_type(r.robot).nv,
+            "next_x_hat": n_pose,
+            "next_zeta_hat": m,
+            "next_zeta_hat_dot": m,
             "estimate_step": degree,
             "estimate_dropped": degree,
         }

@@ -25,6 +25,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, cast
 
+from coop.core import timeline
 from coop.core.errors import AgentLost, CoopError, Interrupted, LockstepTimeout
 from coop.evaluation.summary import RunSummary
 from coop.wire import keys
@@ -77,6 +78,7 @@ def run_server(
     try:
         node = ServerNode(scenario, transport, run, keep_series=False)  # flat memory
         node.recorder = recorder
+        node.timeline = timeline.from_env("server", timeline.SERVER_POINTS, node.steps)
         ids = node.ids
         finals = {i: transport.subscribe(keys.final_key(run, i)) for i in ids}
         team = Team(
@@ -159,6 +161,8 @@ def run_server(
         )
     finally:
         transport.close()
+        if node is not None:
+            timeline.save_to_env(node.timeline)
 
 
 def _never() -> int | None:
@@ -209,7 +213,8 @@ def _await_commands(
         transport.wait(
             min(WAIT_SLICE, remaining)
             if t_slot_end is None
-            else max(min(t_slot_end - time.perf_counter(), WAIT_SLICE), 1e-4)
+            else max(min(t_slot_end - time.perf_counter(), WAIT_SLICE), 1e-4),
+            node.awaiting(),
         )
     return False
 

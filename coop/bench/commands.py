@@ -196,18 +196,67 @@ def _print_bench(result: Mapping[str, Any]) -> None:
             f"{native['compiled_us']:.0f} us, at most "
             f"{native['compiled_bound_steps_per_s']:.0f} steps/s{sweep}"
         )
+    for backend, figures in result["backends"].items():
+        _print_critical_path(screen, backend, figures["critical_path"])
     floor = Table(title="Zenoh floor: the same exchange, no compute")
-    floor.add_column("profile")
-    floor.add_column("steps/s", justify="right")
-    for profile, steps_per_s in result["zenoh_floor_steps_per_s"].items():
-        floor.add_row(profile, console.figure(steps_per_s))
+    for column in ("profile", "design"):
+        floor.add_column(column)
+    for column in ("steps/s", "server CPU/step [us]", "agent CPU/step [us]"):
+        floor.add_column(column, justify="right")
+    for f in result["zenoh_floor"]:
+        floor.add_row(
+            f["profile"],
+            f["design"],
+            *(
+                console.figure(f[key])
+                for key in ("steps_per_s", "server_cpu_us_per_step", "agent_cpu_us_per_step_median")
+            ),
+        )
     screen.print(floor)
+    for backend, figures in result["backends"].items():
+        if figures.get("floor_ratio") is not None:
+            screen.print(
+                f"{backend}: distributed / tuned Zenoh floor (this run) = "
+                f"{figures['floor_ratio']:.2f}"
+            )
     for when in ("machine_before", "machine_after"):
         m = result[when]
         screen.print(
             f"{when.replace('_', ' ')}: {m['cpu']}, {m['cores']} cores, "
             f"load {' / '.join(map(str, m['load_average_1_5_15']))} (1/5/15 min)"
         )
+
+
+def _print_critical_path(screen: Any, backend: str, path: Mapping[str, Any]) -> None:
+    """The critical path's segments (coop.bench.timeline) and the projected rate."""
+    from rich.table import Table
+
+    table = Table(
+        title=f"{backend}, distributed: the critical path of a step ({path['steps']} steps)"
+    )
+    table.add_column("segment")
+    for column in ("wall median [us]", "wall p99 [us]", "CPU median [us]"):
+        table.add_column(column, justify="right")
+    for name, row in path["segments"].items():
+        cpu = row.get("cpu_median_us")
+        table.add_row(
+            name,
+            console.figure(row["wall_median_us"]),
+            console.figure(row["wall_p99_us"]),
+            "-" if cpu is None else console.figure(cpu),
+        )
+    table.add_row(
+        "step",
+        console.figure(path["step_wall_median_us"]),
+        console.figure(path["step_wall_p99_us"]),
+        "",
+    )
+    screen.print(table)
+    screen.print(
+        f"one core per process: the path's own CPU {path['path_cpu_median_us']:.0f} us + two "
+        f"hops {path['two_hops_us']:.0f} us = {path['projected_step_us']:.0f} us a step, "
+        f"{path['projected_steps_per_s']:.0f} steps/s (coop.bench.timeline)"
+    )
 
 
 @app.command("load")

@@ -5,22 +5,25 @@
 - zenoh_floor(): 1 server + N agent processes in the embedded loopback layout, exchanging
   payloads of the real message sizes of a ring topology through ZenohTransport: per step the
   server publishes each agent's Sensing, each agent waits for it and for its two neighbours'
-  Estimate of the step before, publishes its Estimate and its Command, and the server waits
-  for every Command. Nothing is encoded, decoded or computed in the loop: steps/s is the
-  most a distributed run can reach with this transport and profile. Per process CPU time per
-  step too (CPU time, not wall time: what the machine's other load takes does not count).
+  estimates of the step before, publishes, and the server waits for every Command. Nothing is
+  encoded, decoded or computed in the loop: steps/s is the most a distributed run can reach
+  with this transport and profile. Per process CPU time per step too (CPU time, not wall time:
+  what the machine's other load takes does not count).
 
 The processes are started with subprocess (`python -m coop.bench.floor server|agent ...`,
 fork + exec: this process opens no Zenoh session) in one process group, killed at the end
 whatever happens. Readiness, never sleeps: each agent announces itself on a hello key until it
-has heard every neighbour's hello (then their Estimates reach each other: a subscription is
+has heard every neighbour's hello (then their estimates reach each other: a subscription is
 declared before the hello subscription on the same link), then says Ready; the server starts
 when every agent is Ready and its Sensing reaches every agent; the caller waits for the
 processes to exit.
 
-`fifo=True` receives the data keys through zenoh's own FIFO channel handler (blocking recv()
-in lockstep order: no callback and no signal, but no timeout either, so the transport cannot
-use it; measured here to compare).
+DESIGNS, measured side by side (`coop bench`): how an agent publishes, one Command per step
+that the server and the neighbours both read (the protocol's: keys.step_key) or an Estimate
+for the neighbours and a Command for the server (the protocol before schema 7); and how a
+process receives the lockstep keys, Zenoh FIFO channels its loop waits on one at a time (the
+transport's lockstep subscriptions) or zenoh-python's callbacks, each on a Python thread of its
+own, signalling the loop (the transport's control-plane subscriptions).
 """
 
 from __future__ import annotations
@@ -38,13 +41,12 @@ import tempfile
 import time
 import timeit
 from collections.abc import Callable
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, replace
 from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import zenoh
 
 from coop.core.errors import CoopError, LockstepTimeout
 from coop.model.regressor import parameter_count
@@ -98,6 +100,9 @@ def lockstep_messages(n_agents: int) -> dict[str, _Message]:
             u_f=np.zeros(POSE),
             pi_hat=np.zeros(parameter_count(DOF)),
             q_hat=np.zeros(DOF),
+            next_x_hat=x,
+            next_zeta_hat=np.zeros(TASK),
+            next_zeta_hat_dot=np.zeros(TASK),
             kappa=1.5,
             s_norm=0.5,
             estimate_step=np.full(degree, 10.0**6),
@@ -126,32 +131,59 @@ def codec_costs(n_agents: int = 4, rounds: int = 21, calls: int = 1000) -> dict[
             "encode_us": statistics.median(enc) / calls * 1e6,
             "decode_us": statistics.median(dec) / calls * 1e6,
         }
-    s, e, c = out["sensing"], out["estimate"], out["command"]
+    s, c = out["sensing"], out["command"]
     degree = len(ring_neighbours(1, n_agents))
-    out["agent_step_us"] = (
-        s["decode_us"] + degree * e["decode_us"] + e["encode_us"] + c["encode_us"]
-    )
+    out["agent_step_us"] = s["decode_us"] + degree * c["decode_us"] + c["encode_us"]
     out["server_per_agent_us"] = s["encode_us"] + c["decode_us"]
     return out
 
 
 # ---- the Zenoh floor: the caller ---------------------------------------------------------------
+@dataclass(frozen=True)
+class Design:
+    """How the floor's processes exchange the lockstep (module docstring)."""
+
+    name: str
+    channels: bool  # FIFO channels waited on (else callbacks on Python threads)
+    one_put: bool  # one Command per agent step for all readers (else an Estimate and a Command)
+
+
+DESIGNS = {
+    d.name: d
+    for d in (
+        Design("channels, 1 put", channels=True, one_put=True),  # the protocol's
+        Design("channels, 2 puts", channels=True, one_put=False),
+        Design("callbacks, 1 put", channels=False, one_put=True),
+        Design("callbacks, 2 puts", channels=False, one_put=False),  # before schema 7
+    )
+}
+PROTOCOL_DESIGN = "channels, 1 put"
+
+
+def _estimate_key(run: str, agent_id: int) -> str:
+    """The 2-put designs' second key: an agent's Estimate for its neighbours alone."""
+    return f"{keys.step_key(run, agent_id)}/estimate"
+
+
 def zenoh_floor(
     n_agents: int = 4,
     profile: str | ZenohProfile = "tuned",
     seconds: float = 3.0,
     *,
-    fifo: bool = False,
+    design: str = PROTOCOL_DESIGN,
     port: int | None = None,
     timeout: float = 60.0,
     on_started: Callable[[dict[str, int]], None] | None = None,
 ) -> dict[str, Any]:
     """Run the floor (module docstring) for `seconds` after WARMUP_STEPS and return steps/s,
     the steps timed, the server's CPU time per step [us], the agents' (median, max) and the
-    1-minute load average before and after. `profile`: a PROFILES name or a ZenohProfile.
+    1-minute load average before and after. `profile`: a PROFILES name or a ZenohProfile;
+    `design`: a DESIGNS name.
     on_started({"server": pid, "agent <i>": pid, ...}) is called once the processes exist.
     Raises CoopError if a process fails or the run does not end within `timeout` [s]."""
     chosen = profile_named(profile) if isinstance(profile, str) else profile
+    if design not in DESIGNS:
+        raise CoopError(f"floor design '{design}' (valid: {', '.join(DESIGNS)})")
     block = None
     if port is None:
         port = block = free_port_block(n_agents + 1)  # its locks held until the end
@@ -161,7 +193,8 @@ def zenoh_floor(
         "--run", run,
         "--port", str(port),
         "--profile-json", json.dumps(asdict(chosen)),
-    ] + (["--fifo"] if fifo else [])  # fmt: skip
+        "--design", design,
+    ]  # fmt: skip
     logdir = Path(tempfile.mkdtemp(prefix="coop-floor-"))
     children: list[tuple[str, subprocess.Popen[bytes], Path]] = []
     load_before = os.getloadavg()
@@ -201,7 +234,7 @@ def zenoh_floor(
     agent_cpu = [a["cpu_s"] / a["steps"] * 1e6 for a in agents]
     return {
         "profile": chosen.name,
-        "fifo": fifo,
+        "design": design,
         "port": int(port),
         "n_agents": n_agents,
         "seconds": server["wall_s"],
@@ -249,48 +282,51 @@ def _kill_group(children: list[tuple[str, subprocess.Popen[bytes], Path]]) -> No
 
 
 # ---- the Zenoh floor: the processes ------------------------------------------------------------
-# The end of the run is a Control "finish" on each agent's sensing key (a FIFO receiver blocks
-# on that key): a payload of another length than a Sensing's.
+# The end of the run is a Control "finish" on each agent's sensing key: a payload of another
+# length than a Sensing's.
 
 
 class _Receiver:
-    """The payloads of the data keys, through the transport's inboxes (its profile's callbacks
-    and wake-up signal) or through zenoh FIFO channels."""
+    """The payloads of the data keys, in the design's way: FIFO channels (waited on one at a
+    time) or callbacks signalling the loop."""
 
-    def __init__(self, transport: ZenohTransport, data_keys: list[str], fifo: bool):
+    def __init__(self, transport: ZenohTransport, data_keys: list[str], channels: bool):
         self.transport = transport
-        if fifo:
-            self._channels = [
-                transport.session.declare_subscriber(k, zenoh.handlers.FifoChannel(1024))
-                for k in data_keys
-            ]
-        else:
-            self._inboxes = [transport.subscribe(k) for k in data_keys]
+        self.channels = channels
+        self._inboxes = [transport.subscribe(k, lockstep=channels) for k in data_keys]
+        self.received: list[list[bytes]] = [[] for _ in data_keys]  # not used yet, per key
 
-    def drain(self, wait: float) -> list[list[bytes]]:
-        """Transport: what arrived on each key, after waiting up to `wait` [s] for anything."""
-        if wait > 0:
-            self.transport.wait(wait)
-        return [inbox.drain() for inbox in self._inboxes]
+    def wait_for(self, index: int, timeout: float) -> bool:
+        """Until a payload of key `index` is in (False: `timeout` [s] passed first)."""
+        t_end = time.monotonic() + timeout
+        got = self.received[index]
+        while not got:
+            remaining = t_end - time.monotonic()
+            if remaining <= 0:
+                return False
+            if self.channels:
+                self.transport.wait(remaining, self._inboxes[index])
+                got += self._inboxes[index].drain()
+            else:
+                self.transport.wait(remaining)
+                self.poll()
+        return True
 
-    def take(self, index: int) -> bytes:
-        """FIFO: the next payload of key `index` (blocking)."""
-        return bytes(self._channels[index].recv().payload.to_bytes())
-
-    def poll(self, index: int) -> bytes | None:
-        """FIFO: the next payload of key `index` if there is one."""
-        sample = self._channels[index].try_recv()
-        return None if sample is None else bytes(sample.payload.to_bytes())
+    def poll(self) -> None:
+        """Take in whatever arrived, without waiting."""
+        for got, inbox in zip(self.received, self._inboxes, strict=True):
+            got += inbox.drain()
 
 
 def _serve(args: argparse.Namespace, profile: ZenohProfile) -> dict[str, Any]:
     n, run = args.agents, args.run
+    design = DESIGNS[args.design]
     ids = range(1, n + 1)
     transport = ZenohTransport(replace(server_settings(args.port), profile=profile))
     try:
         ready = [transport.subscribe(keys.ready_key(run, i)) for i in ids]
         byes = [transport.subscribe(keys.final_key(run, i)) for i in ids]
-        commands = _Receiver(transport, [keys.command_key(run, i) for i in ids], args.fifo)
+        commands = _Receiver(transport, [keys.step_key(run, i) for i in ids], design.channels)
         sensing_keys = [keys.sensing_key(run, i) for i in ids]
         for key in sensing_keys:
             transport.publisher(key)
@@ -313,15 +349,12 @@ def _serve(args: argparse.Namespace, profile: ZenohProfile) -> dict[str, Any]:
                 break
             for key in sensing_keys:
                 transport.publish(key, sensing)
-            if args.fifo:
-                for index in range(n):
-                    commands.take(index)
-            else:
-                got, t_give_up = 0, time.monotonic() + STEP_TIMEOUT
-                while got < n:
-                    got += sum(map(len, commands.drain(STEP_TIMEOUT)))
-                    if got < n and time.monotonic() > t_give_up:
-                        raise LockstepTimeout(f"floor server: step {k}: {got} of {n} commands")
+            for index in range(n):
+                if not commands.wait_for(index, STEP_TIMEOUT):
+                    raise LockstepTimeout(
+                        f"floor server: step {k}: no command of agent {index + 1}"
+                    )
+                commands.received[index].pop(0)
             k += 1
         wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
         finish = Control(sender=SERVER_ID, step=k, command="finish").encode()
@@ -347,70 +380,53 @@ def _serve(args: argparse.Namespace, profile: ZenohProfile) -> dict[str, Any]:
 
 def _agent(args: argparse.Namespace, profile: ZenohProfile) -> dict[str, Any]:
     n, run, me = args.agents, args.run, args.id
+    design = DESIGNS[args.design]
     neighbours = ring_neighbours(me, n)
     transport = ZenohTransport(replace(agent_settings(me, neighbours, args.port), profile=profile))
     try:
         # data keys first: a neighbour's hello heard means it knows these subscriptions
+        estimate_key = keys.step_key if design.one_put else _estimate_key
         data = _Receiver(
             transport,
-            [keys.sensing_key(run, me)] + [keys.estimate_key(run, j) for j in neighbours],
-            args.fifo,
+            [keys.sensing_key(run, me)] + [estimate_key(run, j) for j in neighbours],
+            design.channels,
         )
         hellos = {j: transport.subscribe(keys.hello_key(run, j)) for j in neighbours}
         payloads = {k: m.encode() for k, m in lockstep_messages(n).items()}
-        estimate_key, command_key = keys.estimate_key(run, me), keys.command_key(run, me)
-        sensing_size, estimate, command = (
-            len(payloads["sensing"]),
-            payloads["estimate"],
-            payloads["command"],
-        )
-        for key in (estimate_key, command_key):
+        step_key = keys.step_key(run, me)
+        puts = [(step_key, payloads["command"])]
+        if not design.one_put:
+            puts.insert(0, (_estimate_key(run, me), payloads["estimate"]))
+        sensing_size = len(payloads["sensing"])
+        for key, _ in puts:
             transport.publisher(key)
         hello = Ready(sender=me, step=-1).encode()
         heard: set[int] = set()
-        # the payloads received and not used yet: sensing, then each neighbour's estimates
-        received: list[list[bytes]] = [[] for _ in range(1 + len(neighbours))]
         t_give_up = time.monotonic() + 3 * STEP_TIMEOUT
-        while not received[0]:  # until the first Sensing: hello, then Ready
+        while not data.received[0]:  # until the first Sensing: hello, then Ready
             transport.publish(keys.hello_key(run, me), hello)
-            if heard == set(neighbours) and transport.matched(command_key):
+            if heard == set(neighbours) and transport.matched(step_key):
                 transport.publish(keys.ready_key(run, me), hello)
             if time.monotonic() > t_give_up:
                 raise LockstepTimeout(f"floor agent {me}: the run did not start")
-            transport.wait(HANDSHAKE_PERIOD)
+            data.wait_for(0, HANDSHAKE_PERIOD)
             heard |= {j for j, inbox in hellos.items() if inbox.drain()}
-            if args.fifo:
-                first = data.poll(0)
-                received[0] += [first] if first is not None else []
-            else:
-                for queue, got in zip(received, data.drain(0.0), strict=True):
-                    queue += got
         k = 0
         cpu0 = time.process_time()
         while True:
             if k == WARMUP_STEPS:
                 cpu0 = time.process_time()
-            if args.fifo:  # step k: Sensing(k), then each neighbour's Estimate(k - 1)
-                sensing = received[0].pop() if received[0] else data.take(0)
-                if len(sensing) != sensing_size:
-                    break
-                if k > 0:
-                    for index in range(1, len(received)):
-                        data.take(index)
-            else:
-                t_give_up = time.monotonic() + STEP_TIMEOUT
-                while not received[0] or (k > 0 and not all(received[1:])):
-                    if time.monotonic() > t_give_up:
-                        raise LockstepTimeout(f"floor agent {me}: step {k} did not come")
-                    for queue, got in zip(received, data.drain(STEP_TIMEOUT), strict=True):
-                        queue += got
-                if len(received[0].pop(0)) != sensing_size:
-                    break
-                if k > 0:
-                    for queue in received[1:]:
-                        queue.pop(0)
-            transport.publish(estimate_key, estimate)
-            transport.publish(command_key, command)
+            # step k: Sensing(k), then each neighbour's estimate of step k - 1
+            for index in range(1 + len(neighbours) if k > 0 else 1):
+                if not data.wait_for(index, STEP_TIMEOUT):
+                    raise LockstepTimeout(f"floor agent {me}: step {k} did not come")
+            if len(data.received[0].pop(0)) != sensing_size:
+                break
+            if k > 0:
+                for got in data.received[1:]:
+                    got.pop(0)
+            for key, payload in puts:
+                transport.publish(key, payload)
             k += 1
         cpu = time.process_time() - cpu0
         transport.publish(keys.final_key(run, me), hello)
@@ -429,7 +445,7 @@ def _child(argv: list[str] | None = None) -> int:
     parser.add_argument("--run", required=True)
     parser.add_argument("--port", type=int, required=True)
     parser.add_argument("--profile-json", required=True)
-    parser.add_argument("--fifo", action="store_true")
+    parser.add_argument("--design", choices=tuple(DESIGNS), default=PROTOCOL_DESIGN)
     parser.add_argument("--seconds", type=float, default=3.0)
     parser.add_argument("--id", type=int, default=0)
     args = parser.parse_args(argv)

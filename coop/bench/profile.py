@@ -161,7 +161,7 @@ class _StandIn:
         self._cell = server.core.cell
         self._q_hold = sc.layout.robots[sc.topology.index_of(i)].q_start
         self._inbox = server.transport.subscribe(keys.sensing_key(server.run, i))
-        self._key = keys.command_key(server.run, i)
+        self._key = keys.step_key(server.run, i)
         self._degree = len(sc.topology.neighbours(i))
         self._x_hat = np.zeros(sc.n * POSE)
         self._zeta_hat = np.zeros(sc.J_sigma.shape[0])
@@ -182,6 +182,9 @@ class _StandIn:
                 u_f=self._wrench,
                 pi_hat=self._pi_hat,
                 q_hat=self._q_hold,
+                next_x_hat=self._x_hat,
+                next_zeta_hat=self._zeta_hat,
+                next_zeta_hat_dot=self._zeta_hat,
                 kappa=0.0,
                 s_norm=0.0,
                 estimate_step=np.full(self._degree, k - 1.0),

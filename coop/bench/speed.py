@@ -18,6 +18,7 @@ import yaml
 
 from agents import compiled
 from agents.compiled import BACKENDS
+from coop.core import timeline
 from coop.core.config import validated
 from coop.core.errors import ConfigError
 from coop.scenario.scenarios import TOPOLOGY_DIR, ScenarioOptions, build_scenario
@@ -133,9 +134,10 @@ def bench(
     calls of a step alone, the bound they put on any design that keeps them). All in one
     invocation, so that every figure comes from the same machine under the same load
     (`machine`, before and after)."""
-    from coop.bench.floor import zenoh_floor
+    from coop.bench.floor import DESIGNS, PROTOCOL_DESIGN, zenoh_floor
     from coop.bench.native import native_floor
     from coop.bench.profile import server_step_us
+    from coop.bench.timeline import critical_path
     from coop.run.inprocess import run_inprocess
     from coop.run.launcher import run_distributed
     from coop.scenario.experiment import load_experiment
@@ -173,9 +175,15 @@ def bench(
     for opts in chosen:
         local = run_inprocess(build_scenario(opts)).summary
         cpu = CpuPerStep()
-        dist = run_distributed(
-            opts, zenoh_profile=zenoh_profile, on_children=cpu.watch, progress=cpu.progress
-        )
+        with tempfile.TemporaryDirectory(prefix="coop-timeline-") as marks:
+            os.environ[timeline.ENV] = marks  # the run's processes write their timelines
+            try:
+                dist = run_distributed(
+                    opts, zenoh_profile=zenoh_profile, on_children=cpu.watch, progress=cpu.progress
+                )
+            finally:
+                del os.environ[timeline.ENV]
+            path = critical_path(marks)
         result["backends"][local["backend"]] = {
             "inprocess_steps_per_s": local["steps_per_s"],
             "distributed_steps_per_s": dist["steps_per_s"],
@@ -191,6 +199,7 @@ def bench(
             # where the distributed run's time goes: CPU per step of each process, against
             # what the machine's cores can give (a run is CPU-bound when near that bound)
             "distributed_cpu_us_per_step": cpu.figures(os.cpu_count() or 1),
+            "critical_path": path,  # coop.bench.timeline
         }
     server = server_step_us(ring_topology(agents), seconds, noise)
     result["server_step_us"] = {
@@ -210,9 +219,27 @@ def bench(
         result["native_floor"]["sweep"] = f"{ROBUSTNESS_SWEEP.parent.name}/{ROBUSTNESS_SWEEP.name}"
     else:
         result["native_floor"] = {"skipped": why_not}
-    result["zenoh_floor_steps_per_s"] = {
-        profile: zenoh_floor(agents, profile, floor_seconds)["steps_per_s"]
+    # the protocol's design under each profile; under "tuned", the other designs beside it
+    floors = [
+        zenoh_floor(agents, profile, floor_seconds, design=design)
         for profile in floor_profiles
+        for design in (DESIGNS if profile == "tuned" else (PROTOCOL_DESIGN,))
+    ]
+    result["zenoh_floor"] = [
+        {
+            "profile": f["profile"],
+            "design": f["design"],
+            "steps_per_s": f["steps_per_s"],
+            "server_cpu_us_per_step": f["server_cpu_us_per_step"],
+            "agent_cpu_us_per_step_median": f["agent_cpu_us_per_step_median"],
+        }
+        for f in floors
+    ]
+    result["zenoh_floor_steps_per_s"] = {
+        f["profile"]: f["steps_per_s"] for f in floors if f["design"] == PROTOCOL_DESIGN
     }
+    tuned = result["zenoh_floor_steps_per_s"].get("tuned")
+    for figures in result["backends"].values():  # the run against the floor of the same run
+        figures["floor_ratio"] = figures["distributed_steps_per_s"] / tuned if tuned else None
     result["machine_after"] = machine()
     return result

@@ -71,8 +71,7 @@ class Grant:
 
 def _agent_publishes(run: str, i: int) -> tuple[str, ...]:
     return (
-        keys.estimate_key(run, i),
-        keys.command_key(run, i),
+        keys.step_key(run, i),
         keys.final_key(run, i),
         keys.ready_key(run, i),
         keys.fault_key(run, i),
@@ -86,9 +85,7 @@ def grants(topology: Topology, run: str) -> tuple[Grant, ...]:
         user=SERVER_USER,
         process=tls.SERVER,
         publish=tuple(keys.sensing_key(run, i) for i in ids) + (keys.control_key(run),),
-        subscribe=tuple(
-            k for i in ids for k in _agent_publishes(run, i) if k != keys.estimate_key(run, i)
-        ),
+        subscribe=tuple(k for i in ids for k in _agent_publishes(run, i)),
         tokens=(keys.liveliness_key(run, SERVER_ID),),
         watch=(keys.liveliness_key(run, "*"),),
     )
@@ -98,7 +95,7 @@ def grants(topology: Topology, run: str) -> tuple[Grant, ...]:
             process=tls.agent_process(i),
             publish=_agent_publishes(run, i),
             subscribe=(keys.sensing_key(run, i),)
-            + tuple(keys.estimate_key(run, j) for j in topology.neighbours(i))
+            + tuple(keys.step_key(run, j) for j in topology.neighbours(i))
             + (keys.control_key(run),),
             tokens=(keys.liveliness_key(run, i),),
             watch=(keys.liveliness_key(run, SERVER_ID),),

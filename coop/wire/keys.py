@@ -2,7 +2,7 @@
 
 Every key lives under `coop/<run>/`, where <run> names one run so that several runs can share a
 router. Per-agent keys name the agent explicitly: an agent subscribes to its own sensing key and
-to each neighbour's estimate key, never to a wildcard over agents. The control plane lives
+to each neighbour's step key, never to a wildcard over agents. The control plane lives
 under an `@` chunk, which no wildcard `*`/`**` over data keys can match.
 """
 
@@ -30,14 +30,11 @@ def sensing_key(run: str, agent_id: int) -> str:
     return f"{PREFIX}/{check_run(run)}/agent/{agent_id}/sensing"
 
 
-def command_key(run: str, agent_id: int) -> str:
-    """Agent -> server: torque and telemetry (Command)."""
-    return f"{PREFIX}/{check_run(run)}/agent/{agent_id}/command"
-
-
-def estimate_key(run: str, agent_id: int) -> str:
-    """Agent -> its neighbours: x_hat, zeta_hat, zeta_hat_dot (Estimate)."""
-    return f"{PREFIX}/{check_run(run)}/agent/{agent_id}/estimate"
+def step_key(run: str, agent_id: int) -> str:
+    """Agent -> the server and its neighbours: its Command of step k (the torque, the
+    telemetry and its estimate for step k + 1: one publication that both read) and, before
+    step 0, its priors (Estimate(-1))."""
+    return f"{PREFIX}/{check_run(run)}/agent/{agent_id}/step"
 
 
 def final_key(run: str, agent_id: int) -> str:

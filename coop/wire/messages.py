@@ -6,7 +6,7 @@ whichever transport carries it. Decoded arrays are read-only views of the payloa
 immutable; copying every array would cost ~0.5 us each). The physics server's sender id is 0;
 agents use their topology id (>= 1).
 
-Wire format, schema version 6: one msgpack array (a fixarray: at most 15 elements)
+Wire format, schema version 7: one msgpack array (a fixarray: at most 15 elements)
 
     [v, type, <scalar fields>, lengths, arrays]
 
@@ -24,10 +24,10 @@ A message type without array fields sends two empty bins. The encoder writes v a
 fixint and type as a fixstr, so every payload of one type begins with the same bytes (the
 decoder's fast path); any other valid msgpack encoding of the same array is accepted too.
 Example: Estimate(sender=2, step=7, x_hat (24 entries), zeta_hat (6), zeta_hat_dot (6)) is
-`[6, "estimate", 2, 7, <24, 6, 6 as 12 bytes>, <288 bytes>]`, 318 bytes.
+`[7, "estimate", 2, 7, <24, 6, 6 as 12 bytes>, <288 bytes>]`, 318 bytes.
 
 Versions 1-4 sent a msgpack map of field name to value (each array its own bin) with keys `v`
-and `type`; a map is rejected as another version. Versions 5 and 6 send no field names and one bin
+and `type`; a map is rejected as another version. Versions 5 to 7 send no field names and one bin
 for all arrays, and each class's encoder and decoder are compiled from its fields (straight-line
 code, as dataclasses writes __init__; `_codec_source`): encode + decode of a ring4 Command
 costs ~9 us instead of ~23, of an Estimate ~6 instead of ~13 (coop.bench.floor.codec_costs),
@@ -59,8 +59,9 @@ from coop.core.errors import SchemaError
 
 # 2: Command.estimate_step/_dropped, Final.link_stats (impairments); 3: Final.dropped;
 # 4: Command.gravity_mismatch/pi_error_identifiable; 5: an array, all arrays in one bin;
-# 6: Command.pi_hat/q_hat for the three parameter errors (the evaluation computes them)
-SCHEMA_VERSION = 6
+# 6: Command.pi_hat/q_hat for the three parameter errors (the evaluation computes them);
+# 7: Command.next_* (the estimate for k + 1: one publication for the server and the neighbours)
+SCHEMA_VERSION = 7
 SERVER_ID = 0
 # Generous: the largest message of a 16-robot team (a Final: state, link stats) is ~5 KB.
 MAX_PAYLOAD = 64 * 1024  # [bytes]
@@ -387,7 +388,8 @@ class Sensing(_Message):
 
 @dataclass(frozen=True)
 class Estimate(_Message):
-    """Agent i -> its neighbours: x_hat^i, zeta_hat_i, zeta_hat_dot_i for step k+1."""
+    """Agent i -> its neighbours, before step 0: its priors x_hat^i, zeta_hat_i, zeta_hat_dot_i
+    for step 0 (step -1). From step 0 on, its estimate for step k + 1 travels in Command(k)."""
 
     TYPE: ClassVar[str] = "estimate"
     ARRAYS: ClassVar[tuple[str, ...]] = ("x_hat", "zeta_hat", "zeta_hat_dot")
@@ -400,7 +402,9 @@ class Estimate(_Message):
 
 @dataclass(frozen=True)
 class Command(_Message):
-    """Agent i -> server: the torque of step k and the agent's telemetry of that step."""
+    """Agent i -> the server and its neighbours, one publication: the torque of step k and the
+    agent's telemetry of that step (the server's), its estimate for step k + 1 (the
+    neighbours': Estimate's fields, `next_*`)."""
 
     TYPE: ClassVar[str] = "command"
     ARRAYS: ClassVar[tuple[str, ...]] = (
@@ -411,6 +415,9 @@ class Command(_Message):
         "u_f",
         "pi_hat",
         "q_hat",
+        "next_x_hat",
+        "next_zeta_hat",
+        "next_zeta_hat_dot",
         "estimate_step",
         "estimate_dropped",
     )
@@ -423,6 +430,11 @@ class Command(_Message):
     u_f: np.ndarray
     pi_hat: np.ndarray  # the parameter estimate used at step k
     q_hat: np.ndarray  # the joint positions the step used (its joint-state estimate) [m, rad]
+    # The estimate for step k + 1 (x_hat^i, zeta_hat_i, zeta_hat_dot_i), which the neighbours
+    # use at step k + 1; x_hat and zeta_hat above are the ones step k used
+    next_x_hat: np.ndarray
+    next_zeta_hat: np.ndarray
+    next_zeta_hat_dot: np.ndarray
     kappa: float
     s_norm: float
     # Per neighbour (the agent's neighbour order): the sent step of the estimate used at step k
@@ -473,6 +485,13 @@ class Final(_Message):
 MESSAGE_TYPES: tuple[type[_Message], ...] = (Sensing, Estimate, Command, Ready, Control, Final)
 for _cls in MESSAGE_TYPES:
     _install_codec(_cls)
+
+
+def canonical_prefix(cls: type[_Message]) -> bytes:
+    """The first bytes of every payload `cls`'s encoder writes (its array header, version and
+    type): a receiver of two message types on one key tells them apart by it (a payload
+    encoded otherwise is decoded as the type it expects, and dropped if it is not)."""
+    return _layout(cls).prefix  # type: ignore[arg-type]  # mypy#11470
 
 
 def check_sizes(msg: _Message, sizes: dict[str, int]) -> None:

@@ -282,7 +282,7 @@ def json_schema() -> dict[str, Any]:
         ),
         "x-generator": f"{GENERATOR} --json-schema",
         "x-layout": form,
-        "x-keys": {k.key: k.payload for k in KEYS if k.payload},
+        "x-keys": {k.key: list(k.payloads) for k in KEYS if k.payload},
         "x-sizes": SIZES,
         "x-drop-reasons": list(DROP_REASONS),
         "oneOf": [{"$ref": f"#/$defs/{name}"} for name in defs],
@@ -379,7 +379,9 @@ def render_markdown() -> str:
         "|---|---|---|---|",
     ]
     for k in KEYS:
-        payload = f"[`{k.payload}`](#{k.payload})" if k.payload else "liveliness token"
+        payload = (
+            ", ".join(f"[`{t}`](#{t})" for t in k.payloads) if k.payload else "liveliness token"
+        )
         out.append(f"| `{k.key}` | {payload} | {k.publisher} | {k.subscribers} |")
     out += ["", "## Encoding", "", *_layout_text(form), ""]
     out += [

@@ -68,9 +68,7 @@ FIELDS: dict[str, dict[str, FieldDoc]] = {
     },
     "estimate": {
         "sender": _ID,
-        "step": FieldDoc(
-            "-", "the step k it was computed at (neighbours use it at k + 1); -1: the priors"
-        ),
+        "step": FieldDoc("-", "always -1: the priors, which the neighbours use at step 0"),
         "x_hat": FieldDoc(
             _POSE,
             "layer 1, eq. (17): agent i's estimate x_hat^i of every robot's controlled frame, "
@@ -96,13 +94,14 @@ FIELDS: dict[str, dict[str, FieldDoc]] = {
         ),
         "x_hat": FieldDoc(
             _POSE,
-            "telemetry: x_hat^i as it entered step k, the value Estimate(k - 1) carried "
-            "(Estimate(k) carries the step's update)",
+            "telemetry: x_hat^i as it entered step k, the value Command(k - 1)'s next_x_hat "
+            "carried (the priors at k = 0; next_x_hat carries the step's update)",
             "6 N",
         ),
         "zeta_hat": FieldDoc(
             "m/s, rad/s",
-            "telemetry: zeta_hat_i as it entered step k, the value Estimate(k - 1) carried",
+            "telemetry: zeta_hat_i as it entered step k, the value Command(k - 1)'s "
+            "next_zeta_hat carried",
             "6",
         ),
         "h_int_hat": FieldDoc(
@@ -130,6 +129,18 @@ FIELDS: dict[str, dict[str, FieldDoc]] = {
         ),
         "q_hat": FieldDoc(
             "m, rad", "telemetry: the joint positions step k used (the joint-state estimate)", "n"
+        ),
+        "next_x_hat": FieldDoc(
+            _POSE,
+            "for the neighbours, layer 1, eq. (17): x_hat^i after step k's update, which they use "
+            "at step k + 1 (the estimate message's x_hat)",
+            "6 N",
+        ),
+        "next_zeta_hat": FieldDoc(
+            "m/s, rad/s", "for the neighbours, layer 0, eq. (15): zeta_hat_i for step k + 1", "6"
+        ),
+        "next_zeta_hat_dot": FieldDoc(
+            "m/s^2, rad/s^2", "for the neighbours: the time derivative of next_zeta_hat", "6"
         ),
         "estimate_step": FieldDoc(
             "-",
@@ -201,9 +212,13 @@ class KeyDoc:
 
     builder: str  # a function of coop.wire.keys (by name: missing_docs reports a stale one)
     args: tuple[str, ...]  # placeholders: "<run>", "<i>"
-    payload: str  # a message TYPE, or "" (a liveliness token)
+    payload: str  # the message TYPEs, ", " between two, or "" (a liveliness token)
     publisher: str
     subscribers: str
+
+    @property
+    def payloads(self) -> tuple[str, ...]:
+        return tuple(self.payload.split(", ")) if self.payload else ()
 
     @property
     def key(self) -> str:
@@ -214,8 +229,14 @@ class KeyDoc:
 _RUN, _I = "<run>", "<i>"
 KEYS: tuple[KeyDoc, ...] = (
     KeyDoc("sensing_key", (_RUN, _I), "sensing", "server", "agent i"),
-    KeyDoc("command_key", (_RUN, _I), "command", "agent i", "server"),
-    KeyDoc("estimate_key", (_RUN, _I), "estimate", "agent i", "the neighbours of i"),
+    KeyDoc(
+        "step_key",
+        (_RUN, _I),
+        "command, estimate",
+        "agent i: Command(k) each step (one publication for both readers), its priors "
+        "Estimate(-1) before step 0",
+        "server (the commands), the neighbours of i (each command's next_* estimate, the priors)",
+    ),
     KeyDoc("final_key", (_RUN, _I), "final", "agent i", "server"),
     KeyDoc("ready_key", (_RUN, _I), "ready", "agent i", "server"),
     KeyDoc("fault_key", (_RUN, _I), "control", "agent i ('fault')", "server"),
@@ -240,8 +261,8 @@ KEYS: tuple[KeyDoc, ...] = (
 # Who sends each message type, and the one-line role (the class docstrings say the rest).
 MESSAGES: dict[str, str] = {
     "sensing": "server -> agent i, every step",
-    "estimate": "agent i -> its neighbours, every step (and its priors, step -1, at the start)",
-    "command": "agent i -> server, every step",
+    "estimate": "agent i -> its neighbours, its priors (step -1) before step 0",
+    "command": "agent i -> server and its neighbours, every step (one publication)",
     "ready": "agent i -> server, control plane",
     "control": "server -> agents, or agent -> server on its fault key, control plane",
     "final": "agent i -> server, once at the end of a run",
@@ -251,15 +272,19 @@ PROTOCOL: tuple[str, ...] = (
     "Every process declares its liveliness token (`@/alive/<i>/<incarnation>`, the server's i "
     "is 0; one incarnation per process, so that a replaced process's late lease lapse names "
     "only that process). Each agent "
-    "subscribes to its own sensing key, each neighbour's estimate key and the control key.",
-    "Start barrier: each agent publishes its priors, `estimate` with step -1, again and again "
+    "subscribes to its own sensing key, each neighbour's step key and the control key; the "
+    "server to every agent's step key.",
+    "Start barrier: each agent publishes its priors, `estimate` with step -1 on its step key, "
+    "again and again "
     "until it holds every neighbour's, then `ready` (step -1), also repeated. The server sends "
     "step 0 only when every agent of the topology is alive, ready and subscribed to its sensing.",
     "Step k (k = 0 .. steps - 1): the server publishes each agent's own `sensing` (step k). "
-    "Agent i waits for it and for every neighbour's `estimate` of step k - 1 (the priors at "
-    "k = 0), steps its controller, and publishes its `estimate` (step k) and `command` "
-    "(step k). The server waits for every `command` of step k, then advances the physics one "
-    "period dt. A `sensing` of step k + 1 means step k is done everywhere.",
+    "Agent i waits for it and for every neighbour's estimate of step k - 1 (the `next_*` "
+    "fields of its `command` of step k - 1; the priors at k = 0), steps its controller, and "
+    "publishes its `command` (step k) on its step key: one publication, which the server reads "
+    "for the torque and the neighbours for the estimate. The server waits for every `command` "
+    "of step k, then advances the physics one period dt. A `sensing` of step k + 1 means step "
+    "k is done everywhere.",
     "An agent blocked on a step for a while (its neighbours, the server) sends `ready` with that "
     "step as a heartbeat, so that the server can tell it from a hung one.",
     "End: the server publishes `control` 'finish' (repeated until answered); each agent "

@@ -17,11 +17,13 @@ class Inbox(Protocol):
 
 
 class Transport(Protocol):
-    """What a node needs from the network: publish bytes on a key, subscribe to one key."""
+    """What a node needs from the network: publish bytes on a key, subscribe to one key.
+    `lockstep`: a key of the lockstep's data (sensing, the agents' steps), which a transport may
+    deliver through a channel the process loop waits on (coop.wire.zenoh_transport)."""
 
     def publish(self, key: str, payload: bytes) -> None: ...
 
-    def subscribe(self, key: str) -> Inbox: ...
+    def subscribe(self, key: str, lockstep: bool = False) -> Inbox: ...
 
 
 class _DequeInbox:
@@ -47,7 +49,7 @@ class InMemoryTransport:
         for inbox in self._subs.get(key, ()):
             inbox.push(payload)
 
-    def subscribe(self, key: str) -> _DequeInbox:
+    def subscribe(self, key: str, lockstep: bool = False) -> _DequeInbox:
         inbox = _DequeInbox()
         self._subs[key].append(inbox)
         return inbox

@@ -13,9 +13,7 @@ authentication, and every process but the router is its client: none listens, so
 accepts a link the router's access control does not see.
 
 Lockstep traffic is published reliable with congestion control BLOCK: the default DROP lost
-half the messages at high rate on these machines. Subscriptions deliver through a callback that
-only appends the payload to its inbox's deque and signals the process loop, which waits for
-that signal and drains the deques itself (no project code runs on Zenoh's threads).
+half the messages at high rate on these machines. No project code runs on Zenoh's threads.
 
 Profiles (PROFILES, `--zenoh-profile`): "tuned", the default, turns Zenoh's shared memory off
 (1.10 uses it only for payloads above 3 KB, larger than any lockstep message, yet pays for it
@@ -33,12 +31,19 @@ under "tuned". Its cost: the lowlatency transport drops a put larger than ~48 KB
 LOWLATENCY_MAX_PAYLOAD under it (the largest message of a 16-robot team, its Final, is ~2.4
 KB).
 
-Subscriptions use zenoh-python's default callback handler, which hands each sample to a Python
-thread of its own per subscriber. Zenoh's FIFO channel handler (the loop itself receives, no
-thread hop) is cheaper still in the floor, but zenoh-python 1.10 offers only recv() without a
-timeout and try_recv() on one channel at a time, and the shells must wait for several keys
-with deadlines; running callbacks on Zenoh's own thread (ZenohProfile.direct_callbacks) is
-slower than either (coop.bench.floor measures all three).
+Two kinds of subscription. The lockstep keys (`subscribe(key, lockstep=True)`: sensing, the
+agents' steps) each get Zenoh's FIFO channel handler, which the process loop reads itself: a
+sample goes from Zenoh's receiving thread into the channel and wakes the loop blocked on it,
+with no Python thread in between (zenoh-python's callback handler hands each sample to a Python
+thread of its own per subscription, ~40 us a message here). A lockstep loop waits for one
+input at a time, the one its step needs next (`wait(timeout, inbox)`): the others queue in
+their channels meanwhile. The control plane (ready, faults, finals, control, liveliness) keeps
+callbacks: each appends to its inbox and signals, and a signal also wakes a loop blocked on a
+channel (an empty sample put on that key with a session-local publisher, which never leaves
+the process: a real payload is never empty). zenoh-python's recv() has no timeout, so one
+alarm thread wakes a wait whose `timeout` passed; it sleeps until the latest deadline armed
+and needs no notification unless a wait arms an earlier one (a pacer's slot end). Measured in
+coop.bench.floor (`coop bench`, the floor's designs side by side).
 """
 
 from __future__ import annotations
@@ -52,6 +57,7 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from functools import partial
+from typing import Any
 
 import zenoh
 
@@ -344,7 +350,7 @@ def probe_liveliness(
 
 @dataclass
 class _Inbox:
-    """What one subscription has received and the process has not drained yet."""
+    """What one control-plane subscription has received and the process has not drained yet."""
 
     _queue: deque[bytes] = field(default_factory=deque)
 
@@ -356,9 +362,80 @@ class _Inbox:
         return out
 
 
+class _ChannelInbox:
+    """One lockstep subscription: Zenoh's FIFO channel, read by the process loop itself. An
+    empty payload is a wake-up (ZenohTransport._signal), never a message: dropped here."""
+
+    def __init__(self, subscriber: Any, waker: zenoh.Publisher):
+        self._subscriber = subscriber  # declared while referenced
+        self._try_recv = subscriber.try_recv
+        self.recv = subscriber.recv
+        self.waker = waker  # session-local: puts an empty sample in this channel
+        self.pending: list[bytes] = []  # the payload a wait took out of the channel
+
+    def drain(self) -> list[bytes]:
+        out, self.pending = self.pending, []
+        try_recv = self._try_recv
+        sample = try_recv()
+        while sample is not None:
+            payload = sample.payload.to_bytes()
+            if payload:
+                out.append(payload)
+            sample = try_recv()
+        return out
+
+
+CHANNEL_CAPACITY = 4096  # samples a lockstep channel holds (a lockstep key carries ~1 per step)
+
+
+class _Alarm:
+    """Wakes the process loop when the deadline of its current wait has passed: one thread that
+    sleeps until the latest deadline armed. Arming a later deadline (each wait of a loop in
+    lockstep) only writes it; an earlier one (a pacer's slot end) notifies the thread."""
+
+    def __init__(self, wake: Callable[[], None]):
+        self._wake = wake
+        self._deadline: float | None = None
+        self._cond = threading.Condition(threading.Lock())
+        self._closed = False
+        self._thread: threading.Thread | None = None
+
+    def arm(self, deadline: float) -> None:
+        current = self._deadline
+        if current is not None and deadline >= current:
+            self._deadline = deadline  # the thread sees it when it wakes for the old one
+            return
+        with self._cond:
+            self._deadline = deadline
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="coop-alarm", daemon=True)
+                self._thread.start()
+            self._cond.notify()
+
+    def _run(self) -> None:
+        with self._cond:
+            while not self._closed:
+                deadline = self._deadline
+                if deadline is None:
+                    self._cond.wait()
+                    continue
+                remaining = deadline - time.monotonic()
+                if remaining > 0:
+                    self._cond.wait(remaining)
+                    continue
+                self._deadline = None
+                self._wake()
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+
+
 class ZenohTransport:
     """publish/subscribe over one Zenoh session, plus liveliness and a wake-up signal (the
-    settings' profile says which: a threading.Event or a queue.SimpleQueue of tokens)."""
+    settings' profile says which: a threading.Event or a queue.SimpleQueue of tokens).
+    Lockstep subscriptions are FIFO channels, waited on one at a time (module docstring)."""
 
     def __init__(self, settings: ZenohSettings):
         profile = settings.profile
@@ -373,14 +450,25 @@ class ZenohTransport:
         self.profile = profile
         self._max_payload = LOWLATENCY_MAX_PAYLOAD if profile.lowlatency else None
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self._subscribers: list[zenoh.Subscriber[None]] = []  # callback subscribers
+        self._subscribers: list[Any] = []  # kept alive: undeclared when dropped
         self._tokens: list[zenoh.LivelinessToken] = []
         # One of the two wake-up signals, by profile: `_signal()` from any thread, `wait` here
         self._event = threading.Event()
         self._arrivals: queue.SimpleQueue[None] = queue.SimpleQueue()
-        self._signal: Callable[[], None] = (
+        self._notify: Callable[[], None] = (
             self._event.set if profile.wake == "event" else partial(self._arrivals.put, None)
         )
+        self._waiting_on: _ChannelInbox | None = None  # the channel the loop is blocked on
+        self._woken = False  # a signal came since the loop's last wait began
+        self._alarm = _Alarm(self._signal)
+
+    def _signal(self) -> None:
+        """Wake the process loop, whether it waits for the signal or on a channel."""
+        self._woken = True
+        self._notify()
+        channel = self._waiting_on
+        if channel is not None:
+            channel.waker.put(b"")
 
     def _handler(
         self, on_sample: Callable[[zenoh.Sample], None]
@@ -409,7 +497,18 @@ class ZenohTransport:
             )
         self.publisher(key).put(payload)
 
-    def subscribe(self, key: str) -> _Inbox:
+    def subscribe(self, key: str, lockstep: bool = False) -> _Inbox | _ChannelInbox:
+        """The inbox of `key`: a FIFO channel for a lockstep key (waited on by `wait`), else a
+        callback's queue that signals the loop."""
+        if lockstep:
+            subscriber = self.session.declare_subscriber(
+                key, zenoh.handlers.FifoChannel(CHANNEL_CAPACITY)
+            )
+            waker = self.session.declare_publisher(
+                key, allowed_destination=zenoh.Locality.SESSION_LOCAL
+            )
+            self._subscribers.append(subscriber)
+            return _ChannelInbox(subscriber, waker)
         inbox = _Inbox()
         append, signal = inbox._queue.append, self._signal
 
@@ -425,13 +524,20 @@ class ZenohTransport:
         # zenoh 1.10's stub says matching_status is a bool; it is a MatchingStatus (measured)
         return bool(self.publisher(key).matching_status.matching)  # type: ignore[attr-defined]
 
-    def wait(self, timeout: float) -> bool:
-        """Block until a message arrived since the last call (or `timeout` [s] passed)."""
+    def wait(self, timeout: float, inbox: object = None) -> bool:
+        """Block until a message arrived since the last call (or `timeout` [s] passed). With a
+        lockstep `inbox`: until a message arrives on it, a signal (a control-plane message, a
+        liveliness change, `wake`) or the timeout; what arrived is read with its `drain`.
+        True unless the timeout passed."""
+        if isinstance(inbox, _ChannelInbox):
+            return self._wait_on(inbox, timeout)
         if self.profile.wake == "event":
             got = self._event.wait(timeout)
             self._event.clear()
+            self._woken = False
             return got
         arrivals = self._arrivals
+        self._woken = False
         if arrivals.empty():
             try:
                 arrivals.get(timeout=max(timeout, 0.0))
@@ -440,6 +546,23 @@ class ZenohTransport:
         while not arrivals.empty():  # one token per message: they are in their inboxes
             arrivals.get_nowait()
         return True
+
+    def _wait_on(self, channel: _ChannelInbox, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        self._waiting_on = channel  # from here a signal also puts a wake-up in the channel
+        try:
+            if self._woken:  # a signal came since the last wait: nothing to wait for
+                self._woken = False
+                return True
+            self._alarm.arm(deadline)
+            payload = channel.recv().payload.to_bytes()
+        finally:
+            self._waiting_on = None
+        if payload:  # a message: drain() returns it first
+            channel.pending.append(payload)
+            return True
+        self._woken = False  # a wake-up: a signal, or the alarm
+        return time.monotonic() < deadline
 
     def wake(self) -> None:
         self._signal()
@@ -463,6 +586,7 @@ class ZenohTransport:
         )
 
     def close(self) -> None:
+        self._alarm.close()
         for token in self._tokens:
             token.undeclare()
         self._tokens.clear()

@@ -22,15 +22,15 @@ class RecordingTransport(InMemoryTransport):
         super().__init__()
         self.subscribed: list[str] = []
 
-    def subscribe(self, key):
+    def subscribe(self, key, lockstep=False):
         self.subscribed.append(key)
-        return super().subscribe(key)
+        return super().subscribe(key, lockstep)
 
 
-def test_an_agent_subscribes_to_its_sensing_and_its_neighbours_estimates_only(scenario):
+def test_an_agent_subscribes_to_its_sensing_and_its_neighbours_steps_only(scenario):
     transport = RecordingTransport()
     node = AgentNode(Agent(agent_config(scenario, 1)), transport, "t")
-    expected = {keys.sensing_key("t", 1)} | {keys.estimate_key("t", j) for j in (2, 4)}
+    expected = {keys.sensing_key("t", 1)} | {keys.step_key("t", j) for j in (2, 4)}
     assert set(transport.subscribed) == expected
     assert node.neighbours == (2, 4)
 
@@ -43,8 +43,8 @@ def test_forged_and_non_neighbour_estimates_are_dropped_and_counted(scenario):
         sender=3, step=-1, x_hat=np.full(n, 1e6), zeta_hat=np.zeros(6), zeta_hat_dot=np.zeros(6)
     )
     # agent 3 is not a neighbour of 1; it publishes on neighbour 2's key, claiming to be 3
-    transport.publish(keys.estimate_key("t", 2), forged.encode())
-    transport.publish(keys.estimate_key("t", 2), b"not msgpack")
+    transport.publish(keys.step_key("t", 2), forged.encode())
+    transport.publish(keys.step_key("t", 2), b"not msgpack")
     assert not node.has_priors()
     assert node.dropped == {"sender": 1, "undecodable": 1}
 

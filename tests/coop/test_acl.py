@@ -58,8 +58,8 @@ def _allowed(config: dict, user: str, flow: str, message: str, key: str) -> bool
 def _all_keys(run: str, ids) -> set[str]:
     per_id = (
         keys.sensing_key,
-        keys.command_key,
-        keys.estimate_key,
+        keys.step_key,
+        keys.step_key,
         keys.final_key,
         keys.ready_key,
         keys.fault_key,
@@ -75,8 +75,8 @@ def _where(config: dict, user: str, flow: str, message: str, universe) -> set[st
 
 def _own_keys(i: int) -> set[str]:
     return {
-        keys.estimate_key(RUN, i),
-        keys.command_key(RUN, i),
+        keys.step_key(RUN, i),
+        keys.step_key(RUN, i),
         keys.final_key(RUN, i),
         keys.ready_key(RUN, i),
         keys.fault_key(RUN, i),
@@ -96,7 +96,7 @@ def test_in_ring4_each_agent_may_publish_only_its_own_keys():
             keys.liveliness_key(RUN, i)
         }
     assert _where(config, acl.MONITOR_USER, "ingress", "put", universe) == set()
-    assert not _allowed(config, "intruder", "ingress", "put", keys.estimate_key(RUN, 1))
+    assert not _allowed(config, "intruder", "ingress", "put", keys.step_key(RUN, 1))
 
 
 def test_in_ring4_each_agent_may_subscribe_only_to_its_neighbours_and_its_own_sensing():
@@ -106,7 +106,7 @@ def test_in_ring4_each_agent_may_subscribe_only_to_its_neighbours_and_its_own_se
     for i in topo.ids:
         user = acl.agent_user(i)
         reads = {keys.sensing_key(RUN, i), keys.control_key(RUN)} | {
-            keys.estimate_key(RUN, j) for j in topo.neighbours(i)
+            keys.step_key(RUN, j) for j in topo.neighbours(i)
         }
         assert _where(config, user, "ingress", "declare_subscriber", universe) == reads
         assert _where(config, user, "egress", "put", universe) == reads
@@ -114,10 +114,8 @@ def test_in_ring4_each_agent_may_subscribe_only_to_its_neighbours_and_its_own_se
             keys.liveliness_key(RUN, 0)
         }
     # ring 1-2-3-4-1: 1 and 3 are not neighbours
-    assert not _allowed(
-        config, "agent1", "ingress", "declare_subscriber", keys.estimate_key(RUN, 3)
-    )
-    assert not _allowed(config, "agent1", "egress", "put", keys.estimate_key(RUN, 3))
+    assert not _allowed(config, "agent1", "ingress", "declare_subscriber", keys.step_key(RUN, 3))
+    assert not _allowed(config, "agent1", "egress", "put", keys.step_key(RUN, 3))
 
 
 def test_the_server_may_publish_sensing_and_control_and_read_the_agents_reports():
@@ -131,7 +129,7 @@ def test_the_server_may_publish_sensing_and_control_and_read_the_agents_reports(
     assert _where(config, server, "ingress", "declare_subscriber", universe) == {
         f(RUN, i)
         for i in topo.ids
-        for f in (keys.command_key, keys.final_key, keys.ready_key, keys.fault_key)
+        for f in (keys.step_key, keys.final_key, keys.ready_key, keys.fault_key)
     }
     assert _where(config, server, "ingress", "liveliness_token", universe) == {
         keys.liveliness_key(RUN, 0)
@@ -149,11 +147,11 @@ def test_every_message_of_the_protocol_passes(path):
     for i in topo.ids:
         flows += [
             (server, keys.sensing_key(RUN, i), [agent(i)]),
-            (agent(i), keys.estimate_key(RUN, i), [agent(j) for j in topo.neighbours(i)]),
+            (agent(i), keys.step_key(RUN, i), [agent(j) for j in topo.neighbours(i)]),
         ]
         flows += [
             (agent(i), f(RUN, i), [server])
-            for f in (keys.command_key, keys.final_key, keys.ready_key, keys.fault_key)
+            for f in (keys.step_key, keys.final_key, keys.ready_key, keys.fault_key)
         ]
     for publisher, key, receivers in flows:
         assert _allowed(config, publisher, "ingress", "put", key), (publisher, key)

@@ -28,6 +28,7 @@ from coop.wire.messages import (
     DROP_REASONS,
     MAX_PAYLOAD,
     SCHEMA_VERSION,
+    Command,
     Estimate,
     Final,
     Sensing,
@@ -51,7 +52,7 @@ IMPAIRMENTS = ImpairmentConfig.model_validate(
 class Recording:
     scenario: object
     agent_in: list  # per step: the (key, payload) agent AGENT reads before it steps
-    agent_out: list  # per step: the payloads it publishes (estimate, command)
+    agent_out: list  # per step: the payloads it publishes (its command)
     priors: dict  # neighbour -> its Estimate(-1) payload
     server_in: list  # per step: the (key, payload) of the commands
     server_out: list  # per step: the sensing payloads the server publishes
@@ -78,14 +79,13 @@ def recording() -> Recording:
     }
     agent_in_taps = _taps(
         transport,
-        [keys.sensing_key(RUN, AGENT)]
-        + [keys.estimate_key(RUN, j) for j in nodes[AGENT].neighbours],
+        [keys.sensing_key(RUN, AGENT)] + [keys.step_key(RUN, j) for j in nodes[AGENT].neighbours],
     )
-    command_taps = _taps(transport, [keys.command_key(RUN, i) for i in server.ids])
+    command_taps = _taps(transport, [keys.step_key(RUN, i) for i in server.ids])
     sensing_taps = _taps(transport, [keys.sensing_key(RUN, i) for i in server.ids])
     for node in nodes.values():
         node.announce()
-    agent_out_taps = _taps(transport, [keys.estimate_key(RUN, AGENT), keys.command_key(RUN, AGENT)])
+    agent_out_taps = _taps(transport, [keys.step_key(RUN, AGENT)])
     rec = Recording(scenario, [], [], {}, [], [], b"")
     for _ in range(CYCLES):
         server.publish_sensing()
@@ -94,11 +94,10 @@ def recording() -> Recording:
         for i in server.ids:  # AGENT (1) first: it reads what the others sent at k - 1
             assert nodes[i].poll() == 1
         rec.agent_out.append(_drain(agent_out_taps))
-        rec.server_in.append(_drain(command_taps))
+        # the commands (the step keys carry the priors too, for the neighbours)
+        rec.server_in.append([kp for kp in _drain(command_taps) if _cls(kp[1]) is Command])
         assert server.try_advance()
-    rec.priors = {
-        int(key.split("/")[-2]): p for key, p in rec.agent_in[0] if key.endswith("estimate")
-    }
+    rec.priors = {int(key.split("/")[-2]): p for key, p in rec.agent_in[0] if key.endswith("step")}
     rec.server_state = server.core.state_bytes()
     assert not any(n.dropped for n in nodes.values()) and not server.dropped
     return rec
@@ -135,25 +134,30 @@ def _set(index: int, value: float):
     return change
 
 
-# Junk on a neighbour's estimate key, made from that neighbour's valid Estimate of this step:
-# kind -> (payload, step k) -> (junk, the reason it must be counted under, None: not counted).
+# Junk on a neighbour's step key, made from the estimate agent AGENT uses at this step (its
+# priors at step 0, an Estimate; its Command of the step before after, whose next_* fields the
+# agent uses): kind -> (payload, step k) -> (junk, the reason it must be counted under, None:
+# not counted).
 def _estimate_junk(kind: str, valid: bytes, k: int, prior: bytes) -> tuple[bytes, str | None]:
+    def used(name: str) -> str:  # the field that carries the estimate's `name`
+        return name if _cls(valid) is Estimate else f"next_{name}"
+
     return {
         "garbage": lambda: (b"\xc1" + valid[1:], "undecodable"),
         "truncated": lambda: (valid[: len(valid) // 2], "undecodable"),
         "oversized": lambda: (_with(valid, pad=bytes(MAX_PAYLOAD)), "oversized"),
         "version": lambda: (_with(valid, v=SCHEMA_VERSION - 1), "version"),
-        "type": lambda: (_with(valid, type="command"), "type"),
+        "type": lambda: (_with(valid, type="sensing"), "type"),
         "missing": lambda: (
             _without(valid, "zeta_hat"),
             "field",
         ),
         "bool_step": lambda: (_with(valid, step=True), "field"),
         "ragged": lambda: (_with(valid, x_hat=_body(valid)["x_hat"][:-3]), "field"),
-        "nan": lambda: (_with_array(valid, "x_hat", _set(0, np.nan)), "non_finite"),
-        "inf": lambda: (_with_array(valid, "zeta_hat_dot", _set(-1, -np.inf)), "non_finite"),
-        "size": lambda: (_with_array(valid, "x_hat", lambda a: np.append(a, 1.0)), "size"),
-        "short": lambda: (_with_array(valid, "zeta_hat", lambda a: a[:-6]), "size"),
+        "nan": lambda: (_with_array(valid, used("x_hat"), _set(0, np.nan)), "non_finite"),
+        "inf": lambda: (_with_array(valid, used("zeta_hat_dot"), _set(-1, -np.inf)), "non_finite"),
+        "size": lambda: (_with_array(valid, used("x_hat"), lambda a: np.append(a, 1.0)), "size"),
+        "short": lambda: (_with_array(valid, used("zeta_hat"), lambda a: a[:-6]), "size"),
         "sender": lambda: (_with(valid, sender=3), "sender"),  # 3 is no neighbour of 1
         "old": lambda: (_with(valid, step=-7), "stale"),
         "future": lambda: (_with(valid, step=k + 1), "future"),
@@ -205,7 +209,7 @@ def _replay_agent(rec: Recording, plan) -> tuple[AgentNode, Counter]:
     transport = InMemoryTransport()
     node = AgentNode(Agent(agent_config(rec.scenario, AGENT)), transport, RUN, IMPAIRMENTS, 5)
     node.announce()
-    out = _taps(transport, [keys.estimate_key(RUN, AGENT), keys.command_key(RUN, AGENT)])
+    out = _taps(transport, [keys.step_key(RUN, AGENT)])
     expected: Counter = Counter()
     for k in range(CYCLES):
         valid = rec.agent_in[k]
@@ -221,7 +225,7 @@ def _replay_agent(rec: Recording, plan) -> tuple[AgentNode, Counter]:
                 junk, reason = _sensing_junk(kind, payload, k)
             else:
                 j = node.neighbours[which % len(node.neighbours)]
-                key = keys.estimate_key(RUN, j)
+                key = keys.step_key(RUN, j)
                 payload = next(p for kk, p in valid if kk == key)
                 junk, reason = _estimate_junk(kind, payload, k, rec.priors[j])
             (before if first else after).append((key, junk))
@@ -230,7 +234,7 @@ def _replay_agent(rec: Recording, plan) -> tuple[AgentNode, Counter]:
         for key, payload in before + valid + after:
             transport.publish(key, payload)
         if k > 0:  # a copy of a valid estimate already received: after the original
-            transport.publish(*next(kp for kp in valid if kp[0].endswith("estimate")))
+            transport.publish(*next(kp for kp in valid if kp[0].endswith("step")))
             expected["stale"] += 1
         assert node.poll() == 1
         assert _drain(out) == rec.agent_out[k], f"step {k}: the output changed"
@@ -281,10 +285,10 @@ def test_an_agent_never_hears_a_non_neighbour_and_counts_a_forged_sender(recordi
     node = AgentNode(Agent(agent_config(recording.scenario, AGENT)), transport, RUN)
     valid_2 = recording.priors[2]
     # a well-formed estimate of agent 3, not a neighbour of 1, on 3's own key: not subscribed
-    transport.publish(keys.estimate_key(RUN, 3), _with(valid_2, sender=3))
+    transport.publish(keys.step_key(RUN, 3), _with(valid_2, sender=3))
     assert not node.has_priors() and not node.dropped
     # the same on neighbour 2's key, claiming to be 3: counted, never offered to the link
-    transport.publish(keys.estimate_key(RUN, 2), _with(valid_2, sender=3))
+    transport.publish(keys.step_key(RUN, 2), _with(valid_2, sender=3))
     assert not node.has_priors() and node.dropped == {"sender": 1}
     assert not node.links[2].ready(0)
 
@@ -377,9 +381,10 @@ def test_the_agents_drops_reach_the_summary_through_their_final(recording):
     }
     for node in nodes.values():
         node.announce()
-    transport.publish(keys.estimate_key(RUN, 2), b"junk")  # agents 1 and 3 hear 2
-    transport.publish(keys.estimate_key(RUN, 4), _with(recording.priors[4], sender=2))
-    transport.publish(keys.command_key(RUN, 3), b"\x80")  # a map: no schema version
+    transport.publish(keys.step_key(RUN, 2), b"junk")  # agents 1 and 3 hear 2, the server too
+    # priors: only the neighbours read them (1 and 3)
+    transport.publish(keys.step_key(RUN, 4), _with(recording.priors[4], sender=2))
+    transport.publish(keys.step_key(RUN, 3), b"\x80")  # a map, no schema version: 2, 4, server
     for _ in range(3):
         server.publish_sensing()
         for node in nodes.values():
@@ -391,9 +396,9 @@ def test_the_agents_drops_reach_the_summary_through_their_final(recording):
     distributed = finish_summary(server, 1.0, wire)
     assert distributed == inprocess
     assert inprocess["messages_dropped_by_reason"] == dict(
-        {r: 0 for r in DROP_REASONS}, undecodable=2, sender=2, version=1
+        {r: 0 for r in DROP_REASONS}, undecodable=3, sender=2, version=3
     )
-    assert inprocess["messages_dropped_invalid"] == 5
+    assert inprocess["messages_dropped_invalid"] == 8
     assert inprocess["messages_dropped_nonneighbour"] == 2
 
 
@@ -415,9 +420,9 @@ def test_a_bad_final_is_dropped_and_counted(recording):
 
 
 def test_decoded_messages_are_read_only(recording):
-    key, payload = next(kp for kp in recording.agent_in[1] if kp[0].endswith("estimate"))
-    msg = Estimate.decode(payload)
+    key, payload = next(kp for kp in recording.agent_in[1] if kp[0].endswith("step"))
+    msg = Command.decode(payload)
     with pytest.raises(ValueError):
-        msg.x_hat[0] = 1.0
+        msg.next_x_hat[0] = 1.0
     sensing = Sensing.decode(next(p for k, p in recording.agent_in[1] if k.endswith("sensing")))
     assert not sensing.q.flags.writeable

@@ -11,6 +11,8 @@ import typer
 from typer.testing import CliRunner
 
 from cli import app
+from coop.bench.floor import DESIGNS
+from coop.bench.timeline import SEGMENTS
 from coop.core.errors import ConfigError
 from coop.scenario.scenarios import TOPOLOGY_DIR
 
@@ -170,6 +172,15 @@ def test_bench_json_reports_each_backend_the_server_and_the_zenoh_floor(tmp_path
     assert "sweep_steps" not in native and "sweep_bound_min" not in native
     assert set(out["zenoh_floor_steps_per_s"]) == {"default", "tuned"}
     assert all(v > 0 for v in out["zenoh_floor_steps_per_s"].values())
+    assert {f["design"] for f in out["zenoh_floor"] if f["profile"] == "tuned"} == set(DESIGNS)
+    for figures in out["backends"].values():
+        ratio = figures["distributed_steps_per_s"] / out["zenoh_floor_steps_per_s"]["tuned"]
+        assert figures["floor_ratio"] == pytest.approx(ratio)
+        path = figures["critical_path"]
+        assert set(path["segments"]) == set(SEGMENTS) and path["steps"] > 0
+        assert path["projected_step_us"] == pytest.approx(
+            path["path_cpu_median_us"] + path["two_hops_us"]
+        )
     assert out["machine_before"]["cores"] == os.cpu_count()
 
 

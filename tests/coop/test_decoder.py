@@ -371,6 +371,9 @@ def test_the_largest_messages_of_a_16_robot_team_fit_with_room_to_spare():
         u_f=np.zeros(6),
         pi_hat=np.zeros(parameter_count(9)),  # the Panda's, the larger robot
         q_hat=np.zeros(9),
+        next_x_hat=np.zeros(n),
+        next_zeta_hat=np.zeros(m),
+        next_zeta_hat_dot=np.zeros(m),
         kappa=0.0,
         s_norm=0.0,
         estimate_step=np.zeros(15),

@@ -77,9 +77,7 @@ def test_message_types_are_distinct():
 def test_keys_name_each_agent_and_keep_the_control_plane_apart():
     run = "r1"
     per_agent = [
-        f(run, i)
-        for f in (keys.sensing_key, keys.command_key, keys.estimate_key, keys.final_key)
-        for i in (1, 2, 3)
+        f(run, i) for f in (keys.sensing_key, keys.step_key, keys.final_key) for i in (1, 2, 3)
     ]
     assert len(set(per_agent)) == len(per_agent)
     assert all("*" not in k and k.startswith("coop/r1/agent/") for k in per_agent)

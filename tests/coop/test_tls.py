@@ -212,7 +212,7 @@ def test_the_tls_acl_keys_the_password_acls_rules_on_certificate_common_names(ce
         if r["id"] in policy["rules"] and "put" in r["messages"] and r["flows"] == ["ingress"]
         for k in r["key_exprs"]
     }
-    assert keys.estimate_key(RUN, 2) in puts and keys.estimate_key(RUN, 1) not in puts
+    assert keys.step_key(RUN, 2) in puts and keys.step_key(RUN, 1) not in puts
 
 
 # ---- bad input: one line, exit 2, before anything is made --------------------------------------

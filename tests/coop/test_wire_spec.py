@@ -88,7 +88,7 @@ def test_the_completeness_check_catches_a_missing_and_an_extra_entry(monkeypatch
 def test_every_key_of_keys_py_is_in_the_key_table():
     builders = {n for n in dir(keys) if n.endswith("_key") and callable(getattr(keys, n))}
     assert {k.builder for k in spec_fields.KEYS} == builders
-    assert {k.payload for k in spec_fields.KEYS if k.payload} == set(BY_TYPE)
+    assert {t for k in spec_fields.KEYS for t in k.payloads} == set(BY_TYPE)
 
 
 def test_the_generator_s_layout_is_the_encoder_s_byte_for_byte():
@@ -147,12 +147,15 @@ def _size(expr: str, dims: dict[str, int]) -> int | None:
     return int(np.prod([int(t) if t.isdigit() else dims[t] for t in expr.split()]))
 
 
-def _key_type(key: str) -> tuple[str, int | None]:
-    """The message type docs/wire.md's key table gives for `key`, and the agent it names."""
+def _key_type(key: str, payload: bytes) -> tuple[str, int | None]:
+    """The message type docs/wire.md's key table gives for `key` (of several, the payload's),
+    and the agent it names."""
     found = [(m, doc) for pattern, doc in _KEYS if (m := pattern.match(key))]
     assert len(found) == 1, f"{key}: documented {len(found)} times"
     m, doc = found[0]
-    return doc.payload, int(m[1]) if m.groups() else None
+    kind = msgpack.unpackb(payload)[1]
+    assert kind in doc.payloads, (key, kind)
+    return kind, int(m[1]) if m.groups() else None
 
 
 def _check_payload(validator, key: str, payload: bytes, dims: dict[int, dict[str, int]]):
@@ -161,7 +164,7 @@ def _check_payload(validator, key: str, payload: bytes, dims: dict[int, dict[str
     instance = spec.payload_instance(payload)
     errors = [e.message for e in validator.iter_errors(instance)]
     assert errors == [], (key, errors[:3])
-    type_, agent = _key_type(key)
+    type_, agent = _key_type(key, payload)
     msg = BY_TYPE[type_].decode(payload)
     if agent is not None and type_ != "sensing":
         assert msg.sender == agent, key
@@ -370,8 +373,9 @@ def test_listen_decodes_every_message_of_a_router_mode_ring4_run(tmp_path, valid
     assert set(types) == set(BY_TYPE)  # every type: the control is the server's finish
     for i in (1, 2, 3, 4):
         assert len(theirs[keys.sensing_key(run, i)]) == steps
-        assert len(theirs[keys.command_key(run, i)]) == steps
-        assert sum(m["step"] >= 0 for m in theirs[keys.estimate_key(run, i)]) == steps
+        on_step_key = Counter(m["type"] for m in theirs[keys.step_key(run, i)])
+        assert on_step_key["command"] == steps and on_step_key["estimate"] >= 1  # the priors
+        assert all(m["step"] == -1 for m in theirs[keys.step_key(run, i)] if m["type"] != "command")
         assert [m["step"] for m in theirs[keys.final_key(run, i)]] == [steps - 1]
         assert theirs[keys.ready_key(run, i)][0]["step"] == -1
     assert {m["command"] for m in theirs[keys.control_key(run)]} == {"finish"}

@@ -14,7 +14,14 @@ from pathlib import Path
 import pytest
 
 from coop.bench import floor
-from coop.bench.floor import codec_costs, lockstep_messages, ring_neighbours, zenoh_floor
+from coop.bench.floor import (
+    DESIGNS,
+    PROTOCOL_DESIGN,
+    codec_costs,
+    lockstep_messages,
+    ring_neighbours,
+    zenoh_floor,
+)
 from coop.core.errors import ConfigError
 from coop.run.children import process_alive
 from coop.wire.messages import MAX_PAYLOAD
@@ -111,14 +118,15 @@ def test_codec_costs_reports_every_lockstep_type():
     out = codec_costs(n_agents=4, rounds=1, calls=5)
     for name in ("sensing", "estimate", "command"):
         assert out[name]["bytes"] > 0 and out[name]["encode_us"] > 0 < out[name]["decode_us"]
-    assert out["agent_step_us"] > out["estimate"]["decode_us"]
+    assert out["agent_step_us"] > 2 * out["command"]["decode_us"]
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    ("profile", "fifo"), [("default", False), ("tuned", False), ("tuned", True)]
+    ("profile", "design"),
+    [("default", PROTOCOL_DESIGN)] + [("tuned", design) for design in DESIGNS],
 )
-def test_the_zenoh_floor_runs_its_processes_to_the_end_and_leaves_none(profile, fifo):
+def test_the_zenoh_floor_runs_its_processes_to_the_end_and_leaves_none(profile, design):
     """... and holds its ports' locks while it runs: a block searched for once its processes
     are started (before they listen) is another."""
     from coop.wire.ports import free_port_block
@@ -131,10 +139,10 @@ def test_the_zenoh_floor_runs_its_processes_to_the_end_and_leaves_none(profile, 
         with free_port_block(4) as other:
             others.append(int(other))
 
-    out = zenoh_floor(3, profile, 0.2, fifo=fifo, on_started=started)
+    out = zenoh_floor(3, profile, 0.2, design=design, on_started=started)
     assert set(pids) == {"server", "agent 1", "agent 2", "agent 3"}
     assert abs(others[0] - out["port"]) >= 4, (others, out["port"])  # the blocks do not overlap
-    assert out["profile"] == profile and out["fifo"] is fifo and out["n_agents"] == 3
+    assert out["profile"] == profile and out["design"] == design and out["n_agents"] == 3
     assert out["steps"] > 0 and out["steps_per_s"] > 0
     assert out["payload_bytes"] == {k: len(m.encode()) for k, m in lockstep_messages(3).items()}
     assert not any(process_alive(p) for p in pids.values()), "a floor process outlived the run"

@@ -35,7 +35,7 @@ import zenoh
 
 from coop.wire import keys, tls
 from coop.wire.acl import MONITOR_USER, SERVER_USER, agent_user, read_credentials
-from coop.wire.messages import SERVER_ID, Estimate, Sensing
+from coop.wire.messages import SERVER_ID, Command, Estimate, Sensing, canonical_prefix
 from coop.wire.zenoh_transport import ZenohSettings
 
 OUTSIDER_ID = 99  # a sender id in no topology
@@ -43,14 +43,12 @@ FUTURE_STEPS = 1000  # a forged step this far ahead of the real one
 WAIT = 20.0  # [s] longest wait for any one expected message
 
 
-def _perturbed(msg: Estimate, **changes) -> bytes:
-    return replace(
-        msg,
-        x_hat=msg.x_hat + 1.0,
-        zeta_hat=msg.zeta_hat + 1.0,
-        zeta_hat_dot=msg.zeta_hat_dot + 1.0,
-        **changes,
-    ).encode()
+def _perturbed(msg: Estimate | Command, **changes) -> bytes:
+    """`msg` with its estimate moved (an Estimate's fields, a Command's next_* ones)."""
+    names = ("x_hat", "zeta_hat", "zeta_hat_dot")
+    if isinstance(msg, Command):
+        names = tuple(f"next_{n}" for n in names)
+    return replace(msg, **{n: getattr(msg, n) + 1.0 for n in names}, **changes).encode()
 
 
 def intrude(run: str, connect: list[str], ids: list[int]) -> dict:
@@ -61,7 +59,7 @@ def intrude(run: str, connect: list[str], ids: list[int]) -> dict:
     subscribers = []
     for j in ids:
         for kind, key in (
-            ("estimate", keys.estimate_key(run, j)),
+            ("estimate", keys.step_key(run, j)),
             ("sensing", keys.sensing_key(run, j)),
         ):
 
@@ -72,7 +70,7 @@ def intrude(run: str, connect: list[str], ids: list[int]) -> dict:
     # REMOTE: the forgeries never come back to this session's own subscribers
     estimates = {
         t: session.declare_publisher(
-            keys.estimate_key(run, t), allowed_destination=zenoh.Locality.REMOTE
+            keys.step_key(run, t), allowed_destination=zenoh.Locality.REMOTE
         )
         for t in ids
     }
@@ -94,7 +92,13 @@ def intrude(run: str, connect: list[str], ids: list[int]) -> dict:
                 sensing[j].put(replace(msg, sender=j, q=msg.q + 1.0).encode())
                 forged += 1
             continue
-        msg = Estimate.decode(payload)
+        # j's step key: its priors (an Estimate), then its Commands (next_*: the estimate)
+        estimate: Estimate | Command = (
+            Estimate.decode(payload)
+            if payload.startswith(canonical_prefix(Estimate))
+            else Command.decode(payload)
+        )
+        msg = estimate
         if msg.sender != j:
             continue
         for t in ids:
@@ -204,7 +208,7 @@ def probe(
 
     srv = login(SERVER_USER)
     a = {i: login(agent_user(i)) for i in (1, 2, 3, 4)}
-    e, s = keys.estimate_key, keys.sensing_key
+    e, s = keys.step_key, keys.sensing_key
     inbox = {name: _Inbox() for name in ("a4_e1", "a1_s1", "a3_e1", "a3_s1", "a3_e2", "a3_e4")}
     subs = [
         a[4].declare_subscriber(e(run, 1), inbox["a4_e1"]),  # 1's neighbour: allowed

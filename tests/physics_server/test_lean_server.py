@@ -402,6 +402,9 @@ def test_a_block_holds_each_command_field_under_its_name():
                 u_f=np.full(6, 4.0 + r),
                 pi_hat=m.truths[r].pi * (1.0 + 0.01 * (r + 1)),  # pi_error 0.01 (r + 1)
                 q_hat=np.full(core.cell.index[i].effort.size, 0.1 * r + 0.01 * k),
+                next_x_hat=np.full(6 * scenario.n, 5.0 + r),
+                next_zeta_hat=np.full(scenario.J_sigma.shape[0], 6.0 + r),
+                next_zeta_hat_dot=np.full(scenario.J_sigma.shape[0], 7.0 + r),
                 kappa=10.0 + r,
                 s_norm=20.0 + r,
                 estimate_step=np.full(degree[i], k - 1.0),
