@@ -251,7 +251,7 @@ def _codec_source(cls: type[_Message]) -> str:
     for chunk, name in zip(c, layout.arrays, strict=True):
         lines += [
             f"    a = d[{name!r}]",
-            f"    {chunk} = a.tobytes() if type(a) is ndarray and a.dtype is F64 else f64_bytes(a)",
+            f"    {chunk} = a.tobytes() if type(a) is ndarray and a.dtype == F64 else f64_bytes(a)",
         ]
     blob = {0: 'b""', 1: "c0"}.get(n, f"b''.join({_tuple(c)})")
     lines += [
