@@ -44,8 +44,8 @@ from coop.wire.messages import (
     Final,
     Sensing,
     canonical_prefix,
-    check_sizes,
     drop_counts,
+    size_check,
 )
 from coop.wire.transport import Transport
 
@@ -74,13 +74,15 @@ class AgentNode:
         self.run = run
         self.dropped: Counter[str] = Counter()  # messages dropped, per reason (DROP_REASONS)
         e = agent.estimate()
-        self._estimate_sizes = {
-            "x_hat": e.x_hat.size,
-            "zeta_hat": e.zeta_hat.size,
-            "zeta_hat_dot": e.zeta_hat_dot.size,
-        }
-        self._step_sizes = {f"next_{name}": n for name, n in self._estimate_sizes.items()}
-        self._sensing_sizes = {"q": agent.model.nq, "q_dot": agent.model.nv, "wrench": POSE}
+        sizes = {"x_hat": e.x_hat.size, "zeta_hat": e.zeta_hat.size}
+        sizes["zeta_hat_dot"] = e.zeta_hat_dot.size
+        self._check_prior = size_check(Estimate, sizes)
+        self._check_step = size_check(  # of a neighbour's Command: the fields this robot uses
+            Command, {f"next_{name}": n for name, n in sizes.items()}
+        )
+        self._check_sensing = size_check(
+            Sensing, {"q": agent.model.nq, "q_dot": agent.model.nv, "wrench": POSE}
+        )
         self._sensing = transport.subscribe(keys.sensing_key(run, self.id), lockstep=True)
         self._estimates = {
             j: transport.subscribe(keys.step_key(run, j), lockstep=True) for j in self.neighbours
@@ -187,7 +189,7 @@ class AgentNode:
         msg = Sensing.decode(payload)
         if msg.sender != SERVER_ID:
             raise SchemaError(f"sensing claims sender {msg.sender}, not the server", "sender")
-        check_sizes(msg, self._sensing_sizes)
+        self._check_sensing(msg)
         expected = self._sensing_next
         if msg.step < (0 if expected is None else expected):
             raise SchemaError(f"sensing of step {msg.step}, expected {expected}", "stale")
@@ -209,12 +211,12 @@ class AgentNode:
         if payload.startswith(_PRIORS):
             prior = Estimate.decode(payload)
             msg: Estimate | Command = prior
-            check_sizes(prior, self._estimate_sizes)
+            self._check_prior(prior)
             estimate = EstimateOut(prior.x_hat, prior.zeta_hat, prior.zeta_hat_dot)
         else:
             cmd = Command.decode(payload)
             msg = cmd
-            check_sizes(cmd, self._step_sizes)
+            self._check_step(cmd)
             estimate = EstimateOut(cmd.next_x_hat, cmd.next_zeta_hat, cmd.next_zeta_hat_dot)
         if msg.sender != j:
             raise SchemaError(f"estimate on agent {j}'s key claims sender {msg.sender}", "sender")

@@ -52,7 +52,7 @@ from coop.wire.messages import (
     Final,
     Sensing,
     canonical_prefix,
-    check_sizes,
+    size_check,
 )
 from coop.wire.transport import Transport
 from physics_server.core import PhysicsCore, Truth
@@ -152,7 +152,9 @@ class ServerNode:
         self.last_heard: dict[int, float] = {}  # wall time of each robot's last command
         self.k = 0
         self.dropped: Counter[str] = Counter()  # messages dropped, per reason (DROP_REASONS)
-        self._command_sizes, self._final_sizes = _expected_sizes(scenario)
+        command_sizes, final_sizes = _expected_sizes(scenario)
+        self._check_command = {i: size_check(Command, n) for i, n in command_sizes.items()}
+        self._check_final = {i: size_check(Final, n) for i, n in final_sizes.items()}
         self.step_us = LogHistogram()  # wall time of each lockstep step [us]
         self.timeline: Timeline | None = None  # each step's marks (coop.core.timeline)
         self._t_step = 0.0
@@ -255,7 +257,7 @@ class ServerNode:
         cmd = Command.decode(payload)
         if cmd.sender != i:
             raise SchemaError(f"command on agent {i}'s key claims sender {cmd.sender}", "sender")
-        check_sizes(cmd, self._command_sizes[i])
+        self._check_command[i](cmd)
         if cmd.step < self.k or (cmd.step == self.k and i in self._received):
             raise SchemaError(f"command of agent {i} for step {cmd.step} at step {self.k}", "stale")
         if cmd.step > self.k:
@@ -270,7 +272,7 @@ class ServerNode:
             msg = Final.decode(payload)
             if msg.sender != i:
                 raise SchemaError(f"final on agent {i}'s key claims sender {msg.sender}", "sender")
-            check_sizes(msg, self._final_sizes[i])
+            self._check_final[i](msg)
         except SchemaError as exc:
             self.dropped[exc.reason] += 1
             return None

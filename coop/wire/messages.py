@@ -38,7 +38,7 @@ MAX_PAYLOAD, msgpack, an array (a map is an older version's) of this schema vers
 message type and of this type's number of elements; every scalar field of its wire type (a
 bool is not an int) and finite; lengths and arrays both bin, the lengths one uint32 per array
 field adding up to the arrays' bytes; every float64 finite. Anything else raises SchemaError,
-whose `reason` (DROP_REASONS) receivers count by; `check_sizes` adds the array sizes a receiver
+whose `reason` (DROP_REASONS) receivers count by; `size_check` adds the array sizes a receiver
 expects. What a receiver can use beyond that (sender, step) it checks itself (agents.node,
 physics_server.node).
 """
@@ -48,6 +48,7 @@ from __future__ import annotations
 import math
 import struct
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import Field, dataclass, field, fields
 from functools import cache
 from typing import Any, ClassVar, NamedTuple, Self
@@ -494,16 +495,33 @@ def canonical_prefix(cls: type[_Message]) -> bytes:
     return _layout(cls).prefix  # type: ignore[arg-type]  # mypy#11470
 
 
-def check_sizes(msg: _Message, sizes: dict[str, int]) -> None:
-    """SchemaError ("size") unless each array field named in `sizes` has that many entries."""
-    for name, n in sizes.items():
-        got = getattr(msg, name).size
-        if got != n:
-            raise SchemaError(
-                f"{msg.TYPE} from {msg.sender}, step {msg.step}: field '{name}' "
-                f"has {got} entries, expected {n}",
-                "size",
-            )
+def _size_error(msg: _Message, sizes: dict[str, int]) -> SchemaError:
+    name, n = next((f, n) for f, n in sizes.items() if getattr(msg, f).size != n)
+    return SchemaError(
+        f"{msg.TYPE} from {msg.sender}, step {msg.step}: field '{name}' "
+        f"has {getattr(msg, name).size} entries, expected {n}",
+        "size",
+    )
+
+
+def size_check(cls: type[_Message], sizes: dict[str, int]) -> Callable[[_Message], None]:
+    """A check of `cls` messages: SchemaError ("size") unless each array field named in `sizes`
+    has that many entries. Compiled once per receiver (straight-line code: one comparison per
+    field, ~0.1 us each, instead of a loop over the dictionary)."""
+    unknown = sorted(set(sizes) - set(cls.ARRAYS))
+    if unknown:
+        raise TypeError(f"{cls.__name__}: no array field {', '.join(unknown)}")
+    wrong = " or ".join(f"d[{name!r}].size != {int(n)}" for name, n in sizes.items()) or "False"
+    source = (
+        "def check(msg):\n"
+        "    d = msg.__dict__\n"
+        f"    if {wrong}:\n"
+        "        raise size_error(msg, SIZES)\n"
+    )
+    namespace: dict[str, Any] = {"size_error": _size_error, "SIZES": dict(sizes)}
+    exec(compile(source, f"<size check of {cls.__name__}>", "exec"), namespace)
+    check: Callable[[_Message], None] = namespace["check"]
+    return check
 
 
 def drop_counts(counter: Counter[str]) -> np.ndarray:
