@@ -9,7 +9,7 @@ from wire_body import fields_of, payload_of
 
 from coop.core.errors import ConfigError, SchemaError
 from coop.wire import keys
-from coop.wire.messages import MESSAGE_TYPES, SCHEMA_VERSION
+from coop.wire.messages import MESSAGE_TYPES, SCHEMA_VERSION, Sensing, size_check
 
 
 def _example(cls, rng):
@@ -128,3 +128,17 @@ def test_a_message_class_defined_anywhere_gets_its_codec_at_first_use():
             Probe.decode(payload_of(Probe, bad))
         assert err.value.reason == reason
     assert Probe.decode(payload_of(Probe, dict(body, x=2))).x == 2  # an int for a float
+
+
+def test_a_receivers_size_check_names_the_first_field_of_another_size():
+    from coop.core.errors import SchemaError
+
+    check = size_check(Sensing, {"q": 8, "q_dot": 8, "wrench": 6})
+    good = Sensing(sender=0, step=3, q=np.zeros(8), q_dot=np.zeros(8), wrench=np.zeros(6))
+    check(Sensing.decode(good.encode()))  # nothing to say
+    bad = Sensing(sender=0, step=3, q=np.zeros(8), q_dot=np.zeros(7), wrench=np.zeros(5))
+    with pytest.raises(SchemaError, match="field 'q_dot' has 7 entries, expected 8") as exc:
+        check(Sensing.decode(bad.encode()))
+    assert exc.value.reason == "size"
+    with pytest.raises(TypeError, match="no array field tau"):
+        size_check(Sensing, {"tau": 8})
