@@ -17,10 +17,15 @@ here into two fused drivers around the Pinocchio calls, which stay in Python
 Why fused: a kernel called from Python costs ~1-3 us of argument boxing; `control` calls 16
 kernels, which inside one compiled driver cost nothing of the sort (measured on the 2-core AMD
 EPYC VM, case 2, load ~2: `control` 15.6 us per call against 40.9 us for its kernels called one
-by one from Python with the same arguments, the Python between them not counted). The two backends
-agree to rounding (BLAS against loops), not bit for bit (tests/agents/test_compiled.py: the
-whole step, 1e-12 step by step on recorded inputs); each backend is deterministic, so a run's
-distributed and in-process hashes are equal per backend.
+by one from Python with the same arguments, the Python between them not counted). Each array a
+kernel returns costs ~0.4 us more than a float (~0.95 against ~0.59 us for np.empty passed in
+and written): numba boxes it with its Python type, which it embeds as a pickle and looks up
+through numba.core.serialize._numba_unpickle (memoised) on every call; that is the
+`_numba_unpickle` in profiles, once per kernel call of a step (each returns one array).
+
+The two backends agree to rounding (BLAS against loops), not bit for bit (tests/agents/
+test_compiled.py: the whole step, 1e-12 step by step on recorded inputs); each backend is
+deterministic, so a run's distributed and in-process hashes are equal per backend.
 
 The kernels are compiled on first use and cached on disk (numba's cache=True: next to this file,
 or under NUMBA_CACHE_DIR); `warm()` compiles them ahead (the launcher calls it once before it
