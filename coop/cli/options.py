@@ -227,6 +227,16 @@ RealtimeOpt = Annotated[
         "the previous torque and is counted",
     ),
 ]
+RtPriorityOpt = Annotated[
+    int | None,
+    typer.Option(
+        "--rt-priority",
+        envvar="COOP_RT_PRIORITY",
+        help="run the server and the agents under real-time scheduling (SCHED_FIFO) at this "
+        "priority, 1..99: on a busy machine they run as soon as a message is in; needs root, "
+        "CAP_SYS_NICE or `ulimit -r` (coop/run/priority.py)",
+    ),
+]
 OutOpt = Annotated[
     Path | None,
     typer.Option(

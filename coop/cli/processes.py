@@ -31,6 +31,7 @@ from coop.cli.options import (
     PortOpt,
     RealtimeOpt,
     RecordOpt,
+    RtPriorityOpt,
     RunOpt,
     ScenarioArgs,
     TlsOpt,
@@ -61,6 +62,7 @@ def server(
     hold_steps: HoldStepsOpt = 1000,
     realtime: RealtimeOpt = 0.0,
     hold_wait: HoldWaitOpt = 0.0,
+    rt_priority: RtPriorityOpt = None,
     as_json: JsonOpt = False,
     jsonl: Annotated[bool, typer.Option("--jsonl", hidden=True)] = False,
     record: RecordOpt = True,
@@ -95,6 +97,7 @@ def server(
         hold_steps=hold_steps,
         realtime=realtime,
         hold_wait=hold_wait,
+        rt_priority=rt_priority,
         as_json=as_json,
         jsonl=jsonl,
         record=record,
@@ -119,6 +122,7 @@ def _server(
     hold_steps: int,
     realtime: float,
     hold_wait: float = 0.0,
+    rt_priority: int | None = None,
     as_json: bool,
     jsonl: bool,
     record: bool,
@@ -133,6 +137,9 @@ def _server(
     143). Kept from the start of this body (a signal while the physics loads ends the run at
     step 0, with its summary): the launcher forwards its interrupt to a server that may still
     be starting."""
+    from coop.run import priority
+
+    priority.apply(rt_priority)  # first: Zenoh's threads inherit it
     with lifecycle.signals_stop_the_run() as stop:
         from coop.results.rundir import resolved_options
         from coop.scenario.scenarios import build_scenario
@@ -218,6 +225,7 @@ def agent(
     zenoh_mode: ZenohModeOpt = None,
     zenoh_profile: ZenohProfileOpt = None,
     tls: TlsOpt = None,
+    rt_priority: RtPriorityOpt = None,
     rejoin: Annotated[
         bool,
         typer.Option(
@@ -251,6 +259,7 @@ def agent(
         zenoh_mode=value(zenoh_mode),
         zenoh_profile=value(zenoh_profile),
         tls_dir=tls,
+        rt_priority=rt_priority,
         rejoin=rejoin,
         fail_at_step=fail_at_step,
     )
@@ -269,11 +278,15 @@ def _agent(
     zenoh_mode: str | None,
     zenoh_profile: str | None = None,
     tls_dir: Path | None = None,
+    rt_priority: int | None = None,
     rejoin: bool,
     fail_at_step: int | None,
 ) -> int:
     """`coop agent`: robot `agent_id`'s controller process until the server ends the run.
     Imports agents, coop.scenario and coop.wire only: never the physics."""
+    from coop.run import priority
+
+    priority.apply(rt_priority)  # first: Zenoh's threads inherit it
     from agents.process import run_agent
     from coop.scenario.scenarios import agent_config, build_scenario
     from coop.scenario.topology import load_topology

@@ -8,6 +8,7 @@ stays quick.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, TypeGuard, cast
@@ -27,6 +28,7 @@ from coop.cli.options import (
     OutOpt,
     RealtimeOpt,
     RecordOpt,
+    RtPriorityOpt,
     ScenarioArgs,
     SecondsOpt,
     SetOpt,
@@ -109,6 +111,7 @@ def run(
     on_agent_loss: AgentLossOpt = AgentLoss.abort,
     hold_steps: HoldStepsOpt = 1000,
     realtime: RealtimeOpt = 0.0,
+    rt_priority: RtPriorityOpt = None,
     zenoh_profile: ZenohProfileOpt = None,
     tls: Annotated[
         Path | None,
@@ -155,6 +158,7 @@ def run(
         on_agent_loss=on_agent_loss.value,
         hold_steps=hold_steps,
         realtime=realtime,
+        rt_priority=rt_priority,
         zenoh_profile=value(zenoh_profile),
         tls_dir=tls,
         router=router,
@@ -175,6 +179,7 @@ def _run(
     on_agent_loss: str,
     hold_steps: int,
     realtime: float,
+    rt_priority: int | None = None,
     zenoh_profile: str | None = None,
     tls_dir: Path | None = None,
     router: bool = False,
@@ -194,6 +199,11 @@ def _run(
     if run_name is not None:
         check_run(run_name)  # before a run directory is made
     check_policy(on_agent_loss, hold_steps, realtime)  # before a run directory is made
+    if rt_priority is not None:
+        from coop.run import priority
+
+        priority.check(rt_priority)  # before anything runs; the processes read it from $ENV
+        os.environ[priority.ENV] = str(rt_priority)
     server_args = (
         "--on-agent-loss",
         on_agent_loss,
@@ -268,6 +278,7 @@ DISTRIBUTED_OPTIONS = (
     "on_agent_loss",
     "hold_steps",
     "realtime",
+    "rt_priority",
     "zenoh_profile",
     "router",
     "run_name",
