@@ -16,6 +16,14 @@ body starts. A run stops between two steps with the summary of the steps that ra
 
 from __future__ import annotations
 
+import os
+
+# One BLAS thread per process unless the user chose (set before numpy loads, which reads it):
+# the lockstep's matrices are small, and OpenBLAS's idle worker spins on the cores the team's
+# other processes need (measured: 6.6 % of a core beside a distributed server's main thread).
+for _threads in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):
+    os.environ.setdefault(_threads, "1")
+
 import signal
 import sys
 from collections.abc import Sequence
