@@ -286,7 +286,7 @@ class AgentNode:
             self.step_us.add((time.perf_counter() - t0) * 1e6)
             if timeline is not None:
                 timeline.mark(k, 2)
-            cmd = Command(
+            payload = Command.encode_fields(
                 sender=self.id,
                 step=k,
                 tau=tau,
@@ -307,7 +307,6 @@ class AgentNode:
             # One publication: a server that used Command(k) knows that the estimate of step k
             # was sent with it (a robot killed before it is silent at k + 1, and its
             # neighbours do not wait for an estimate that never comes).
-            payload = cmd.encode()
             if timeline is not None:
                 timeline.mark(k, 3)
             self.transport.publish(self._step_key, payload)

@@ -49,7 +49,7 @@ import math
 import struct
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import Field, dataclass, field, fields
+from dataclasses import MISSING, Field, dataclass, field, fields
 from functools import cache
 from typing import Any, ClassVar, NamedTuple, Self
 
@@ -263,6 +263,26 @@ def _codec_source(cls: type[_Message]) -> str:
         f"        {blob},",
         "    ))",
         "",
+    ]
+    # encode_fields: the same payload from the fields as arguments, no message built
+    params = [
+        f.name if f.name not in _defaults(cls) else f"{f.name}=DEFAULT_{f.name}"
+        for f in fields(cls)
+    ]
+    lines += [f"def encode_fields(cls, *, {', '.join(params)}):"]
+    for chunk, name in zip(c, layout.arrays, strict=True):
+        lines += [
+            f"    {chunk} = {name}.tobytes() if type({name}) is ndarray and {name}.dtype == F64 "
+            f"else f64_bytes({name})",
+        ]
+    lines += [
+        "    return pack((",
+        "        VERSION, TYPE,",
+        *[f"        {name}," for name, _ in layout.scalars],
+        f"        LENGTHS.pack({', '.join(f'len({x}) >> 3' for x in c)}),",
+        f"        {blob},",
+        "    ))",
+        "",
         "def decode(cls, payload):",
         "    if type(payload) is not bytes and type(payload) is not bytearray:",
         "        raise not_bytes(payload)",
@@ -309,6 +329,18 @@ def _codec_source(cls: type[_Message]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _defaults(cls: type[_Message]) -> dict[str, Any]:
+    """The default of each field of `cls` that has one (a factory's value, made once: the
+    codec only reads it)."""
+    out: dict[str, Any] = {}
+    for f in fields(cls):
+        if f.default is not MISSING:
+            out[f.name] = f.default
+        elif f.default_factory is not MISSING:
+            out[f.name] = f.default_factory()
+    return out
+
+
 def _install_codec(cls: type[_Message]) -> type[_Message]:
     """Compile `cls`'s codec (_codec_source) and set it as its encode and decode."""
     layout = _layout(cls)  # type: ignore[arg-type]  # mypy#11470
@@ -337,13 +369,18 @@ def _install_codec(cls: type[_Message]) -> type[_Message]:
         "check_scalars": _check_scalars,
         "bad_arrays": _bad_arrays,
         "non_finite_array": _non_finite_array,
+        **{f"DEFAULT_{name}": value for name, value in _defaults(cls).items()},
     }
     exec(compile(_codec_source(cls), f"<codec of {cls.__name__}>", "exec"), namespace)
     encode, decode = namespace["encode"], namespace["decode"]
+    encode_fields = namespace["encode_fields"]
     encode.__qualname__, decode.__qualname__ = f"{cls.__name__}.encode", f"{cls.__name__}.decode"
+    encode_fields.__qualname__ = f"{cls.__name__}.encode_fields"
     encode.__doc__, decode.__doc__ = _Message.encode.__doc__, _Message.decode.__doc__
+    encode_fields.__doc__ = _Message.encode_fields.__doc__
     cls.encode = encode  # type: ignore[method-assign]
     cls.decode = classmethod(decode)  # type: ignore[method-assign, assignment]
+    cls.encode_fields = classmethod(encode_fields)  # type: ignore[method-assign, assignment]
     return cls
 
 
@@ -362,6 +399,13 @@ class _Message:
     def encode(self) -> bytes:
         """The payload of this message (the module docstring's wire format)."""
         return _install_codec(type(self)).encode(self)
+
+    @classmethod
+    def encode_fields(cls, **values: Any) -> bytes:
+        """The payload of the message with these fields (keyword arguments, the optional ones
+        may be left out), as `cls(**values).encode()` gives it, without building the message
+        (a frozen dataclass's __init__ costs ~0.2 us a field): for a sender's hot path."""
+        return _install_codec(cls).encode_fields(**values)
 
     @classmethod
     def decode(cls, payload: object) -> Self:

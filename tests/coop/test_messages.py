@@ -142,3 +142,18 @@ def test_a_receivers_size_check_names_the_first_field_of_another_size():
     assert exc.value.reason == "size"
     with pytest.raises(TypeError, match="no array field tau"):
         size_check(Sensing, {"tau": 8})
+
+
+@pytest.mark.parametrize("cls", MESSAGE_TYPES)
+def test_encode_fields_writes_the_encoders_bytes_without_a_message(cls):
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        msg = _example(cls, rng)
+        values = {f.name: getattr(msg, f.name) for f in dataclasses.fields(cls)}
+        assert cls.encode_fields(**values) == msg.encode()
+    defaults = {  # the optional fields left out: their defaults, as the dataclass has them
+        f.name: getattr(msg, f.name)
+        for f in dataclasses.fields(cls)
+        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+    }
+    assert cls.encode_fields(**defaults) == cls(**defaults).encode()
