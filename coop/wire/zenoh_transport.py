@@ -385,7 +385,11 @@ class _ChannelInbox:
         return out
 
 
-CHANNEL_CAPACITY = 4096  # samples a lockstep channel holds (a lockstep key carries ~1 per step)
+# Samples a lockstep channel holds (a lockstep key carries ~1 per step). A full channel (a
+# flood) holds Zenoh's receiving thread until the loop drains it: at its next poll, at the
+# latest when its current wait times out (the alarm's wake-up is a local put, which does not
+# need that thread), so a flood on one key stalls the others for one wait, never for good.
+CHANNEL_CAPACITY = 4096
 
 
 class _Alarm:
