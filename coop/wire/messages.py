@@ -237,52 +237,51 @@ def _tuple(names: list[str]) -> str:
     return f"({names[0]},)" if len(names) == 1 else f"({', '.join(names)})"
 
 
+def _encoder_body(layout: _Layout, value: Callable[[str], str]) -> list[str]:
+    """The lines of an encoder's body, `value(name)` the expression of field `name`."""
+    n = len(layout.arrays)
+    c = [f"c{i}" for i in range(n)]  # each array's bytes
+    lines = []
+    for chunk, name in zip(c, layout.arrays, strict=True):
+        lines += [
+            f"    a = {value(name)}",
+            f"    {chunk} = a.tobytes() if type(a) is ndarray and a.dtype == F64 else f64_bytes(a)",
+        ]
+    blob = {0: 'b""', 1: "c0"}.get(n, f"b''.join({_tuple(c)})")
+    return lines + [
+        "    return pack((",
+        "        VERSION, TYPE,",
+        *[f"        {value(name)}," for name, _ in layout.scalars],
+        f"        LENGTHS.pack({', '.join(f'len({x}) >> 3' for x in c)}),",
+        f"        {blob},",
+        "    ))",
+        "",
+    ]
+
+
 def _codec_source(cls: type[_Message]) -> str:
-    """The Python source of `cls`'s `encode(self)` and `decode(cls, payload)`."""
+    """The Python source of `cls`'s `encode(self)`, `encode_fields(cls, **fields)` and
+    `decode(cls, payload)`."""
     layout = _layout(cls)  # type: ignore[arg-type]  # mypy#11470
     s = [f"s{i}" for i in range(len(layout.scalars))]  # the scalars, as locals
     n = len(layout.arrays)
-    c, e = [f"c{i}" for i in range(n)], [f"e{i}" for i in range(n + 1)]  # chunks, array ends
+    e = [f"e{i}" for i in range(n + 1)]  # the arrays' ends
     counts = [f"n{i}" for i in range(n)]
     floats = [v for v, (_, kind) in zip(s, layout.scalars, strict=True) if kind == "float"]
     exact = " or ".join(
         f"type({v}) is not {_EXACT[kind]}" for v, (_, kind) in zip(s, layout.scalars, strict=True)
     )
-    lines = ["def encode(self):", "    d = self.__dict__"]
-    for chunk, name in zip(c, layout.arrays, strict=True):
-        lines += [
-            f"    a = d[{name!r}]",
-            f"    {chunk} = a.tobytes() if type(a) is ndarray and a.dtype == F64 else f64_bytes(a)",
-        ]
-    blob = {0: 'b""', 1: "c0"}.get(n, f"b''.join({_tuple(c)})")
-    lines += [
-        "    return pack((",
-        "        VERSION, TYPE,",
-        *[f"        d[{name!r}]," for name, _ in layout.scalars],
-        f"        LENGTHS.pack({', '.join(f'len({x}) >> 3' for x in c)}),",
-        f"        {blob},",
-        "    ))",
-        "",
-    ]
-    # encode_fields: the same payload from the fields as arguments, no message built
+    # encode reads the fields from the message, encode_fields takes them as arguments: one body
+    defaults = _defaults(cls)
     params = [
-        f.name if f.name not in _defaults(cls) else f"{f.name}=DEFAULT_{f.name}"
-        for f in fields(cls)
+        f.name if f.name not in defaults else f"{f.name}=DEFAULT_{f.name}" for f in fields(cls)
     ]
-    lines += [f"def encode_fields(cls, *, {', '.join(params)}):"]
-    for chunk, name in zip(c, layout.arrays, strict=True):
-        lines += [
-            f"    {chunk} = {name}.tobytes() if type({name}) is ndarray and {name}.dtype == F64 "
-            f"else f64_bytes({name})",
-        ]
-    lines += [
-        "    return pack((",
-        "        VERSION, TYPE,",
-        *[f"        {name}," for name, _ in layout.scalars],
-        f"        LENGTHS.pack({', '.join(f'len({x}) >> 3' for x in c)}),",
-        f"        {blob},",
-        "    ))",
-        "",
+    lines = [
+        "def encode(self):",
+        "    d = self.__dict__",
+        *_encoder_body(layout, lambda name: f"d[{name!r}]"),
+        f"def encode_fields(cls, *, {', '.join(params)}):",
+        *_encoder_body(layout, lambda name: name),
         "def decode(cls, payload):",
         "    if type(payload) is not bytes and type(payload) is not bytearray:",
         "        raise not_bytes(payload)",
