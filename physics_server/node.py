@@ -205,10 +205,8 @@ class ServerNode:
     def awaiting(self) -> object:
         """The inbox of the first robot whose Command(k) the step still waits for (a process
         loop may wait on it alone: the others queue meanwhile); None if none is missing."""
-        for i in self.ids:
-            if i not in self._received and i not in self.held:
-                return self._commands[i]
-        return None
+        missing = self.missing()
+        return self._commands[missing[0]] if missing else None
 
     def missing(self) -> tuple[int, ...]:
         """The robots whose Command(k) the step still waits for."""

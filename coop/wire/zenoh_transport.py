@@ -367,8 +367,7 @@ class _ChannelInbox:
     empty payload is a wake-up (ZenohTransport._signal), never a message: dropped here."""
 
     def __init__(self, subscriber: Any, waker: zenoh.Publisher):
-        self._subscriber = subscriber  # declared while referenced
-        self._try_recv = subscriber.try_recv
+        self._try_recv = subscriber.try_recv  # the transport keeps the subscriber declared
         self.recv = subscriber.recv
         self.waker = waker  # session-local: puts an empty sample in this channel
         self.pending: list[bytes] = []  # the payload a wait took out of the channel
