@@ -74,8 +74,11 @@ class AgentNode:
         self.run = run
         self.dropped: Counter[str] = Counter()  # messages dropped, per reason (DROP_REASONS)
         e = agent.estimate()
-        sizes = {"x_hat": e.x_hat.size, "zeta_hat": e.zeta_hat.size}
-        sizes["zeta_hat_dot"] = e.zeta_hat_dot.size
+        sizes = {
+            "x_hat": e.x_hat.size,
+            "zeta_hat": e.zeta_hat.size,
+            "zeta_hat_dot": e.zeta_hat_dot.size,
+        }
         self._check_prior = size_check(Estimate, sizes)
         self._check_step = size_check(  # of a neighbour's Command: the fields this robot uses
             Command, {f"next_{name}": n for name, n in sizes.items()}
@@ -207,17 +210,15 @@ class AgentNode:
         which needs this robot's Command(s - 1), so s <= self.k + 1 (a joining robot does not
         know the team's step yet). The priors Estimate(-1) are re-sent until the run starts
         (agents.process): their copies are not counted."""
-        estimate: EstimateOut
+        msg: Estimate | Command
         if payload.startswith(_PRIORS):
-            prior = Estimate.decode(payload)
-            msg: Estimate | Command = prior
-            self._check_prior(prior)
-            estimate = EstimateOut(prior.x_hat, prior.zeta_hat, prior.zeta_hat_dot)
+            msg = Estimate.decode(payload)
+            self._check_prior(msg)
+            estimate = EstimateOut(msg.x_hat, msg.zeta_hat, msg.zeta_hat_dot)
         else:
-            cmd = Command.decode(payload)
-            msg = cmd
-            self._check_step(cmd)
-            estimate = EstimateOut(cmd.next_x_hat, cmd.next_zeta_hat, cmd.next_zeta_hat_dot)
+            msg = Command.decode(payload)
+            self._check_step(msg)
+            estimate = EstimateOut(msg.next_x_hat, msg.next_zeta_hat, msg.next_zeta_hat_dot)
         if msg.sender != j:
             raise SchemaError(f"estimate on agent {j}'s key claims sender {msg.sender}", "sender")
         s, priors = msg.step, FIRST_STEP["estimate"]
