@@ -34,14 +34,12 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from coop.core.errors import LockstepTimeout, SchemaError
-from coop.core.robots import get_robot_type
 from coop.core.stats import LogHistogram
 from coop.core.timeline import Timeline
-from coop.core.types import POSE
 from coop.evaluation.block import BLOCK_STEPS, StepBlock
 from coop.evaluation.metrics import MetricsRecorder
 from coop.evaluation.summary import RunMetrics
-from coop.model.regressor import parameter_count
+from coop.scenario.sizes import command_sizes
 from coop.wire import keys
 from coop.wire.impairments import LinkStats, held_link
 from coop.wire.messages import (
@@ -88,10 +86,10 @@ class StepEvaluator(Protocol):
 
 class StepSink(Protocol):
     """Where the lockstep steps go (coop.results.record.StepRecorder): `begin` at the first
-    step (with its Commands), then blocks of steps (coop.evaluation.block.StepBlock), written
+    step, then blocks of steps (coop.evaluation.block.StepBlock), written
     when `due` says so and when the run ends."""
 
-    def begin(self, scenario: Scenario, commands: list[Command]) -> None: ...
+    def begin(self, scenario: Scenario) -> None: ...
 
     def due(self, pending: int) -> bool: ...
 
@@ -311,7 +309,7 @@ class ServerNode:
         metrics, recorder = self.metrics, self.recorder
         metrics.add(k, self.core.truth(), commands, tau, self.core.cell.box_pose().copy())
         if recorder is not None and not self._recording:
-            recorder.begin(self.scenario, commands)
+            recorder.begin(self.scenario)
             self._recording = True
         self.core.advance(k, tau if self._ideal_command else self._applied(commands))
         self._received.clear()
@@ -350,25 +348,12 @@ def _expected_sizes(
     scenario: Scenario,
 ) -> tuple[dict[int, dict[str, int]], dict[int, dict[str, int]]]:
     """Per robot, the array sizes of its Command and of its Final."""
-    n_pose = scenario.n * POSE
-    m = scenario.J_sigma.shape[0]
     width = len(LinkStats().as_array())
-    commands, finals = {}, {}
-    for r in scenario.layout.robots:
-        degree = len(scenario.topology.neighbours(r.agent_id))
-        commands[r.agent_id] = {
-            "tau": get_robot_type(r.robot).nv,
-            "x_hat": n_pose,
-            "zeta_hat": m,
-            "h_int_hat": POSE,
-            "u_f": POSE,
-            "pi_hat": parameter_count(get_robot_type(r.robot).nv),
-            "q_hat": get_robot_type(r.robot).nv,
-            "next_x_hat": n_pose,
-            "next_zeta_hat": m,
-            "next_zeta_hat_dot": m,
-            "estimate_step": degree,
-            "estimate_dropped": degree,
+    finals = {
+        r.agent_id: {
+            "link_stats": len(scenario.topology.neighbours(r.agent_id)) * width,
+            "dropped": len(DROP_REASONS),
         }
-        finals[r.agent_id] = {"link_stats": degree * width, "dropped": len(DROP_REASONS)}
-    return commands, finals
+        for r in scenario.layout.robots
+    }
+    return command_sizes(scenario), finals

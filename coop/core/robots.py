@@ -96,7 +96,7 @@ class RobotType:
         return _generate_urdf(self)
 
 
-def _example_robot_data_dir() -> Path:
+def example_robot_data_dir() -> Path:
     """example-robot-data installs data only, under <site-packages>/cmeel.prefix/share."""
     candidates = [Path(p) for p in site.getsitepackages()] + [Path(p) for p in sys.path if p]
     for root in candidates:
@@ -233,7 +233,7 @@ def _add_joint(
 
 @functools.cache
 def _generate_urdf(rt: RobotType) -> str:
-    data_dir = _example_robot_data_dir()
+    data_dir = example_robot_data_dir()
     path = data_dir / rt.urdf_relpath
     if not path.is_file():
         raise RobotModelError(f"robot type '{rt.name}': URDF not found at {path}")

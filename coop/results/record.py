@@ -41,7 +41,6 @@ import os
 import struct
 import time
 import zlib
-from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, BinaryIO
@@ -51,11 +50,11 @@ import numpy as np
 
 from coop.core.errors import RecordError, RecordWriteError
 from coop.evaluation.block import BLOCK_STEPS as BLOCK_STEPS  # steps per chunk at most
+from coop.scenario.sizes import command_sizes
 
 if TYPE_CHECKING:  # annotations only (the server loads this module to record)
     from coop.evaluation.block import StepBlock
     from coop.scenario.scenarios import Scenario
-    from coop.wire.messages import Command
 
 MAGIC = b"COOPREC1"
 FORMAT = "coop-record"
@@ -169,22 +168,21 @@ def directed_links(scenario: Scenario) -> tuple[tuple[int, int], ...]:
     return tuple((j, i) for i in topo.ids for j in topo.neighbours(i))
 
 
-def header_for(scenario: Scenario, commands: Sequence[Command]) -> RecordHeader:
-    """The header of a record of `scenario`, the team-field sizes taken from step 0's
-    Commands (topology order). The field order is the writer's row layout: the vectors of
-    one step first, then its scalars, then its integers."""
+def header_for(scenario: Scenario) -> RecordHeader:
+    """The header of a record of `scenario`, the team-field sizes those of its Commands
+    (coop.scenario.sizes.command_sizes; topology order). The field order is the writer's
+    row layout: the vectors of one step first, then its scalars, then its integers."""
     opts = scenario.options
     ids = tuple(scenario.topology.ids)
     robots = tuple(r.robot for r in scenario.layout.robots)
-    nv = tuple(int(c.tau.size) for c in commands)
+    sizes = command_sizes(scenario)
+    nv = tuple(sizes[i]["tau"] for i in ids)
     n = len(ids)
     links = directed_links(scenario)
     fields = []
     for i, nvi in zip(ids, nv, strict=True):
         fields += [FieldSpec(f"{name}/{i}", "<f8", (nvi,)) for name in PER_ROBOT]
-    fields += [
-        FieldSpec(name, "<f8", (n, int(getattr(commands[0], name).size))) for name in _AGENT_VECTORS
-    ]
+    fields += [FieldSpec(name, "<f8", (n, sizes[ids[0]][name])) for name in _AGENT_VECTORS]
     fields += [
         FieldSpec("h_int_true", "<f8", (n, 6)),
         FieldSpec("box_pos", "<f8", (3,)),
@@ -216,8 +214,8 @@ def _frame(payload: bytes) -> bytes:
 class StepRecorder:
     """Appends a run's steps to `path` in chunks (module docstring), from the server's blocks
     of steps (coop.evaluation.block.StepBlock: the server stacks and computes a block's
-    errors at once). The server node calls `begin` at its first step (the header, from that
-    step's Commands: an existing record is refused then), asks `due` after every step whether
+    errors at once). The server node calls `begin` at its first step (the header: an
+    existing record is refused then), asks `due` after every step whether
     its pending steps should be written (every `block_steps` steps or `flush_interval`
     seconds of wall time), and `write`s them as one chunk. Use as a context manager, or call
     `close`. The recorder keeps nothing but its file: the record is on disk.
@@ -247,12 +245,11 @@ class StepRecorder:
         self._t_fsync = 0.0
 
     # -- writing ------------------------------------------------------------------------------
-    def begin(self, scenario: Scenario, commands: Sequence[Command]) -> None:
-        """Create the file and write the header of a record of `scenario`, the team-field
-        sizes taken from its first step's Commands (topology order)."""
+    def begin(self, scenario: Scenario) -> None:
+        """Create the file and write the header of a record of `scenario`."""
         if self.header is not None:
             raise RecordError(f"{self.path}: begin() twice")
-        self.header = header_for(scenario, commands)
+        self.header = header_for(scenario)
         try:
             # unbuffered: each frame is one write, so a failed one is known at once and
             # nothing is left in a buffer to fail again at close

@@ -1,14 +1,19 @@
-"""`coop export RUN --mcap` (coop.results.mcap): the MCAP file read back with the mcap reader,
-value for value against the record of a case-2 run.
+"""`coop export RUN --mcap` (coop.results.mcap, coop.results.foxglove): the MCAP file read back
+with the mcap reader, value for value against the record of a case-2 run.
 
 Every recorded series has its channel with every step's values exactly (floats and ints as
-recorded), the box pose is the recorded one (quaternion reordered to x, y, z, w), each robot's
-tool pose equals Pinocchio's forward kinematics of the recorded q (the export uses the MuJoCo
-work-cell: two engines), the wrench channels are the recorded internal wrenches, /tf repeats
-the poses, and every message validates against its channel's JSON Schema.
+recorded); the 3D view every view_stride steps: the box pose is the recorded one (quaternion
+reordered to x, y, z, w), the joint states are the recorded q, q_dot and tau, and the /tf tree
+(Pinocchio's forward kinematics of the recorded q) puts every URDF link where the MuJoCo
+work-cell puts its body at that q (two engines), the tool poses too; the URDFs and the box are
+written once; the wrench channels are the recorded internal wrenches. Every message validates
+against its channel's JSON Schema, and the channels of Foxglove's types carry Foxglove's
+published JSON Schemas unchanged (their SHA-256 sums at foxglove-sdk ca8a1ce).
 """
 
+import hashlib
 import json
+import xml.etree.ElementTree as ET
 from collections import defaultdict
 from pathlib import Path
 
@@ -20,14 +25,24 @@ from mcap.reader import make_reader
 from typer.testing import CliRunner
 
 from cli import app
+from coop.core.robots import get_robot_type
 from coop.core.rotations import matrix_from_quat
-from coop.model.robot import build_model, tool_frame_id
-from coop.results.mcap import MCAP_FILE, NS_PER_S
+from coop.results.mcap import MCAP_FILE, NS_PER_S, view_stride
 from coop.results.rundir import load_run, replay_options
 from coop.scenario.scenarios import build_scenario
+from physics_server.cell_spec import robot_prefix
+from physics_server.core import cell_config
+from physics_server.workcell import WorkCell
 
 runner = CliRunner()
-WELL_KNOWN = {"foxglove.PoseInFrame", "foxglove.FrameTransforms"}
+# Foxglove's published JSON Schemas (github.com/foxglove/foxglove-sdk schemas/jsonschema at
+# ca8a1ced73b2737d03e2e3f282b57359a1a4cb72): their SHA-256 sums there.
+PUBLISHED = {
+    "foxglove.FrameTransforms": "95a598789fd7e5a588448cd527fce6a90830a64613ed0daa514a954f7c597099",
+    "foxglove.JointStates": "70a3edfcadfe651b04d9cde9f24b3b72fc5b430c8d5503f600501806b6fe41b2",
+    "foxglove.PoseInFrame": "608bb6dfe9fc59cd285b71756304b9ed27a412f9612031d88e81b9821d213d42",
+    "foxglove.SceneUpdate": "d06db9b671fee79f44bade5853a76e4ac3dce1902b6f619a241c802b7d06d138",
+}
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +55,8 @@ def exported(tmp_path_factory) -> tuple[Path, Path]:
     assert result.exit_code == 0, result.output
     result = runner.invoke(app, ["export", str(out), "--mcap"])
     assert result.exit_code == 0, result.output
-    assert "45 channels" in result.output  # 31 series, box, 4 tools, tf, 8 wrenches
+    # 31 series, tf, box pose, scene; per robot joint states, URDF, tool pose, 2 wrenches
+    assert "54 channels" in result.output
     return out, out / MCAP_FILE
 
 
@@ -87,17 +103,25 @@ def test_every_recorded_series_reads_back_value_for_value(exported):
     assert json.loads(metadata["coop"]["ids"]) == list(run.ids)
 
 
-def test_box_pose_and_wrenches_are_the_recorded_ones(exported):
+def _ns(stamp: dict) -> int:
+    return stamp["sec"] * NS_PER_S + stamp["nsec"]
+
+
+def test_box_pose_joint_states_and_wrenches_are_the_recorded_ones(exported):
     run_dir, path = exported
     run = load_run(run_dir)
     messages, channels, _, _ = _read(path)
+    stride = view_stride(run.dt)
+    assert stride == 10  # 100 Hz of a 1 kHz run
+    view = slice(0, None, stride)
     box = messages["/box/pose"]
     pos = np.array([[m["pose"]["position"][a] for a in "xyz"] for m in box])
     quat = np.array([[m["pose"]["orientation"][a] for a in "wxyz"] for m in box])
-    assert np.array_equal(pos, run["box_pos"]) and np.array_equal(quat, run["box_quat"])
+    assert np.array_equal(pos, run["box_pos"][view])
+    assert np.array_equal(quat, run["box_quat"][view])
     assert {m["frame_id"] for m in box} == {"world"}
-    stamps = [m["timestamp"]["sec"] * NS_PER_S + m["timestamp"]["nsec"] for m in box]
-    assert stamps == [k * round(run.dt * NS_PER_S) for k in run["k"].tolist()]
+    dt_ns = round(run.dt * NS_PER_S)
+    assert [_ns(m["timestamp"]) for m in box] == [k * dt_ns for k in run["k"][view].tolist()]
     for a, i in enumerate(run.ids):
         for name in ("h_int_true", "h_int_hat"):
             msgs = messages[f"/robot{i}/{name}"]
@@ -105,44 +129,106 @@ def test_box_pose_and_wrenches_are_the_recorded_ones(exported):
                             for m in msgs])  # fmt: skip
             assert np.array_equal(got, run[name][:, a]), (i, name)
             assert channels[f"/robot{i}/{name}"][1].name == "coop.Wrench"
+        joints = messages[f"/robot{i}/joint_states"]
+        names = get_robot_type(run.header.robots[a]).joint_names
+        for part, field in (("position", "q"), ("velocity", "q_dot"), ("effort", "tau")):
+            got = np.array([[j[part] for j in m["joints"]] for m in joints])
+            assert np.array_equal(got, run[f"{field}/{i}"][view]), (i, part)
+        assert all([j["name"] for j in m["joints"]] == list(names) for m in joints)
 
 
-def test_tool_poses_are_the_forward_kinematics_of_the_recorded_q(exported):
+def _world_frames(transforms: list[dict]) -> dict[str, pin.SE3]:
+    """Every frame's world pose, composed along the /tf tree of one message."""
+    parent = {t["child_frame_id"]: t for t in transforms}
+    out: dict[str, pin.SE3] = {"world": pin.SE3.Identity()}
+
+    def pose(frame: str) -> pin.SE3:
+        if frame not in out:
+            t = parent[frame]
+            r, p = t["rotation"], t["translation"]
+            R = matrix_from_quat(np.array([r["w"], r["x"], r["y"], r["z"]]))
+            out[frame] = pose(t["parent_frame_id"]) * pin.SE3(R, np.array([p[a] for a in "xyz"]))
+        return out[frame]
+
+    for frame in parent:
+        pose(frame)
+    return out
+
+
+def test_the_tf_tree_puts_every_urdf_link_where_mujoco_puts_its_body(exported):
     run_dir, path = exported
     run = load_run(run_dir)
     messages, channels, _, _ = _read(path)
     scenario = build_scenario(replay_options(run))
+    cell = WorkCell(cell_config(scenario))
+    stride = view_stride(run.dt)
     tf = messages["/tf"]
-    assert len(tf) == run.n
-    for r in scenario.layout.robots:
-        i = r.agent_id
-        model = build_model(r.robot, r.base)
-        data, fid = model.createData(), tool_frame_id(model)
-        msgs = messages[f"/robot{i}/tool_pose"]
-        assert len(msgs) == run.n and channels[f"/robot{i}/tool_pose"][1].name in WELL_KNOWN
-        for s, m in enumerate(msgs):
-            pin.framesForwardKinematics(model, data, run.q[i][s])
-            T = data.oMf[fid]
-            p, o = m["pose"]["position"], m["pose"]["orientation"]
-            assert np.allclose([p["x"], p["y"], p["z"]], T.translation, rtol=0, atol=1e-9)
-            R = matrix_from_quat(np.array([o["w"], o["x"], o["y"], o["z"]]))
-            assert np.allclose(R, T.rotation, rtol=0, atol=1e-9)
-            frame = next(f for f in tf[s]["transforms"] if f["child_frame_id"] == f"robot{i}_tool")
-            assert frame["translation"] == p and frame["rotation"] == o
-    for s, m in enumerate(tf):
-        box = next(f for f in m["transforms"] if f["child_frame_id"] == "box")
-        assert box["parent_frame_id"] == "world"
-        assert box["translation"] == messages["/box/pose"][s]["pose"]["position"]
+    assert len(tf) == len(range(0, run.n, stride))
+    links = {
+        r.agent_id: [
+            el.get("name") for el in ET.fromstring(get_robot_type(r.robot).urdf()).findall("link")
+        ]  # fmt: skip
+        for r in scenario.layout.robots
+    }
+    checked = 0
+    for n, s in enumerate(range(0, run.n, stride)):
+        for i in run.ids:
+            cell.set_robot_state(i, run.q[i][s], run.q_dot[i][s])
+        cell.set_box_pose(run["box_pos"][s], run["box_quat"][s])
+        cell.forward()
+        frames = _world_frames(tf[n]["transforms"])
+        box = frames["box"]
+        assert np.array_equal(box.translation, run["box_pos"][s])
+        for i, names in links.items():
+            for link in names:
+                body = cell.model.body(robot_prefix(i) + link)
+                T = frames[f"robot{i}/{link}"]
+                assert np.allclose(T.translation, cell.data.xpos[body.id], rtol=0, atol=1e-9)
+                R = cell.data.xmat[body.id].reshape(3, 3)
+                assert np.allclose(T.rotation, R, rtol=0, atol=1e-9), (i, link)
+                checked += 1
+            tool = messages[f"/robot{i}/tool_pose"][n]["pose"]
+            T = frames[f"robot{i}/tool"]
+            assert [tool["position"][a] for a in "xyz"] == pytest.approx(
+                T.translation.tolist(), abs=1e-12
+            )
+            pose = cell.tool_pose(i)
+            assert np.allclose(T.translation, pose.pos, rtol=0, atol=1e-9)
+    assert checked == len(tf) * sum(map(len, links.values()))
+
+
+def test_the_urdfs_and_the_box_are_written_once_and_load(exported):
+    run_dir, path = exported
+    run = load_run(run_dir)
+    messages, channels, times, _ = _read(path)
+    for a, i in enumerate(run.ids):
+        (description,) = messages[f"/robot{i}/robot_description"]
+        assert times[f"/robot{i}/robot_description"][0][2] == 0  # at step 0
+        model = pin.buildModelFromXML(description["data"])
+        assert tuple(model.names[1:]) == get_robot_type(run.header.robots[a]).joint_names
+        meshes = [m.get("filename") for m in ET.fromstring(description["data"]).iter("mesh")]
+        assert meshes and all(m.startswith("package://example-robot-data/") for m in meshes)
+        assert channels[f"/robot{i}/robot_description"][0].metadata["frame_prefix"] == (
+            f"robot{i}/"
+        )
+    (scene,) = messages["/scene"]
+    (cube,) = scene["entities"][0]["cubes"]
+    size = build_scenario(replay_options(run)).layout.box.size
+    assert [cube["size"][a] for a in "xyz"] == list(size)
+    assert scene["entities"][0]["frame_id"] == "box"
 
 
 def test_every_message_validates_against_its_channel_s_schema(exported):
     _, path = exported
     messages, channels, _, _ = _read(path)
-    assert {schema.name for _, schema in channels.values()} >= WELL_KNOWN
+    names = {schema.name for _, schema in channels.values()}
+    assert names >= set(PUBLISHED)
     for topic, (channel, schema) in channels.items():
         assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
+        if schema.name in PUBLISHED:  # Foxglove's own, byte for byte as published
+            assert hashlib.sha256(schema.data).hexdigest() == PUBLISHED[schema.name], topic
         validator = jsonschema.Draft202012Validator(json.loads(schema.data))
-        for m in messages[topic][:: max(1, len(messages[topic]) // 20)]:
+        for m in messages[topic]:
             validator.validate(m)
 
 
