@@ -1,8 +1,8 @@
 """The life of a run's directory and of a run under the command line, shared by the commands
 that run a scenario (coop.cli.runs, coop.cli.processes): the run directory made at the start
-(config, topology copy, versions), the per-step recorder, the summary written at the end, and
-on a fault still (`summary_on_fault`); SIGINT and SIGTERM kept until the loop's next step
-(`signals_stop_the_run`).
+(config, topology copy, versions), the per-step recorder (and the live view around it,
+--foxglove), the summary written at the end, and on a fault still (`summary_on_fault`); SIGINT
+and SIGTERM kept until the loop's next step (`signals_stop_the_run`).
 
 The physics, the record and the launcher are imported inside the functions: `coop agent`
 imports this module's siblings and never loads mujoco.
@@ -24,7 +24,8 @@ from coop.run import console
 if TYPE_CHECKING:
     from coop.evaluation.summary import RunSummary
     from coop.results.record import StepRecorder
-    from coop.scenario.scenarios import ScenarioOptions
+    from coop.scenario.scenarios import Scenario, ScenarioOptions
+    from physics_server.node import StepSink
 
 
 def resolved(opts: ScenarioOptions) -> ScenarioOptions:
@@ -79,6 +80,26 @@ def step_recorder(run_dir: Path | None) -> Iterator[StepRecorder | None]:
 
     with StepRecorder(run_dir / RECORD_FILE) as recorder:
         yield recorder
+
+
+@contextmanager
+def live_view(
+    scenario: Scenario,
+    address: tuple[str, int] | None,
+    recorder: StepSink | None,
+    quiet: bool = False,
+) -> Iterator[StepSink | None]:
+    """The run's step sink: `recorder`, served live on Foxglove's WebSocket protocol at
+    `address` (coop.results.live) when one is given; its URL on stderr unless `quiet`."""
+    if address is None:
+        yield recorder
+        return
+    from coop.results.live import LiveView
+
+    with LiveView(scenario, *address, recorder=recorder) as live:
+        if not quiet:
+            console.echo(f"foxglove: {live.url} (the Foxglove app: Open connection)", err=True)
+        yield live
 
 
 def close_run_dir(run_dir: Path | None, summary: RunSummary | None) -> None:

@@ -246,6 +246,16 @@ OutOpt = Annotated[
         "<scenario>-<command>/)",
     ),
 ]
+FoxgloveOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--foxglove",
+        metavar="[HOST:]PORT",
+        help="serve the run live on Foxglove's WebSocket protocol at HOST:PORT (HOST default "
+        "127.0.0.1; PORT 0: a free one; Foxglove's default is 8765): the record's channels, "
+        "at most 30 times a second (coop.results.live; pip install -e '.[foxglove]')",
+    ),
+]
 RecordOpt = Annotated[
     bool,
     typer.Option(

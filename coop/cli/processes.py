@@ -23,6 +23,7 @@ from coop.cli.options import (
     AgentLossOpt,
     ConnectOpt,
     DeadlineOpt,
+    FoxgloveOpt,
     HoldStepsOpt,
     HoldWaitOpt,
     JsonOpt,
@@ -67,6 +68,7 @@ def server(
     jsonl: Annotated[bool, typer.Option("--jsonl", hidden=True)] = False,
     record: RecordOpt = True,
     out: OutOpt = None,
+    foxglove: FoxgloveOpt = None,
     record_dir: Annotated[
         Path | None,
         typer.Option(
@@ -103,6 +105,7 @@ def server(
         record=record,
         record_dir=record_dir,
         out=out,
+        foxglove=foxglove,
     )
 
 
@@ -128,6 +131,7 @@ def _server(
     record: bool,
     record_dir: Path | None,
     out: Path | None,
+    foxglove: str | None = None,
 ) -> int:
     """`coop server`: the physics server of a distributed run. With `record`, its own run
     directory (at `out` or under runs/); with `record_dir` (the launcher's), only the record,
@@ -157,6 +161,12 @@ def _server(
         from coop.run.launcher import check_deadline
 
         check_deadline(deadline)  # before a run directory is made
+        address = None
+        if foxglove is not None:
+            from coop.results.live import parse_address, require_sdk
+
+            require_sdk()
+            address = parse_address(foxglove)
         scenario = build_scenario(opts)
         run_dir = None  # the directory this process makes, and writes the summary into
         if record_dir is None:
@@ -177,14 +187,17 @@ def _server(
         progress = JsonProgress()
 
         try:
-            with lifecycle.step_recorder(record_dir) as recorder:
+            with (
+                lifecycle.step_recorder(record_dir) as recorder,
+                lifecycle.live_view(scenario, address, recorder) as sink,
+            ):
                 result = run_server(
                     scenario,
                     settings,
                     run_name,
                     deadline=deadline,
                     progress=progress if jsonl else None,
-                    recorder=recorder,
+                    recorder=sink,
                     on_agent_loss=on_agent_loss,
                     hold_steps=hold_steps,
                     realtime=realtime,

@@ -21,6 +21,7 @@ from coop.cli.options import (
     AgentLoss,
     AgentLossOpt,
     DeadlineOpt,
+    FoxgloveOpt,
     HoldStepsOpt,
     JsonOpt,
     Mode,
@@ -50,11 +51,12 @@ def simulate(
     as_json: JsonOpt = False,
     out: OutOpt = None,
     record: RecordOpt = True,
+    foxglove: FoxgloveOpt = None,
 ) -> None:
     """Run a scenario in one process.
 
     The server and every agent run over the in-memory transport; every step is recorded
-    into a run directory."""
+    into a run directory; --foxglove serves the run live to Foxglove as it steps."""
     call(
         ctx,
         _simulate,
@@ -62,13 +64,17 @@ def simulate(
         as_json=as_json,
         out=out,
         record=record,
+        foxglove=foxglove,
     )
 
 
-def _simulate(args: ScenarioArgs, *, as_json: bool, out: Path | None, record: bool) -> int:
-    """`coop simulate`: the scenario in this process, recorded into a run directory. SIGINT
-    (Ctrl-C) or SIGTERM stops it before its next step: Interrupted, with the summary of the
-    steps that ran (`interrupted_at_step`) in the run directory (exit code 130 / 143)."""
+def _simulate(
+    args: ScenarioArgs, *, as_json: bool, out: Path | None, record: bool, foxglove: str | None
+) -> int:
+    """`coop simulate`: the scenario in this process, recorded into a run directory, served
+    live at `foxglove` ([HOST:]PORT) if given. SIGINT (Ctrl-C) or SIGTERM stops it before its
+    next step: Interrupted, with the summary of the steps that ran (`interrupted_at_step`) in
+    the run directory (exit code 130 / 143)."""
     if _is_experiment(args.scenario):
         from coop.scenario.scenarios import SCENARIOS
 
@@ -81,6 +87,7 @@ def _simulate(args: ScenarioArgs, *, as_json: bool, out: Path | None, record: bo
     from coop.run.inprocess import run_inprocess
     from coop.scenario.scenarios import build_scenario
 
+    address = _foxglove_address(foxglove)  # before a run directory is made
     opts = args.options()
     scenario = build_scenario(opts)
     run_dir = lifecycle.open_run_dir(
@@ -89,10 +96,11 @@ def _simulate(args: ScenarioArgs, *, as_json: bool, out: Path | None, record: bo
     with (
         console.progress(f"{args.scenario} in-process", opts.steps, not as_json) as progress,
         lifecycle.step_recorder(run_dir) as recorder,
+        lifecycle.live_view(scenario, address, recorder) as sink,
         lifecycle.summary_on_fault(run_dir, as_json),
         lifecycle.signals_stop_the_run() as stop,
     ):
-        summary = run_inprocess(scenario, progress=progress, recorder=recorder, stop=stop).summary
+        summary = run_inprocess(scenario, progress=progress, recorder=sink, stop=stop).summary
     lifecycle.close_run_dir(run_dir, summary)
     console.emit(summary, as_json)
     return 0
@@ -113,6 +121,7 @@ def run(
     realtime: RealtimeOpt = 0.0,
     rt_priority: RtPriorityOpt = None,
     zenoh_profile: ZenohProfileOpt = None,
+    foxglove: FoxgloveOpt = None,
     tls: Annotated[
         Path | None,
         typer.Option(
@@ -163,6 +172,7 @@ def run(
         tls_dir=tls,
         router=router,
         run_name=run_name,
+        foxglove=foxglove,
         given=sources(ctx),
     )
 
@@ -184,11 +194,13 @@ def _run(
     tls_dir: Path | None = None,
     router: bool = False,
     run_name: str | None = None,
+    foxglove: str | None = None,
     given: Mapping[str, str] | None = None,
 ) -> int:
     """`coop run`: the scenario distributed (server and one process per robot), or one point
     of an experiment file (args.scenario ends in .yaml), in the given mode. `tls_dir`
     (`--tls`): through a TLS router with certificate-keyed access control (coop.wire.tls).
+    `foxglove` ([HOST:]PORT): the server process serves the run live there (coop.results.live).
     `given`: where each option's value came from ("COMMANDLINE", "ENVIRONMENT", "DEFAULT"):
     an experiment takes the options given, and refuses the distributed ones typed with
     --mode inprocess."""
@@ -204,7 +216,7 @@ def _run(
 
         priority.check(rt_priority)  # before anything runs; the processes read it from $ENV
         os.environ[priority.ENV] = str(rt_priority)
-    server_args = (
+    server_args: tuple[str, ...] = (
         "--on-agent-loss",
         on_agent_loss,
         "--hold-steps",
@@ -215,6 +227,11 @@ def _run(
     if _is_experiment(args.scenario):
         if tls_dir is not None:
             raise ConfigError("--tls runs a scenario, not an experiment file")
+        if foxglove is not None:
+            raise ConfigError(
+                "--foxglove serves a scenario's run, not an experiment file's; fix: `coop run "
+                "SCENARIO --foxglove ...` or `coop simulate SCENARIO --foxglove ...`"
+            )
         typed = [_flag(name) for name in DISTRIBUTED_OPTIONS if given.get(name) == "COMMANDLINE"]
         if mode == "inprocess" and typed:
             raise ConfigError(
@@ -251,7 +268,16 @@ def _run(
         from coop.wire.tls import check_tls_dir, run_processes
 
         check_tls_dir(tls_dir, run_processes(topology), opts.topology)  # before a run dir
+    address = _foxglove_address(foxglove, free=True)
+    if address is not None:
+        server_args += ("--foxglove", f"{address[0]}:{address[1]}")
     run_dir = lifecycle.open_run_dir(out, opts, "run", record, quiet=as_json)
+    if address is not None and not as_json:
+        console.echo(
+            f"foxglove: ws://{address[0]}:{address[1]} (the server's; the Foxglove app: Open "
+            "connection)",
+            err=True,
+        )
     with console.progress(f"{args.scenario} distributed", opts.steps, not as_json) as progress:
         summary = lifecycle.run_distributed_recorded(
             opts,
@@ -268,6 +294,18 @@ def _run(
     lifecycle.close_run_dir(run_dir, summary)
     console.emit(summary, as_json)
     return 0
+
+
+def _foxglove_address(value: str | None, free: bool = False) -> tuple[str, int] | None:
+    """--foxglove's (host, port), checked; foxglove-sdk's presence too. `free`: port 0 becomes
+    a free port now (a distributed run's server listens on it, and this process says where)."""
+    if value is None:
+        return None
+    from coop.results.live import free_port, parse_address, require_sdk
+
+    require_sdk()
+    host, port = parse_address(value)
+    return host, free_port(host) if free and port == 0 else port
 
 
 def _is_experiment(arg: str | None) -> TypeGuard[str]:

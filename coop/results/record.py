@@ -259,7 +259,7 @@ class StepRecorder:
         except OSError as exc:
             raise self._failed(exc, 0) from None
         self._append(MAGIC + _frame(msgpack.packb(self.header.to_msg(), use_bin_type=True)), 0)
-        self._lost_before = np.zeros(len(self.header.links), np.int64)  # cumulative, per link
+        self._fields = BlockFields(self.header)
         self._sync(0, force=True)
 
     def due(self, pending: int) -> bool:
@@ -278,16 +278,12 @@ class StepRecorder:
             )
         if block.n == 0:
             return
-        header = self.header
-        assert header is not None  # set with the file
-        fields = _chunk_fields(header, block, self._lost_before)
+        fields = self._fields(block)
         k0 = int(block.k[0])
         chunk: dict[str, int | bytes] = {"k0": k0, "n": block.n}
-        for f in header.fields:
+        for f in self._fields.header.fields:
             chunk[f.name] = np.ascontiguousarray(fields[f.name], f.dtype).tobytes()
         self._append(_frame(msgpack.packb(chunk, use_bin_type=True)), k0)
-        if block.estimate_dropped is not None:
-            self._lost_before = block.estimate_dropped[-1].astype(np.int64)
         self.steps += block.n
         self._sync(k0)
 
@@ -352,6 +348,22 @@ class StepRecorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class BlockFields:
+    """The record's fields of a run's successive blocks of steps (StepRecorder's chunks, the
+    live view's steps): it keeps each link's lost count from one block to the next."""
+
+    def __init__(self, header: RecordHeader):
+        self.header = header
+        self._lost_before = np.zeros(len(header.links), np.int64)  # cumulative, per link
+
+    def __call__(self, block: StepBlock) -> dict[str, np.ndarray]:
+        """Every field of the header for the steps of `block`, the next block of the run."""
+        out = _chunk_fields(self.header, block, self._lost_before)
+        if block.estimate_dropped is not None:
+            self._lost_before = block.estimate_dropped[-1].astype(np.int64)
+        return out
 
 
 def _chunk_fields(

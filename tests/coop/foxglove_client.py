@@ -1,0 +1,114 @@
+"""A client of Foxglove's WebSocket protocol, written from its specification
+(github.com/foxglove/ws-protocol docs/spec.md, v1) on the `websockets` package, not the SDK:
+what the tests use to watch a live run (coop.results.live) as the Foxglove app would.
+
+JSON text frames: the server's `serverInfo`, `advertise` (channels: id, topic, encoding,
+schemaName, schema, schemaEncoding) and `unadvertise`; the client's `subscribe`
+(subscriptions: id, channelId) and `fetchAsset` (requestId, uri). Binary frames from the
+server: opcode 0x01 message data (u32 subscription id, u64 log time [ns], payload), 0x02 time
+(u64 [ns]), 0x04 fetch asset response (u32 request id, u8 status 0 ok / 1 error, u32 error
+length, the error, the asset); all little-endian.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import dataclass, field
+from typing import Any
+
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import ClientConnection, connect
+
+SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
+MESSAGE_DATA, TIME, FETCH_ASSET_RESPONSE = 0x01, 0x02, 0x04
+
+
+@dataclass
+class Received:
+    """What a client got: the server's info, the channels advertised {id: channel}, the
+    decoded messages per topic [(log time, message)], the server's times."""
+
+    info: dict[str, Any] | None = None
+    channels: dict[int, dict[str, Any]] = field(default_factory=dict)
+    messages: dict[str, list[tuple[int, Any]]] = field(default_factory=dict)
+    times: list[int] = field(default_factory=list)
+    assets: dict[int, bytes | str] = field(default_factory=dict)  # request id: data, or error
+    subprotocol: str | None = None
+
+
+class FoxgloveClient:
+    """Connects to `url` (raises OSError while nothing listens there), subscribes to every
+    channel as it is advertised, and decodes messages until the server closes. A context
+    manager (the connection's)."""
+
+    def __init__(self, url: str, open_timeout: float = 10.0):
+        connection = connect(
+            url, subprotocols=SUBPROTOCOLS, open_timeout=open_timeout, max_size=None
+        )
+        self.ws: ClientConnection = connection.__enter__()  # websockets' non-legacy use
+        self.got = Received(subprotocol=self.ws.subprotocol)
+        self._subscription: dict[int, int] = {}  # subscription id -> channel id
+
+    def receive(self, until: Any = None) -> Received:
+        """Read frames until the server closes the connection, or until `until(got)` is true
+        after a frame."""
+        try:
+            for frame in self.ws:
+                if isinstance(frame, str):
+                    self._text(json.loads(frame))
+                else:
+                    self._binary(frame)
+                if until is not None and until(self.got):
+                    break
+        except ConnectionClosed:
+            pass
+        return self.got
+
+    def fetch_asset(self, uri: str) -> bytes | str:
+        """The asset at `uri` (bytes), or the server's error message (str)."""
+        request = len(self.got.assets) + 1000
+        self.ws.send(json.dumps({"op": "fetchAsset", "requestId": request, "uri": uri}))
+        self.receive(until=lambda got: request in got.assets)
+        return self.got.assets[request]
+
+    def close(self) -> None:
+        self.ws.__exit__(None, None, None)
+
+    def __enter__(self) -> FoxgloveClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _text(self, msg: dict[str, Any]) -> None:
+        op = msg["op"]
+        if op == "serverInfo":
+            self.got.info = msg
+        elif op == "advertise":
+            new = []
+            for ch in msg["channels"]:
+                self.got.channels[ch["id"]] = ch
+                sub = len(self._subscription) + 1
+                self._subscription[sub] = ch["id"]
+                new.append({"id": sub, "channelId": ch["id"]})
+            self.ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+        elif op == "unadvertise":
+            for cid in msg["channelIds"]:
+                self.got.channels.pop(cid, None)
+
+    def _binary(self, frame: bytes) -> None:
+        op = frame[0]
+        if op == MESSAGE_DATA:
+            sub, log_time = struct.unpack_from("<IQ", frame, 1)
+            channel = self.got.channels[self._subscription[sub]]
+            assert channel["encoding"] == "json", channel
+            message = json.loads(frame[13:])
+            self.got.messages.setdefault(channel["topic"], []).append((log_time, message))
+        elif op == TIME:
+            (t,) = struct.unpack_from("<Q", frame, 1)
+            self.got.times.append(t)
+        elif op == FETCH_ASSET_RESPONSE:
+            request, status, length = struct.unpack_from("<IBI", frame, 1)
+            body = frame[10:]
+            self.got.assets[request] = body[length:] if status == 0 else body[:length].decode()
