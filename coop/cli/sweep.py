@@ -1,5 +1,6 @@
-"""`coop sweep`: an experiment's grid x seeds, in parallel, resumable from its journal; the
-results table, every summary and heatmaps (coop.run.sweep). The typer command beside its body.
+"""`coop sweep`: an experiment's grid x seeds, in parallel (a local process pool, or a Dask
+cluster with --dask: coop.run.cluster), resumable from its journal; the results table, every
+summary and heatmaps (coop.run.sweep). The typer command beside its body.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from typing import Annotated
 
 import typer
 
-from coop.cli.call import call
+from coop.cli.call import call, sources
 from coop.cli.options import JsonOpt, Mode, ModeOpt, SetOpt
 from coop.run import console
 
@@ -35,6 +36,16 @@ def sweep(
             " for coop plot and coop replay",
         ),
     ] = False,
+    dask: Annotated[
+        str | None,
+        typer.Option(
+            "--dask",
+            metavar="ADDRESS|local:N",
+            help="run each point as a task on the Dask cluster whose scheduler is at ADDRESS"
+            " (tcp://HOST:8786), or on a local cluster of N worker processes (local:N), instead"
+            " of --jobs processes here; needs pip install -e '.[cluster]'",
+        ),
+    ] = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Run an experiment's sweep grid, in parallel.
@@ -44,8 +55,22 @@ def sweep(
     plot (each seed and their mean) for one swept axis, heatmaps for two; `coop plot OUT`
     draws them again. --keep-records keeps every point's run directory in OUT/points/.
     Finished runs go to OUT/journal.jsonl as they end: run again with the same --out to resume
-    an interrupted sweep."""
-    call(ctx, _sweep, experiment, jobs, mode.value, sets, out, as_json, keep_records)
+    an interrupted sweep. With --dask the points run on a Dask cluster (this process writes
+    OUT; with --keep-records the workers write OUT/points/, so OUT must be a path they share)."""
+    jobs_given = sources(ctx).get("jobs") != "DEFAULT"
+    call(
+        ctx,
+        _sweep,
+        experiment,
+        jobs,
+        mode.value,
+        sets,
+        out,
+        as_json,
+        keep_records,
+        dask,
+        jobs_given,
+    )
 
 
 def _sweep(
@@ -56,14 +81,20 @@ def _sweep(
     out: Path | None,
     as_json: bool,
     keep_records: bool = False,
+    dask: str | None = None,
+    jobs_given: bool = False,
 ) -> int:
-    """`coop sweep`: an experiment's grid x seeds, `jobs` at a time, resumable from its journal;
-    the results table, summaries and figures; with `keep_records`, OUT/points/<index>/ too."""
+    """`coop sweep`: an experiment's grid x seeds, `jobs` at a time or on the Dask cluster at
+    `dask`, resumable from its journal; the results table, summaries and figures; with
+    `keep_records`, OUT/points/<index>/ too. A bad --dask (malformed, local:0, beside --jobs,
+    no scheduler answering, the extra not installed) is refused before anything runs."""
     from datetime import UTC, datetime
 
     from coop.run.sweep import run_sweep, write_sweep
     from coop.scenario.experiment import load_experiment
 
+    if dask is not None:
+        _check_dask(dask, jobs_given)
     exp = load_experiment(experiment, sets or [])
     n = len(exp.points())
     out = out or Path("sweeps") / f"{exp.name}-{datetime.now(UTC):%Y%m%dT%H%M%SZ}"
@@ -71,7 +102,7 @@ def _sweep(
         console.echo(
             f"{exp.name}: {_count(n, 'run')} ({' x '.join(f'{len(v)} {a}' for a, v in exp.sweep)}"
             f"{' x ' if exp.sweep else ''}{_count(len(exp.seeds), 'seed')}), "
-            f"{_count(jobs, 'job')}, {mode}",
+            f"{_count(jobs, 'job') if dask is None else f'on Dask {dask}'}, {mode}",
             err=True,
         )
     out.mkdir(parents=True, exist_ok=True)
@@ -84,6 +115,7 @@ def _sweep(
             progress=progress,
             journal=journal,
             records=out / POINTS_DIR if keep_records else None,
+            dask=dask,
         )
     paths = write_sweep(result, out, tuple(sets or ()))
     failed = [r for r in result.rows if r["error"]]
@@ -108,6 +140,22 @@ def _sweep(
                 err=True,
             )
     return 0
+
+
+def _check_dask(dask: str, jobs_given: bool) -> None:
+    """--dask's address well formed, the extra installed and the scheduler answering
+    (coop.run.cluster), and no --jobs beside it: the cluster's workers are its parallelism."""
+    from coop.core.errors import ConfigError
+    from coop.run import cluster
+
+    if jobs_given:
+        raise ConfigError(
+            "--jobs and --dask exclude each other: the cluster's workers run the points"
+            " (--dask local:N for N local workers)"
+        )
+    address = cluster.parse_address(dask)
+    cluster.require_distributed()
+    cluster.check_reachable(address)
 
 
 def _count(n: int, noun: str) -> str:

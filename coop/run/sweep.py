@@ -1,12 +1,15 @@
 """Running experiments: one point (in-process or distributed), a sweep over its grid x seeds in
-parallel worker processes (each point's run directory kept with `records`), its results table
-(CSV) and figures (coop.results.sweep_plots: line plots or heatmaps of the final errors and
-settle times versus the swept axes). Shell-level code: the math lives below it.
+parallel (a pool of worker processes here, or tasks on a Dask cluster: coop.run.cluster), each
+point's run directory kept with `records`, its journal, its results table (CSV) and figures
+(coop.results.sweep_plots: line plots or heatmaps of the final errors and settle times versus
+the swept axes). Shell-level code: the math lives below it.
 
-Workers are spawned processes (concurrent.futures, spawn context: no forked Zenoh or MuJoCo
-state); each runs whole points, so the numbers are those of `coop run EXPERIMENT --set ...` for
-that point (same seed, same bits). Distributed points start their processes on their own port
-block (from a start that depends on the point index), so parallel points do not collide.
+Pool workers are spawned processes (concurrent.futures, spawn context: no forked Zenoh or
+MuJoCo state); each runs whole points (run_point), so the numbers are those of `coop run
+EXPERIMENT --set ...` for that point (same seed, same bits), on either executor. Distributed
+points start their processes on their own port block (from a start that depends on the point
+index), so parallel points do not collide. The journal (Journal) is the one record of what
+finished, written by this process as each point ends, whichever executor ran it.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, cast
+from typing import IO, TYPE_CHECKING, Any, cast
 
 from coop.core.errors import ConfigError, CoopError
 from coop.results.sweep_plots import METRICS, SweepData, decoded, write_figures
@@ -91,10 +94,11 @@ def run_options(
     raise ConfigError(f"unknown mode '{mode}' (valid: {', '.join(MODES)})")
 
 
-def _worker(
+def run_point(
     options_json: str, mode: str, port_start: int, record_dir: str | None = None
 ) -> dict[str, Any]:
-    """A sweep point in a worker process: its summary, or {'error': ...}. With a `record_dir`,
+    """A sweep point in a worker process (of the pool or a Dask worker): its summary, or
+    {'error': ...}. With a `record_dir`,
     the point's run directory (config, topology, versions, record, summary) is made there."""
     from coop.core.config import validated
 
@@ -143,6 +147,77 @@ class SweepResult:
     summaries: list[dict[str, Any]]
 
 
+@dataclass(frozen=True)
+class PointTask:
+    """One point to run, as `run_point` takes it: where the pool and the cluster send it."""
+
+    index: int
+    options_json: str
+    mode: str
+    port_start: int  # where its port block is looked for (distributed mode)
+    record_dir: str | None  # its run directory, with --keep-records
+
+    def args(self) -> tuple[str, str, int, str | None]:
+        """`run_point`'s arguments."""
+        return (self.options_json, self.mode, self.port_start, self.record_dir)
+
+
+Finished = Callable[[int, dict[str, Any]], None]  # (point index, summary): a point ended
+# Runs the tasks, each reported to `finished` as it ends; returns the summaries of those lost
+# without a result of their own (the cluster's KilledWorker), which the journal does not keep.
+Executor = Callable[[list[PointTask], Finished], dict[int, dict[str, Any]]]
+
+
+class Journal:
+    """A sweep's journal (JSON lines, one per finished point: index, mode, options, summary):
+    what both executors append to as each point ends, and what a resumed sweep skips."""
+
+    def __init__(self, path: Path | None, specs: list[str], mode: str) -> None:
+        self.path, self.specs, self.mode = path, specs, mode
+        self._log: IO[str] | None = None
+
+    def finished(self) -> dict[int, dict[str, Any]]:
+        """{point index: summary} of the journal's runs that match this sweep's points and
+        mode (a torn last line, from a kill mid-write, is ignored)."""
+        if self.path is None or not self.path.exists():
+            return {}
+        found = {}
+        for line in self.path.read_text().splitlines():
+            try:
+                entry = json.loads(line)
+                index = int(entry["point"])
+            except (ValueError, KeyError, TypeError):
+                continue
+            if (
+                0 <= index < len(self.specs)
+                and entry.get("options") == self.specs[index]
+                and entry.get("mode") == self.mode
+            ):
+                found[index] = entry["summary"]
+        return found
+
+    def __enter__(self) -> Journal:
+        if self.path is not None:
+            torn = self.path.exists() and not self.path.read_bytes().endswith(b"\n")
+            self._log = self.path.open("a")
+            if torn and self._log.tell():
+                self._log.write("\n")  # end a torn last line so the next entry stands alone
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+
+    def append(self, index: int, summary: dict[str, Any]) -> None:
+        """Point `index` ended with `summary`: one line, flushed at once."""
+        if self._log is None:
+            return
+        entry = {"point": index, "mode": self.mode, "options": self.specs[index]}
+        self._log.write(json.dumps({**entry, "summary": summary}) + "\n")
+        self._log.flush()
+
+
 def run_sweep(
     experiment: Experiment,
     mode: str = "inprocess",
@@ -150,77 +225,86 @@ def run_sweep(
     progress: Callable[[int, int], None] | None = None,
     journal: Path | None = None,
     records: Path | None = None,
+    dask: str | None = None,
 ) -> SweepResult:
-    """Every point of the experiment's grid x seeds, `jobs` at a time.
+    """Every point of the experiment's grid x seeds, `jobs` at a time in a process pool, or
+    each a task on the Dask cluster at `dask` (an address, or local:N: coop.run.cluster).
 
     With a `journal` (JSON lines), each finished point is appended to it at once, so an
     interrupted sweep loses no finished run; points already in the journal with the same options
     are not run again (resume by running the same sweep into the same directory). With
-    `records`, each point run keeps its run directory as records/<point index>/."""
+    `records`, each point run keeps its run directory as records/<point index>/ (on the
+    cluster, written by the workers: a path they share with this machine)."""
     if mode not in MODES:
         raise ConfigError(f"unknown mode '{mode}' (valid: {', '.join(MODES)})")
     if jobs < 1:
         raise ConfigError("--jobs must be >= 1")
+    execute = _pool(jobs) if dask is None else _cluster(dask)
     points = experiment.points()
     specs = [p.options.model_dump_json(exclude_unset=True) for p in points]
+    log = Journal(journal, specs, mode)
     summaries: list[dict[str, Any] | None] = [None] * len(points)
-    for index, summary in _read_journal(journal, specs, mode).items():
+    for index, summary in log.finished().items():
         summaries[index] = summary
-    todo = [p for p in points if summaries[p.index] is None]
-    done = len(points) - len(todo)
+    tasks = [
+        PointTask(
+            p.index,
+            specs[p.index],
+            mode,
+            PORT_BASE + PORT_STRIDE * (p.index % 256),
+            None if records is None else str(records.absolute() / str(p.index)),
+        )
+        for p in points
+        if summaries[p.index] is None
+    ]
+    done = len(points) - len(tasks)
     if progress is not None:
         progress(done, len(points))
-    if not todo:
+    if not tasks:
         return _result(experiment, points, summaries)
-    ctx = multiprocessing.get_context("spawn")
-    log = journal.open("a") if journal is not None else None
-    if (
-        log is not None
-        and journal is not None
-        and log.tell()
-        and not journal.read_bytes().endswith(b"\n")
-    ):
-        log.write("\n")  # end a torn last line so the next entry stands alone
-    try:
-        with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx) as pool:
-            futures = {
-                pool.submit(
-                    _worker,
-                    specs[p.index],
-                    mode,
-                    PORT_BASE + PORT_STRIDE * (p.index % 256),
-                    None if records is None else str(records / str(p.index)),
-                ): p.index
-                for p in todo
-            }
+
+    def finished(index: int, summary: dict[str, Any]) -> None:
+        nonlocal done
+        summaries[index] = summary
+        log.append(index, summary)
+        done += 1
+        if progress is not None:
+            progress(done, len(points))
+
+    with log:
+        for index, summary in execute(tasks, finished).items():
+            summaries[index] = summary  # lost with its workers: in the table, not the journal
+    return _result(experiment, points, summaries)
+
+
+def _pool(jobs: int) -> Executor:
+    """The points in `jobs` spawned worker processes (no forked Zenoh or MuJoCo state); an
+    interrupt cancels those not started."""
+
+    def execute(tasks: list[PointTask], finished: Finished) -> dict[int, dict[str, Any]]:
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=ctx) as pool:
+            futures = {pool.submit(run_point, *task.args()): task.index for task in tasks}
             try:
                 for fut in as_completed(futures):
-                    index = futures[fut]
-                    summaries[index] = fut.result()
-                    if log is not None:
-                        log.write(
-                            json.dumps(
-                                {
-                                    "point": index,
-                                    "mode": mode,
-                                    "options": specs[index],
-                                    "summary": summaries[index],
-                                }
-                            )
-                            + "\n"
-                        )
-                        log.flush()
-                    done += 1
-                    if progress is not None:
-                        progress(done, len(points))
+                    finished(futures[fut], fut.result())
             except BaseException:
                 for fut in futures:
                     fut.cancel()
                 raise
-    finally:
-        if log is not None:
-            log.close()
-    return _result(experiment, points, summaries)
+        return {}
+
+    return execute
+
+
+def _cluster(dask: str) -> Executor:
+    """The points as tasks on the Dask cluster at `dask` (coop.run.cluster), the address
+    checked (and the extra installed) before anything runs."""
+    from coop.run import cluster
+
+    address = cluster.parse_address(dask)
+    cluster.require_distributed()
+    return lambda tasks, finished: cluster.run_points(address, tasks, finished)
 
 
 def _result(
@@ -230,27 +314,6 @@ def _result(
     done = cast(list[dict[str, Any]], summaries)  # no None left: every point has run
     rows = [result_row(experiment, p, s) for p, s in zip(points, done, strict=True)]
     return SweepResult(experiment, rows, done)
-
-
-def _read_journal(journal: Path | None, specs: list[str], mode: str) -> dict[int, dict]:
-    """{point index: summary} of the journal's runs that match this sweep's points and mode
-    (a torn last line, from a kill mid-write, is ignored)."""
-    if journal is None or not journal.exists():
-        return {}
-    found = {}
-    for line in journal.read_text().splitlines():
-        try:
-            entry = json.loads(line)
-            index = int(entry["point"])
-        except (ValueError, KeyError, TypeError):
-            continue
-        if (
-            0 <= index < len(specs)
-            and entry.get("options") == specs[index]
-            and entry.get("mode") == mode
-        ):
-            found[index] = entry["summary"]
-    return found
 
 
 def result_row(
