@@ -552,3 +552,68 @@ def _bench_server(
         out = server_step_us(topology or "ring4", seconds or 2.0, phases=phases)
     console.echo(json.dumps(out, indent=1))
     return 0
+
+
+@app.command("foxglove")
+def bench_foxglove(
+    ctx: typer.Context,
+    seconds: Annotated[float, typer.Option("--seconds", help="simulated time per run [s]")] = 4.0,
+    repeat: Annotated[int, typer.Option("--repeat", min=1, help="pairs of runs")] = 3,
+    mode: Annotated[
+        str,
+        typer.Option(
+            "--mode", help="inprocess or distributed (the live view then in the server process)"
+        ),  # fmt: skip
+    ] = "inprocess",
+    backend: BackendOpt = Backend.numba,
+    rate: Annotated[
+        float,
+        typer.Option("--rate", min=0.1, help="in process: the view's publications per second"),
+    ] = 30.0,
+    as_json: JsonOpt = False,
+) -> None:
+    """What --foxglove costs the lockstep.
+
+    Case 2 runs without and with the live view, interleaved (--repeat pairs), the view's
+    every channel subscribed by a client in its own process: steps/s of each run, medians,
+    their ratio, the steps published, and in process the CPU per step (every thread) and the
+    difference per publication."""
+    call(ctx, _bench_foxglove, seconds, repeat, mode, value(backend) or "numba", rate, as_json)
+
+
+def _bench_foxglove(
+    seconds: float, repeat: int, mode: str, backend: str, rate: float, as_json: bool
+) -> int:
+    """`coop bench foxglove`: coop.bench.live's bench_foxglove, printed."""
+    from coop.bench.live import MODES, bench_foxglove
+    from coop.core.errors import ConfigError
+    from coop.results.live import require_sdk
+
+    if mode not in MODES:
+        raise ConfigError(f"--mode {mode!r} (valid: {', '.join(MODES)})")
+    require_sdk()
+    result = bench_foxglove(seconds, repeat, mode, backend, rate)
+    if as_json:
+        console.echo_json(result)
+        return 0
+    console.echo(
+        f"case 2, {seconds:g} s simulated, {mode}, {backend}, view at {result['rate_hz']:g} Hz "
+        "at most: steps/s, interleaved"
+    )
+    for n, (off, on) in enumerate(zip(result["runs"]["off"], result["runs"]["on"], strict=True)):
+        console.echo(
+            f"  pair {n + 1}: off {off['steps_per_s']:.0f}, on {on['steps_per_s']:.0f} "
+            f"({on['published']} steps published, {on['received']} messages received)"
+        )
+    med = result["median_steps_per_s"]
+    console.echo(
+        f"median: off {med['off']:.0f}, on {med['on']:.0f} steps/s (on / off {result['ratio']:.3f})"
+    )
+    if "median_cpu_us_per_step" in result:
+        cpu = result["median_cpu_us_per_step"]
+        per = result["cpu_us_per_publication"]
+        console.echo(
+            f"CPU per step (every thread): off {cpu['off']:.0f} us, on {cpu['on']:.0f} us"
+            + (f"; {per:.0f} us per publication" if per is not None else "")
+        )
+    return 0

@@ -49,7 +49,6 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from coop.core.rotations import quat_from_matrix
 from coop.results.record import RecordHeader, field_axis
 
 if TYPE_CHECKING:
@@ -212,6 +211,14 @@ def series_channel(header: RecordHeader, name: str) -> Channel:
     return Channel(f"/record/{name}", title, _encoded(schema), meta, SERIES, message)
 
 
+def _xyzquat(T: Any) -> tuple[list[float], list[float]]:
+    """A Pinocchio SE3 as its translation and quaternion (w, x, y, z), lists of floats."""
+    import pinocchio as pin
+
+    x, y, z, qx, qy, qz, qw = pin.SE3ToXYZQUAT(T).tolist()
+    return [x, y, z], [qw, qx, qy, qz]
+
+
 def _link(joint: ET.Element, end: str) -> str:
     """The link at `end` ("parent" or "child") of a URDF joint element."""
     el = joint.find(end)
@@ -240,13 +247,29 @@ class RobotKinematics:
         self.model = build_model(self.rt)  # in the robot's own frame: the base is the /tf root
         self.data = self.model.createData()
         self.base = pin.SE3(base_R, base_p)
-        self.base_wxyz = quat_from_matrix(base_R)
         root = ET.fromstring(self.rt.urdf())
-        self.joints = [  # (parent link, child link) of every URDF joint
-            (_link(j, "parent"), _link(j, "child")) for j in root.findall("joint")
+        joints = [
+            (j.get("type"), _link(j, "parent"), _link(j, "child")) for j in root.findall("joint")
         ]
-        self.frames = {name: self.model.getFrameId(name) for pair in self.joints for name in pair}
+        frame = {name: self.model.getFrameId(name) for _, *pair in joints for name in pair}
         self.tool = self.model.getFrameId(TOOL_LINK)
+        # the joints that move, as frame ids; a fixed joint's transform, once (at q = 0)
+        self.moving = [
+            (robot_frame(agent_id, p), robot_frame(agent_id, c), frame[p], frame[c])
+            for kind, p, c in joints
+            if kind != "fixed"
+        ]
+        pin.framesForwardKinematics(self.model, self.data, pin.neutral(self.model))
+        oMf = self.data.oMf
+        self.fixed = [(WORLD, robot_frame(agent_id, BASE_LINK), _xyzquat(self.base))] + [
+            (
+                robot_frame(agent_id, p),
+                robot_frame(agent_id, c),
+                _xyzquat(oMf[frame[p]].actInv(oMf[frame[c]])),
+            )
+            for kind, p, c in joints
+            if kind == "fixed"
+        ]
 
     def forward(self, q: np.ndarray) -> None:
         """The frames at configuration `q`, for `transforms` and `tool_pose`."""
@@ -257,25 +280,17 @@ class RobotKinematics:
     def transforms(self, ts: dict[str, int]) -> Iterator[dict[str, Any]]:
         """world -> robot<id>/base_origin, then every joint's parent -> child (at `forward`'s
         q)."""
-        yield _transform(
-            WORLD, robot_frame(self.id, BASE_LINK), self.base.translation, self.base_wxyz, ts
-        )
+        for parent, child, (p, quat) in self.fixed:
+            yield _transform(parent, child, p, quat, ts)
         oMf = self.data.oMf
-        for parent, child in self.joints:
-            T = oMf[self.frames[parent]].actInv(oMf[self.frames[child]])
-            yield _transform(
-                robot_frame(self.id, parent),
-                robot_frame(self.id, child),
-                T.translation.tolist(),
-                quat_from_matrix(T.rotation).tolist(),
-                ts,
-            )
+        for parent, child, i, j in self.moving:
+            yield _transform(parent, child, *_xyzquat(oMf[i].actInv(oMf[j])), ts)
 
-    def tool_pose(self) -> tuple[np.ndarray, np.ndarray]:
+    def tool_pose(self) -> tuple[list[float], list[float]]:
         """The tool-centre point's world position and quaternion (w, x, y, z) (at `forward`'s
         q)."""
-        T = self.base * self.data.oMf[self.tool]
-        return T.translation.copy(), quat_from_matrix(T.rotation)
+        p, wxyz = _xyzquat(self.base * self.data.oMf[self.tool])
+        return p, wxyz
 
     def urdf(self) -> str:
         """The robot's URDF with its mesh files as package://example-robot-data/ URLs."""
@@ -371,8 +386,7 @@ def _robot_channels(r: RobotKinematics) -> list[Channel]:
         return {"timestamp": stamp(ns), "joints": joints}
 
     def tool(_values: Values, ns: int) -> dict[str, Any]:
-        p, wxyz = r.tool_pose()
-        return _pose(p.tolist(), wxyz.tolist(), stamp(ns))
+        return _pose(*r.tool_pose(), stamp(ns))
 
     urdf = {"data": r.urdf()}
     out = [

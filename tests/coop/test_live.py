@@ -1,6 +1,6 @@
 """`--foxglove` (coop.results.live): a run served live on Foxglove's WebSocket protocol, watched
-by the tests' own client of the protocol (tests/coop/foxglove_client.py, on `websockets`, not
-the SDK).
+by a client of the protocol written from its specification (coop.bench.foxglove_client, on
+`websockets`, not the SDK).
 
 The client is advertised every channel of the MCAP export (coop.results.foxglove) with its
 schema, subscribes, and decodes messages whose values equal the run's record at the same
@@ -15,13 +15,14 @@ URDFs' meshes come through the protocol's fetchAsset, nothing outside example-ro
 import json
 import subprocess
 import threading
+import time
 
 import pytest
-from foxglove_client import FoxgloveClient
 from procs import kill_group
 from typer.testing import CliRunner
 
 from cli import app
+from coop.bench.foxglove_client import FoxgloveClient, connect_when_listening
 from coop.core.errors import ConfigError
 from coop.core.robots import example_robot_data_dir, get_robot_type
 from coop.results.foxglove import MESH_PACKAGE, NS_PER_S, TeamView
@@ -187,12 +188,7 @@ def test_a_distributed_run_is_served_live_by_its_server_process(tmp_path):
     agents = []
     try:
         foxglove.release()  # the server listens there now, or soon: connect until it does
-        client = None
-        while client is None:
-            try:
-                client = FoxgloveClient(f"ws://127.0.0.1:{int(foxglove)}")
-            except OSError:
-                assert server.poll() is None, (tmp_path / "server.log").read_text()
+        client = connect_when_listening(f"ws://127.0.0.1:{int(foxglove)}", time.monotonic() + 120)
         # readiness: every channel advertised and subscribed, before any agent exists
         client.receive(until=lambda got: len(got.channels) == len(TeamView(
             load_header(scenario), scenario).channels))  # fmt: skip
@@ -233,3 +229,18 @@ def test_the_live_view_publishes_nothing_while_no_client_subscribes():
     with LiveView(scenario, port=0, rate=1e6) as live:
         run_inprocess(scenario, recorder=live)
         assert live.published == 0
+
+
+@pytest.mark.slow
+def test_coop_bench_foxglove_runs_both_ways_and_says_the_cost():
+    result = runner.invoke(
+        app, ["bench", "foxglove", "--seconds", "0.2", "--repeat", "1", "--json"]
+    )
+    assert result.exit_code == 0, result.output
+    out = json.loads(result.stdout)
+    (off,), (on,) = out["runs"]["off"], out["runs"]["on"]
+    assert off["steps_per_s"] > 0 and on["steps_per_s"] > 0
+    assert on["published"] >= 1  # the first block is published at once: the client subscribed
+    assert on["received"] >= on["published"]  # every channel, each publication
+    assert out["ratio"] == on["steps_per_s"] / off["steps_per_s"]
+    assert set(out["median_cpu_us_per_step"]) == {"off", "on"}

@@ -1,6 +1,9 @@
 """A client of Foxglove's WebSocket protocol, written from its specification
-(github.com/foxglove/ws-protocol docs/spec.md, v1) on the `websockets` package, not the SDK:
-what the tests use to watch a live run (coop.results.live) as the Foxglove app would.
+(github.com/foxglove/ws-protocol docs/spec.md, v1) on the `websockets` package (the
+`foxglove` extra), not the SDK: what the tests use to watch a live run (coop.results.live) as
+the Foxglove app would, and `coop bench foxglove`'s subscriber (`python -m
+coop.bench.foxglove_client URL`: subscribes to every channel, prints the messages per topic
+as one JSON line when the server closes).
 
 JSON text frames: the server's `serverInfo`, `advertise` (channels: id, topic, encoding,
 schemaName, schema, schemaEncoding) and `unadvertise`; the client's `subscribe`
@@ -14,13 +17,17 @@ from __future__ import annotations
 
 import json
 import struct
+import sys
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
+from websockets.typing import Subprotocol
 
-SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
+SUBPROTOCOLS = [Subprotocol("foxglove.sdk.v1"), Subprotocol("foxglove.websocket.v1")]
 MESSAGE_DATA, TIME, FETCH_ASSET_RESPONSE = 0x01, 0x02, 0x04
 
 
@@ -50,7 +57,7 @@ class FoxgloveClient:
         self.got = Received(subprotocol=self.ws.subprotocol)
         self._subscription: dict[int, int] = {}  # subscription id -> channel id
 
-    def receive(self, until: Any = None) -> Received:
+    def receive(self, until: Callable[[Received], bool] | None = None) -> Received:
         """Read frames until the server closes the connection, or until `until(got)` is true
         after a frame."""
         try:
@@ -102,7 +109,8 @@ class FoxgloveClient:
         if op == MESSAGE_DATA:
             sub, log_time = struct.unpack_from("<IQ", frame, 1)
             channel = self.got.channels[self._subscription[sub]]
-            assert channel["encoding"] == "json", channel
+            if channel["encoding"] != "json":
+                raise ValueError(f"{channel['topic']}: encoding {channel['encoding']}, not json")
             message = json.loads(frame[13:])
             self.got.messages.setdefault(channel["topic"], []).append((log_time, message))
         elif op == TIME:
@@ -112,3 +120,29 @@ class FoxgloveClient:
             request, status, length = struct.unpack_from("<IBI", frame, 1)
             body = frame[10:]
             self.got.assets[request] = body[length:] if status == 0 else body[:length].decode()
+
+
+def connect_when_listening(url: str, deadline: float) -> FoxgloveClient:
+    """A client of `url` as soon as a server listens there (retried until `deadline`, a
+    time.monotonic() value; then the last OSError)."""
+    while True:
+        try:
+            return FoxgloveClient(url)
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.05)
+
+
+def main(argv: list[str]) -> int:
+    """`python -m coop.bench.foxglove_client URL [TIMEOUT]`: module docstring."""
+    url, timeout = argv[0], float(argv[1]) if len(argv) > 1 else 120.0
+    with connect_when_listening(url, time.monotonic() + timeout) as client:
+        got = client.receive()
+    counts = {topic: len(messages) for topic, messages in got.messages.items()}
+    print(json.dumps({"channels": len(got.channels), "messages": counts}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
