@@ -87,18 +87,24 @@ def live_view(
     scenario: Scenario,
     address: tuple[str, int] | None,
     recorder: StepSink | None,
+    run_dir: Path | None = None,
     quiet: bool = False,
 ) -> Iterator[StepSink | None]:
     """The run's step sink: `recorder`, served live on Foxglove's WebSocket protocol at
-    `address` (coop.results.live) when one is given; its URL on stderr unless `quiet`."""
+    `address` (coop.results.live) when one is given, with a Foxglove layout of its channels in
+    `run_dir`; its URL on stderr unless `quiet`."""
     if address is None:
         yield recorder
         return
     from coop.results.live import LiveView
+    from coop.results.mcap import write_layout
 
     with LiveView(scenario, *address, recorder=recorder) as live:
+        layout = write_layout(live.view, run_dir) if run_dir is not None else None
         if not quiet:
             console.echo(f"foxglove: {live.url} (the Foxglove app: Open connection)", err=True)
+            if layout is not None:
+                console.echo(f"foxglove: its layout {layout} (Import layout)", err=True)
         yield live
 
 

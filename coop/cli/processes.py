@@ -189,7 +189,7 @@ def _server(
         try:
             with (
                 lifecycle.step_recorder(record_dir) as recorder,
-                lifecycle.live_view(scenario, address, recorder) as sink,
+                lifecycle.live_view(scenario, address, recorder, record_dir) as sink,
             ):
                 result = run_server(
                     scenario,

@@ -126,6 +126,11 @@ def _export(run_dir: Path, *, csv: bool, mcap: bool = False, out: Path | None) -
             f"{result.path}: {result.channels} channels, {result.messages} messages "
             "(MCAP, JSON; Foxglove, PlotJuggler)"
         )
+        console.echo(
+            f"{result.layout}: Foxglove's layout of it (Import layout)"
+            if result.layout is not None
+            else "no Foxglove layout: it needs foxglove-sdk (pip install -e '.[foxglove]')"
+        )
     return 0
 
 

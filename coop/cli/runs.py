@@ -96,7 +96,7 @@ def _simulate(
     with (
         console.progress(f"{args.scenario} in-process", opts.steps, not as_json) as progress,
         lifecycle.step_recorder(run_dir) as recorder,
-        lifecycle.live_view(scenario, address, recorder) as sink,
+        lifecycle.live_view(scenario, address, recorder, run_dir) as sink,
         lifecycle.summary_on_fault(run_dir, as_json),
         lifecycle.signals_stop_the_run() as stop,
     ):

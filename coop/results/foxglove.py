@@ -32,6 +32,10 @@ Channels (JSON messages; the time of a step is its simulated time k dt from 0):
   internal wrench (eq. 34) and the agent's estimate (38) [N, N m], world axes, moment about
   the box's centre of mass.
 
+`layout_json` is a Foxglove layout for these channels (foxglove-sdk's typed layouts): the 3D
+panel with each robot's URDF layer (source: its topic, frame prefix robot<id>/) following the
+box, and plots of the errors and of kappa; Foxglove's "Import layout" reads it.
+
 Foxglove's types use Foxglove's published JSON Schemas, as published (foxglove_schemas/, from
 github.com/foxglove/foxglove-sdk schemas/jsonschema, MIT licence); coop's own types are written
 here.
@@ -454,3 +458,48 @@ def _box_scene(size: list[float], ts: dict[str, int]) -> dict[str, Any]:
         "models": [],
     }
     return {"deletions": [], "entities": [entity]}
+
+
+LAYOUT_FILE = "foxglove-layout.json"
+
+
+def layout_json(view: TeamView) -> str:
+    """A Foxglove layout of `view`'s channels (module docstring); needs foxglove-sdk."""
+    import foxglove.layouts as fl
+
+    layers: dict[str, Any] = {"grid": fl.BaseRendererGridLayerSettings(layer_id="foxglove.Grid")}
+    for r in view.robots:
+        layers[f"robot{r.id}"] = fl.BaseRendererUrdfLayerSettings(
+            layer_id="foxglove.Urdf",
+            label=f"robot {r.id} ({r.rt.name})",
+            source_type="topic",
+            topic=f"/robot{r.id}/robot_description",
+            frame_prefix=robot_frame(r.id, ""),
+            display_mode="auto",
+        )
+    scene = fl.ThreeDeePanel(
+        title="the team and the box",
+        config=fl.ThreeDeeConfig(fixed_frame=WORLD, follow_tf=BOX_FRAME, layers=layers),
+    )
+
+    def plot(title: str, paths: list[tuple[str, str]]) -> Any:
+        series = [fl.PlotSeries(value=value, label=label) for value, label in paths]
+        return fl.PlotPanel(title=title, config=fl.PlotConfig(paths=series, show_legend=True))
+
+    errors = plot(
+        "errors",
+        [(f"/record/{name}.value", name) for name in ("task_error", "observer_error")],
+    )
+    kappa = plot("kappa", [(f"/record/kappa.agent{r.id}", f"agent {r.id}") for r in view.robots])
+    plots = fl.SplitContainer(
+        direction="column",
+        items=[fl.SplitItem(content=errors), fl.SplitItem(content=kappa)],
+    )
+    layout = fl.Layout(
+        content=fl.SplitContainer(
+            direction="row",
+            items=[fl.SplitItem(proportion=2, content=scene), fl.SplitItem(content=plots)],
+        )
+    )
+    text: str = layout.to_json()
+    return text

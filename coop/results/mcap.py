@@ -12,6 +12,10 @@ every channel JSON-encoded ("json" messages, "jsonschema" schemas: Foxglove's pu
 for its types), chunks zstd-compressed. Not foxglove-sdk's MCAP writer: the export then needs
 no optional extra, and writes the same bytes the live view's channels carry.
 
+With foxglove-sdk installed (the `foxglove` extra), a Foxglove layout of these channels is
+written beside the file (foxglove-layout.json: the robots' URDFs in the 3D panel, plots of the
+errors and kappa).
+
 File metadata `coop`: scenario, control, dt, ids, robots, nv, links, and the summary's state_hash
 when the run has one.
 """
@@ -23,7 +27,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from coop.core.errors import RecordError
-from coop.results.foxglove import LATCHED, NS_PER_S, SERIES, VIEW, TeamView
+from coop.results.foxglove import (
+    LATCHED,
+    LAYOUT_FILE,
+    NS_PER_S,
+    SERIES,
+    VIEW,
+    TeamView,
+    layout_json,
+)
 from coop.results.rundir import Run
 
 MCAP_FILE = "record.mcap"
@@ -36,6 +48,7 @@ class McapExport:
     path: Path
     channels: int
     messages: int
+    layout: Path | None  # the Foxglove layout beside it (None: foxglove-sdk is not installed)
 
 
 def view_stride(dt: float) -> int:
@@ -103,7 +116,22 @@ def export_mcap(run: Run, path: Path | None = None) -> McapExport:
             writer.finish()
     except OSError as exc:
         raise RecordError(f"cannot write {path}: {exc}") from None
-    return McapExport(path=path, channels=len(view.channels), messages=messages)
+    return McapExport(path, len(view.channels), messages, write_layout(view, path.parent))
+
+
+def write_layout(view: TeamView, directory: Path) -> Path | None:
+    """`directory`/foxglove-layout.json (coop.results.foxglove.layout_json), if foxglove-sdk is
+    installed (else None)."""
+    try:
+        text = layout_json(view)
+    except ImportError:
+        return None
+    path = directory / LAYOUT_FILE
+    try:
+        path.write_text(text)
+    except OSError as exc:
+        raise RecordError(f"cannot write {path}: {exc}") from None
+    return path
 
 
 def _file_metadata(run: Run) -> dict[str, str]:

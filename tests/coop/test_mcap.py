@@ -232,6 +232,30 @@ def test_every_message_validates_against_its_channel_s_schema(exported):
             validator.validate(m)
 
 
+def test_the_foxglove_layout_draws_each_urdf_from_its_channel_and_plots_existing_series(
+    exported,
+):
+    run_dir, path = exported
+    run = load_run(run_dir)
+    _, channels, _, _ = _read(path)
+    layout = json.loads((path.parent / "foxglove-layout.json").read_text())
+    scene, plots = (item["content"] for item in layout["content"]["items"])
+    assert scene["panelType"] == "ThreeDee" and scene["config"]["fixedFrame"] == "world"
+    urdfs = [v for v in scene["config"]["layers"].values() if v["layerId"] == "foxglove.Urdf"]
+    assert len(urdfs) == len(run.ids)
+    for layer in urdfs:
+        assert layer["sourceType"] == "topic"
+        channel, schema = channels[layer["topic"]]
+        assert schema.name == "std_msgs/String"
+        assert layer["framePrefix"] == channel.metadata["frame_prefix"]
+    series = [p["value"] for item in plots["items"] for p in item["content"]["config"]["paths"]]
+    assert series
+    for value in series:
+        topic, _, field = value.partition(".")
+        props = json.loads(channels[topic][1].data)["properties"]
+        assert field in props, value
+
+
 def test_export_mcap_to_a_named_file_and_with_csv(exported, tmp_path):
     run_dir, _ = exported
     target = tmp_path / "named.mcap"
