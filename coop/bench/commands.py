@@ -558,7 +558,7 @@ def _bench_server(
 def bench_foxglove(
     ctx: typer.Context,
     seconds: Annotated[float, typer.Option("--seconds", help="simulated time per run [s]")] = 4.0,
-    repeat: Annotated[int, typer.Option("--repeat", min=1, help="pairs of runs")] = 3,
+    repeat: Annotated[int, typer.Option("--repeat", min=1, help="rounds of runs")] = 3,
     mode: Annotated[
         str,
         typer.Option(
@@ -574,10 +574,10 @@ def bench_foxglove(
 ) -> None:
     """What --foxglove costs the lockstep.
 
-    Case 2 runs without and with the live view, interleaved (--repeat pairs), the view's
-    every channel subscribed by a client in its own process: steps/s of each run, medians,
-    their ratio, the steps published, and in process the CPU per step (every thread) and the
-    difference per publication."""
+    Case 2 runs without the live view, with a client of the Foxglove layout's topics and with a
+    client of every channel (in its own process), interleaved (--repeat rounds): steps/s of
+    each run, medians and their ratio to off, the steps published, and in process the CPU
+    per step (every thread) and the difference per publication."""
     call(ctx, _bench_foxglove, seconds, repeat, mode, value(backend) or "numba", rate, as_json)
 
 
@@ -598,22 +598,27 @@ def _bench_foxglove(
         return 0
     console.echo(
         f"case 2, {seconds:g} s simulated, {mode}, {backend}, view at {result['rate_hz']:g} Hz "
-        "at most: steps/s, interleaved"
+        "at most; off: no view, layout: a client of the layout's "
+        f"{len(result['layout_topics'])} topics, all: of every channel"
     )
-    for n, (off, on) in enumerate(zip(result["runs"]["off"], result["runs"]["on"], strict=True)):
-        console.echo(
-            f"  pair {n + 1}: off {off['steps_per_s']:.0f}, on {on['steps_per_s']:.0f} "
-            f"({on['published']} steps published, {on['received']} messages received)"
+    runs = result["runs"]
+    for n in range(repeat):
+        row = ", ".join(f"{v} {runs[v][n]['steps_per_s']:.0f}" for v in runs)
+        got = ", ".join(
+            f"{v} {runs[v][n]['published']} published / {runs[v][n]['received']} received"
+            for v in ("layout", "all")
         )
-    med = result["median_steps_per_s"]
+        console.echo(f"  round {n + 1}: steps/s {row} ({got})")
+    med, ratio = result["median_steps_per_s"], result["ratio"]
     console.echo(
-        f"median: off {med['off']:.0f}, on {med['on']:.0f} steps/s (on / off {result['ratio']:.3f})"
+        f"median steps/s: off {med['off']:.0f}, layout {med['layout']:.0f} "
+        f"({ratio['layout']:.3f} of off), all {med['all']:.0f} ({ratio['all']:.3f})"
     )
     if "median_cpu_us_per_step" in result:
-        cpu = result["median_cpu_us_per_step"]
-        per = result["cpu_us_per_publication"]
+        cpu, per = result["median_cpu_us_per_step"], result["cpu_us_per_publication"]
+        extra = ", ".join(f"{v} {per[v]:.0f} us per publication" for v in per if per[v] is not None)
         console.echo(
-            f"CPU per step (every thread): off {cpu['off']:.0f} us, on {cpu['on']:.0f} us"
-            + (f"; {per:.0f} us per publication" if per is not None else "")
+            f"CPU per step (every thread): off {cpu['off']:.0f}, layout {cpu['layout']:.0f}, "
+            f"all {cpu['all']:.0f} us; {extra}"
         )
     return 0

@@ -2,8 +2,8 @@
 (github.com/foxglove/ws-protocol docs/spec.md, v1) on the `websockets` package (the
 `foxglove` extra), not the SDK: what the tests use to watch a live run (coop.results.live) as
 the Foxglove app would, and `coop bench foxglove`'s subscriber (`python -m
-coop.bench.foxglove_client URL`: subscribes to every channel, prints the messages per topic
-as one JSON line when the server closes).
+coop.bench.foxglove_client URL [TOPIC ...]`: subscribes to every channel, or to those topics,
+and prints the messages per topic as one JSON line when the server closes).
 
 JSON text frames: the server's `serverInfo`, `advertise` (channels: id, topic, encoding,
 schemaName, schema, schemaEncoding) and `unadvertise`; the client's `subscribe`
@@ -19,7 +19,7 @@ import json
 import struct
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -46,10 +46,11 @@ class Received:
 
 class FoxgloveClient:
     """Connects to `url` (raises OSError while nothing listens there), subscribes to every
-    channel as it is advertised, and decodes messages until the server closes. A context
-    manager (the connection's)."""
+    channel as it is advertised (or to those of `topics`), and decodes messages until the
+    server closes. A context manager (the connection's)."""
 
-    def __init__(self, url: str, open_timeout: float = 10.0):
+    def __init__(self, url: str, open_timeout: float = 10.0, topics: Collection[str] | None = None):
+        self.topics = topics
         connection = connect(
             url, subprotocols=SUBPROTOCOLS, open_timeout=open_timeout, max_size=None
         )
@@ -96,10 +97,13 @@ class FoxgloveClient:
             new = []
             for ch in msg["channels"]:
                 self.got.channels[ch["id"]] = ch
+                if self.topics is not None and ch["topic"] not in self.topics:
+                    continue
                 sub = len(self._subscription) + 1
                 self._subscription[sub] = ch["id"]
                 new.append({"id": sub, "channelId": ch["id"]})
-            self.ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+            if new:
+                self.ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
         elif op == "unadvertise":
             for cid in msg["channelIds"]:
                 self.got.channels.pop(cid, None)
@@ -122,12 +126,14 @@ class FoxgloveClient:
             self.got.assets[request] = body[length:] if status == 0 else body[:length].decode()
 
 
-def connect_when_listening(url: str, deadline: float) -> FoxgloveClient:
-    """A client of `url` as soon as a server listens there (retried until `deadline`, a
-    time.monotonic() value; then the last OSError)."""
+def connect_when_listening(
+    url: str, deadline: float, topics: Collection[str] | None = None
+) -> FoxgloveClient:
+    """A client of `url` (of `topics`, default all) as soon as a server listens there (retried
+    until `deadline`, a time.monotonic() value; then the last OSError)."""
     while True:
         try:
-            return FoxgloveClient(url)
+            return FoxgloveClient(url, topics=topics)
         except OSError:
             if time.monotonic() > deadline:
                 raise
@@ -135,9 +141,10 @@ def connect_when_listening(url: str, deadline: float) -> FoxgloveClient:
 
 
 def main(argv: list[str]) -> int:
-    """`python -m coop.bench.foxglove_client URL [TIMEOUT]`: module docstring."""
-    url, timeout = argv[0], float(argv[1]) if len(argv) > 1 else 120.0
-    with connect_when_listening(url, time.monotonic() + timeout) as client:
+    """`python -m coop.bench.foxglove_client URL [TOPIC ...]`: module docstring (TOPIC:
+    subscribe to these only)."""
+    url, topics = argv[0], argv[1:] or None
+    with connect_when_listening(url, time.monotonic() + 120.0, topics) as client:
         got = client.receive()
     counts = {topic: len(messages) for topic, messages in got.messages.items()}
     print(json.dumps({"channels": len(got.channels), "messages": counts}), flush=True)

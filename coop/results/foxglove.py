@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import json
 import xml.etree.ElementTree as ET
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Collection, Iterator, Mapping
 from dataclasses import dataclass
 from functools import cache
 from importlib import resources
@@ -356,16 +356,25 @@ class TeamView:
             self.channels += _robot_channels(r)
 
     def messages(
-        self, values: Values, ns: int, kinds: tuple[str, ...] = (SERIES, VIEW, LATCHED)
+        self,
+        values: Values,
+        ns: int,
+        kinds: tuple[str, ...] = (SERIES, VIEW, LATCHED),
+        only: Collection[int] | None = None,
     ) -> Iterator[tuple[int, dict[str, Any]]]:
-        """(channel index, message) of every channel of one of `kinds` at the step of
-        `values` (the record's field name -> its value at that step), at time `ns`."""
-        if VIEW in kinds:
+        """(channel index, message) of every channel of one of `kinds` (and in `only`, channel
+        indices, if given) at the step of `values` (the record's field name -> its value at
+        that step), at time `ns`."""
+        wanted = [
+            (c, ch)
+            for c, ch in enumerate(self.channels)
+            if ch.kind in kinds and (only is None or c in only)
+        ]
+        if any(ch.kind == VIEW for _, ch in wanted):
             for r in self.robots:
                 r.forward(values[f"q/{r.id}"])
-        for c, channel in enumerate(self.channels):
-            if channel.kind in kinds:
-                yield c, channel.message(values, ns)
+        for c, channel in wanted:
+            yield c, channel.message(values, ns)
 
     def _tf(self, values: Values, ns: int) -> dict[str, Any]:
         ts = stamp(ns)
@@ -461,6 +470,13 @@ def _box_scene(size: list[float], ts: dict[str, int]) -> dict[str, Any]:
 
 
 LAYOUT_FILE = "foxglove-layout.json"
+LAYOUT_ERRORS = ("task_error", "observer_error")  # the layout's plot of errors
+
+
+def layout_topics(view: TeamView) -> list[str]:
+    """The topics the layout's panels show: what the Foxglove app subscribes to with it."""
+    out = ["/tf", "/scene", "/record/kappa", *(f"/record/{name}" for name in LAYOUT_ERRORS)]
+    return out + [f"/robot{r.id}/robot_description" for r in view.robots]
 
 
 def layout_json(view: TeamView) -> str:
@@ -486,10 +502,7 @@ def layout_json(view: TeamView) -> str:
         series = [fl.PlotSeries(value=value, label=label) for value, label in paths]
         return fl.PlotPanel(title=title, config=fl.PlotConfig(paths=series, show_legend=True))
 
-    errors = plot(
-        "errors",
-        [(f"/record/{name}.value", name) for name in ("task_error", "observer_error")],
-    )
+    errors = plot("errors", [(f"/record/{name}.value", name) for name in LAYOUT_ERRORS])
     kappa = plot("kappa", [(f"/record/kappa.agent{r.id}", f"agent {r.id}") for r in view.robots])
     plots = fl.SplitContainer(
         direction="column",

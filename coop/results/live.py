@@ -8,9 +8,9 @@ step of a block is served on Foxglove's WebSocket protocol by foxglove-sdk's ser
 (coop.results.foxglove), created when the view opens, before the run's first step, so a
 client that connects early sees them all; their messages are the record's values of that step
 (the same JSON), stamped with the step's simulated time, which the server also broadcasts as
-its time. Nothing is built while no client subscribes. The constant channels (the URDFs, the
-box) are sent again after each new subscription. The meshes of the URDFs
-(package://example-robot-data/...) are served by the server's asset handler, from
+its time. Only the channels a client subscribes to are built (nothing while none does). The
+constant channels (the URDFs, the box) are sent again after each new subscription. The meshes
+of the URDFs (package://example-robot-data/...) are served by the server's asset handler, from
 example-robot-data's directory only.
 
 In a distributed run the view lives in the server process (`coop server --foxglove`), beside
@@ -151,19 +151,19 @@ class LiveView:
         if now < self._next:
             return
         self._next = now + self.period
-        if any(c.has_sinks() for c in self.channels):
-            self._publish({name: a[-1] for name, a in fields.items()})
+        watched = {c for c, channel in enumerate(self.channels) if channel.has_sinks()}
+        if watched:
+            self._publish({name: a[-1] for name, a in fields.items()}, watched)
 
-    def _publish(self, values: dict[str, Any]) -> None:
+    def _publish(self, values: dict[str, Any], watched: set[int]) -> None:
+        """The step of `values` on the channels `watched` (those with a subscriber)."""
         ns = int(values["k"]) * self.dt_ns
         kinds: tuple[str, ...] = (SERIES, VIEW)
         if self._latch.is_set():
             self._latch.clear()
             kinds = (SERIES, VIEW, LATCHED)
-        for c, message in self.view.messages(values, ns, kinds):
-            channel = self.channels[c]
-            if channel.has_sinks():
-                channel.log(json.dumps(message, allow_nan=False).encode(), log_time=ns)
+        for c, message in self.view.messages(values, ns, kinds, only=watched):
+            self.channels[c].log(json.dumps(message, allow_nan=False).encode(), log_time=ns)
         self.server.broadcast_time(ns)
         self.published += 1
 

@@ -232,15 +232,17 @@ def test_the_live_view_publishes_nothing_while_no_client_subscribes():
 
 
 @pytest.mark.slow
-def test_coop_bench_foxglove_runs_both_ways_and_says_the_cost():
+def test_coop_bench_foxglove_runs_every_variant_and_says_the_cost():
     result = runner.invoke(
         app, ["bench", "foxglove", "--seconds", "0.2", "--repeat", "1", "--json"]
     )
     assert result.exit_code == 0, result.output
     out = json.loads(result.stdout)
-    (off,), (on,) = out["runs"]["off"], out["runs"]["on"]
-    assert off["steps_per_s"] > 0 and on["steps_per_s"] > 0
-    assert on["published"] >= 1  # the first block is published at once: the client subscribed
-    assert on["received"] >= on["published"]  # every channel, each publication
-    assert out["ratio"] == on["steps_per_s"] / off["steps_per_s"]
-    assert set(out["median_cpu_us_per_step"]) == {"off", "on"}
+    (off,), (layout,), (every,) = (out["runs"][v] for v in ("off", "layout", "all"))
+    assert off["steps_per_s"] > 0 and layout["steps_per_s"] > 0 and every["steps_per_s"] > 0
+    for on in (layout, every):
+        assert on["published"] >= 1  # the first block is published at once: subscribed
+        assert on["received"] >= on["published"]
+    assert "/tf" in out["layout_topics"] and "/robot1/robot_description" in out["layout_topics"]
+    assert out["ratio"]["all"] == every["steps_per_s"] / off["steps_per_s"]
+    assert set(out["median_cpu_us_per_step"]) == {"off", "layout", "all"}
