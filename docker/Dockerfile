@@ -26,10 +26,12 @@ RUN apt-get update \
 
 WORKDIR /app
 # Dependencies first (from pyproject.toml alone), so that editing the source or README does
-# not refetch them (~1 min).
+# not refetch them (~1 min): the project's and its `cluster` extra's (Dask, for
+# docker/compose.cluster.yaml's scheduler and workers and `coop sweep --dask`).
 COPY pyproject.toml ./
-RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))\
-['project']['dependencies']))" > /tmp/requirements.txt \
+RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project'];\
+print('\n'.join(p['dependencies'] + p['optional-dependencies']['cluster']))" \
+    > /tmp/requirements.txt \
     && pip install -r /tmp/requirements.txt
 COPY . .
 RUN pip install --no-deps -e . \

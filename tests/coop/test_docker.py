@@ -21,6 +21,7 @@ simulate`'s state_hash.
 import json
 import os
 import re
+import shlex
 import shutil
 import signal
 import subprocess
@@ -235,6 +236,25 @@ def _project_leftovers(project: str, volumes_before: set[str]) -> dict[str, list
     }
 
 
+def _build_image(path: Path, service: str) -> str:
+    """The image of `service` in compose file `path`, built as compose would (the same file, tag
+    and context) with podman itself: podman-compose 1.0.3 exits 0 when a build fails. The image
+    it replaces, now untagged (~1.7 GB), is removed."""
+    svc = _load(path)["services"][service]
+    image, build = svc["image"], svc["build"]
+    context = (path.parent / build["context"]).resolve()
+    before = _run(["podman", "image", "inspect", "--format", "{{.Id}}", image]).stdout.strip()
+    built = _run(
+        ["podman", "build", "-f", str(context / build["dockerfile"]), "-t", image, str(context)],
+        timeout=1800,
+    )
+    assert built.returncode == 0, _tail(built)
+    after = _run(["podman", "image", "inspect", "--format", "{{.Id}}", image]).stdout.strip()
+    if before and before != after:
+        _run(["podman", "rmi", before])  # refused, harmlessly, while a container uses it
+    return image
+
+
 @pytest.mark.slow
 def test_the_compose_demo_runs_under_podman_with_the_in_process_state_hash():
     """Build the image, run the compose demo (router, server, ring4's agents; 2 s simulated),
@@ -244,20 +264,7 @@ def test_the_compose_demo_runs_under_podman_with_the_in_process_state_hash():
     if problem:
         pytest.skip(problem)
     compose = _load(MAIN_COMPOSE)
-    services = compose["services"]
-    image, build = services["server"]["image"], services["server"]["build"]
-    context = (MAIN_COMPOSE.parent / build["context"]).resolve()
-    # Built as compose would (the same file, tag and context) with podman itself:
-    # podman-compose 1.0.3 exits 0 when a build fails.
-    before = _run(["podman", "image", "inspect", "--format", "{{.Id}}", image]).stdout.strip()
-    built = _run(
-        ["podman", "build", "-f", str(context / build["dockerfile"]), "-t", image, str(context)],
-        timeout=1800,
-    )
-    assert built.returncode == 0, _tail(built)
-    after = _run(["podman", "image", "inspect", "--format", "{{.Id}}", image]).stdout.strip()
-    if before and before != after:  # the image this build replaced, now untagged (~1.7 GB)
-        _run(["podman", "rmi", before])  # refused, harmlessly, while a container uses it
+    image = _build_image(MAIN_COMPOSE, "server")
     listing = _run(
         [
             *("podman", "run", "--rm", "--entrypoint", "python", image, "-c"),
@@ -549,3 +556,123 @@ def test_health_fails_cleanly_without_a_router():
     assert proc.returncode == 1
     assert proc.stderr.startswith("unhealthy: no Zenoh router at tcp/127.0.0.1:")
     assert len(proc.stderr.strip().splitlines()) == 1
+
+
+# ---- the Dask cluster (docker/compose.cluster.yaml) ---------------------------------------------
+CLUSTER_COMPOSE = DOCKER / "compose.cluster.yaml"
+SCHEDULER_IN_COMPOSE = "tcp://scheduler:8786"
+# A small map from the image's experiments: 2 delays x 3 losses x 1 seed of 0.3 s each.
+CLUSTER_SWEEP = {
+    "COOP_EXPERIMENT": "experiments/robustness_case2_uniform.yaml",
+    "COOP_SECONDS": "0.3",
+    "COOP_SEEDS": "[0]",
+}
+CLUSTER_POINTS = 6
+
+
+def test_the_cluster_compose_sweeps_on_its_scheduler_s_workers():
+    services = _load(CLUSTER_COMPOSE)["services"]
+    workers = [s for s in services.values() if s["command"][0] == "worker"]
+    assert services["scheduler"]["entrypoint"] == ["dask"] and len(workers) == 2
+    for worker in workers:
+        cmd = worker["command"]
+        assert worker["entrypoint"] == ["dask"] and cmd[1] == SCHEDULER_IN_COMPOSE
+        assert cmd[cmd.index("--nthreads") + 1] == "1"  # a point's processes beside no other
+        assert "runs:/app/runs" in worker["volumes"]  # where --keep-records' directories go
+    client = services["client"]["command"]
+    assert client[0] == "sweep" and client[client.index("--dask") + 1] == SCHEDULER_IN_COMPOSE
+    assert client[client.index("--out") + 1].startswith("runs/")
+
+
+def _csv_rows(text: str) -> list[dict[str, str]]:
+    """results.csv's rows, every column but the wall time."""
+    import csv
+
+    return [
+        {k: v for k, v in row.items() if k != "wall_s"} for row in csv.DictReader(text.splitlines())
+    ]
+
+
+@pytest.mark.slow
+def test_the_cluster_compose_sweeps_under_podman_with_the_pool_s_results():
+    """Build the image, start the compose cluster's scheduler and two workers with
+    podman-compose, wait (from inside the scheduler's container) until both workers have
+    registered, run the client's `coop sweep --dask tcp://scheduler:8786` of 6 points: its
+    results.csv in the `runs` volume equals, point by point, the pool's (`--jobs 2`) run of the
+    same points in the same image; `down` leaves no container, volume or network of the
+    project."""
+    problem = _podman_problem()
+    if problem:
+        pytest.skip(problem)
+    image = _build_image(CLUSTER_COMPOSE, "client")
+    project = f"coopcluster{os.getpid()}"
+    env = {**os.environ, **CLUSTER_SWEEP, "COOP_RUN": "cluster"}
+    podman_compose = ["podman-compose", "-p", project, "-f", str(CLUSTER_COMPOSE)]
+    volumes_before = set(_run(["podman", "volume", "ls", "-q"]).stdout.split())
+    names: list[str] = []
+
+    def logs() -> str:
+        return _container_logs(names)
+
+    sweep = [
+        "sweep",
+        CLUSTER_SWEEP["COOP_EXPERIMENT"],
+        "--set",
+        "seconds=0.3",
+        "--set",
+        "seeds=[0]",
+    ]
+    pool = subprocess.Popen(  # the pool's run in the image, beside the cluster's start-up
+        [
+            *("podman", "run", "--rm", "--name", f"{project}_pool", "--entrypoint", "sh", image),
+            "-c",
+            f"coop {shlex.join(sweep)} --jobs 2 --out /tmp/pool >&2 && cat /tmp/pool/results.csv",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        stdin=subprocess.DEVNULL,
+        text=True,
+    )
+    try:
+        cluster = ["scheduler", "worker1", "worker2"]
+        up = _run([*podman_compose, "up", "-d", "--no-build", *cluster], env=env)
+        assert up.returncode == 0, _tail(up)
+        names += [_container(project, s) for s in cluster]
+        registered = _run(  # blocks until both workers are the scheduler's (no sleeps)
+            [
+                *("podman", "exec", names[0], "python", "-c"),
+                "from distributed import Client; c = Client('tcp://127.0.0.1:8786', timeout=300);"
+                " c.wait_for_workers(2, timeout=600); print(len(c.scheduler_info()['workers']))",
+            ],
+            timeout=900,
+        )
+        assert registered.stdout.strip() == "2", _tail(registered) + logs()
+        up = _run([*podman_compose, "up", "-d", "--no-build", "client"], env=env)
+        assert up.returncode == 0, _tail(up)
+        names.append(_container(project, "client"))
+        waited = _run(["podman", "wait", names[-1]], timeout=900)
+        assert waited.stdout.strip() == "0", _tail(waited) + logs()
+        client = _run(["podman", "logs", names[-1]])
+        assert json.loads(client.stdout.strip().splitlines()[-1])["runs"] == CLUSTER_POINTS
+        assert f"sweep: step {CLUSTER_POINTS}/{CLUSTER_POINTS}" in client.stderr, client.stderr
+        mount = _run(
+            ["podman", "volume", "inspect", "--format", "{{.Mountpoint}}", f"{project}_runs"]
+        ).stdout.strip()
+        on_cluster = _csv_rows((Path(mount) / "cluster" / "results.csv").read_text())
+        pool_out, pool_err = pool.communicate(timeout=900)
+        assert pool.returncode == 0, pool_err[-3000:]
+    finally:
+        if pool.poll() is None:
+            _run(["podman", "rm", "-f", f"{project}_pool"])
+            pool.kill()
+            pool.wait()
+        down = _run([*podman_compose, "down", "-v"])
+        left = _project_leftovers(project, volumes_before)
+        for network in left["networks"]:  # podman-compose 1.0.3's `down` leaves it
+            _run(["podman", "network", "rm", "-f", network])
+    assert down.returncode == 0, _tail(down)
+    assert left["containers"] == [] and left["volumes"] == [], left
+    assert _project_leftovers(project, volumes_before)["networks"] == []
+
+    assert len(on_cluster) == CLUSTER_POINTS and not any(r["error"] for r in on_cluster)
+    assert on_cluster == _csv_rows(pool_out)
