@@ -27,6 +27,8 @@ Channels (JSON messages; the time of a step is its simulated time k dt from 0):
   of mass (the record's quaternion reordered from w, x, y, z to x, y, z, w) and each tool-centre
   point.
 - `/scene` (foxglove.SceneUpdate): the box as a cube in frame "box".
+- `/forces` (foxglove.SceneUpdate): each robot's internal force as arrows from its tool, the
+  true one (34) red, the estimate (38) blue, FORCE_SCALE m per N.
 - `/robot<id>/h_int_true`, `/robot<id>/h_int_hat` (coop.Wrench: timestamp, frame_id, force and
   torque as x, y, z, ROS geometry_msgs/Wrench's fields; Foxglove has no wrench type): the true
   internal wrench (eq. 34) and the agent's estimate (38) [N, N m], world axes, moment about
@@ -352,6 +354,19 @@ class TeamView:
                 lambda _v, ns: _box_scene(size, stamp(ns)),
             )
         )
+        self.channels.append(
+            Channel(
+                "/forces",
+                "foxglove.SceneUpdate",
+                published_schema("SceneUpdate"),
+                {
+                    "source": "record: h_int_true, h_int_hat; tool poses",
+                    "scale": f"{FORCE_SCALE} m/N",
+                },
+                VIEW,
+                self._forces,
+            )
+        )
         for r in robots:
             self.channels += _robot_channels(r)
 
@@ -375,6 +390,20 @@ class TeamView:
                 r.forward(values[f"q/{r.id}"])
         for c, channel in wanted:
             yield c, channel.message(values, ns)
+
+    def _forces(self, values: Values, ns: int) -> dict[str, Any]:
+        """Each robot's internal force, true (34) and estimated (38), as arrows from its tool
+        [FORCE_SCALE m per N]; frame world."""
+        ts = stamp(ns)
+        entities = []
+        for r in self.robots:
+            tool = r.tool_pose()[0]
+            arrows = [
+                _arrow(tool, np.asarray(values[name][r.index][:3]), color)
+                for name, color in (("h_int_true", _TRUE), ("h_int_hat", _ESTIMATE))
+            ]
+            entities.append(_entity(f"robot{r.id}_internal_force", WORLD, ts, arrows=arrows))
+        return {"deletions": [], "entities": entities}
 
     def _tf(self, values: Values, ns: int) -> dict[str, Any]:
         ts = stamp(ns)
@@ -446,27 +475,54 @@ def _robot_channels(r: RobotKinematics) -> list[Channel]:
     return out
 
 
-def _box_scene(size: list[float], ts: dict[str, int]) -> dict[str, Any]:
-    identity = {"position": _xyz([0.0, 0.0, 0.0]), "orientation": _xyzw([1.0, 0.0, 0.0, 0.0])}
+FORCE_SCALE = 0.01  # [m/N] the arrows of /forces
+_TRUE = {"r": 0.85, "g": 0.15, "b": 0.15, "a": 1.0}
+_ESTIMATE = {"r": 0.15, "g": 0.45, "b": 0.9, "a": 0.6}
+_PRIMITIVES = ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models")
+
+
+def _entity(id_: str, frame: str, ts: dict[str, int], **primitives: Any) -> dict[str, Any]:
+    """A foxglove.SceneEntity in `frame` that lasts until replaced, with `primitives`."""
     entity = {
         "timestamp": ts,
-        "frame_id": BOX_FRAME,
-        "id": "box",
+        "frame_id": frame,
+        "id": id_,
         "lifetime": {"sec": 0, "nsec": 0},
         "frame_locked": True,
         "metadata": [],
-        "arrows": [],
-        "cubes": [
-            {"pose": identity, "size": _xyz(size), "color": {"r": 0.8, "g": 0.5, "b": 0.2, "a": 1}}
-        ],
-        "spheres": [],
-        "cylinders": [],
-        "lines": [],
-        "triangles": [],
-        "texts": [],
-        "models": [],
     }
-    return {"deletions": [], "entities": [entity]}
+    return entity | {kind: primitives.get(kind, []) for kind in _PRIMITIVES}
+
+
+def _arrow(tail: list[float], force: np.ndarray, color: dict[str, float]) -> dict[str, Any]:
+    """A foxglove.ArrowPrimitive from `tail` along `force` [N], FORCE_SCALE m per N (an arrow
+    points along its +x axis)."""
+    length = float(np.linalg.norm(force))
+    wxyz = [1.0, 0.0, 0.0, 0.0]
+    if length > 0.0:
+        d = force / length
+        axis = np.cross([1.0, 0.0, 0.0], d)
+        s, c = float(np.linalg.norm(axis)), float(d[0])  # sin and cos of the angle from +x
+        if s > 1e-12:
+            half = np.arctan2(s, c) / 2
+            wxyz = [float(np.cos(half)), *(np.sin(half) * axis / s).tolist()]
+        elif c < 0.0:
+            wxyz = [0.0, 0.0, 0.0, 1.0]  # along -x: half a turn about z
+    shaft = FORCE_SCALE * length
+    return {
+        "pose": {"position": _xyz(tail), "orientation": _xyzw(wxyz)},
+        "shaft_length": shaft,
+        "shaft_diameter": 0.01,
+        "head_length": 0.03,
+        "head_diameter": 0.03,
+        "color": color,
+    }
+
+
+def _box_scene(size: list[float], ts: dict[str, int]) -> dict[str, Any]:
+    identity = {"position": _xyz([0.0, 0.0, 0.0]), "orientation": _xyzw([1.0, 0.0, 0.0, 0.0])}
+    cube = {"pose": identity, "size": _xyz(size), "color": {"r": 0.8, "g": 0.5, "b": 0.2, "a": 1}}
+    return {"deletions": [], "entities": [_entity("box", BOX_FRAME, ts, cubes=[cube])]}
 
 
 LAYOUT_FILE = "foxglove-layout.json"
@@ -475,7 +531,8 @@ LAYOUT_ERRORS = ("task_error", "observer_error")  # the layout's plot of errors
 
 def layout_topics(view: TeamView) -> list[str]:
     """The topics the layout's panels show: what the Foxglove app subscribes to with it."""
-    out = ["/tf", "/scene", "/record/kappa", *(f"/record/{name}" for name in LAYOUT_ERRORS)]
+    out = ["/tf", "/scene", "/forces", "/record/kappa"]
+    out += [f"/record/{name}" for name in LAYOUT_ERRORS]
     return out + [f"/robot{r.id}/robot_description" for r in view.robots]
 
 

@@ -27,6 +27,7 @@ from typer.testing import CliRunner
 from cli import app
 from coop.core.robots import get_robot_type
 from coop.core.rotations import matrix_from_quat
+from coop.results.foxglove import FORCE_SCALE
 from coop.results.mcap import MCAP_FILE, NS_PER_S, view_stride
 from coop.results.rundir import load_run, replay_options
 from coop.scenario.scenarios import build_scenario
@@ -55,8 +56,8 @@ def exported(tmp_path_factory) -> tuple[Path, Path]:
     assert result.exit_code == 0, result.output
     result = runner.invoke(app, ["export", str(out), "--mcap"])
     assert result.exit_code == 0, result.output
-    # 31 series, tf, box pose, scene; per robot joint states, URDF, tool pose, 2 wrenches
-    assert "54 channels" in result.output
+    # 31 series, tf, box pose, scene, forces; per robot joint states, URDF, tool pose, 2 wrenches
+    assert "55 channels" in result.output
     return out, out / MCAP_FILE
 
 
@@ -197,6 +198,25 @@ def test_the_tf_tree_puts_every_urdf_link_where_mujoco_puts_its_body(exported):
     assert checked == len(tf) * sum(map(len, links.values()))
 
 
+def test_the_force_arrows_are_the_recorded_internal_forces_at_the_tools(exported):
+    run_dir, path = exported
+    run = load_run(run_dir)
+    messages, _, _, _ = _read(path)
+    stride = view_stride(run.dt)
+    forces, tools = messages["/forces"], {i: messages[f"/robot{i}/tool_pose"] for i in run.ids}
+    assert len(forces) == len(range(0, run.n, stride))
+    for n, s in enumerate(range(0, run.n, stride)):
+        for a, i in enumerate(run.ids):
+            entity = forces[n]["entities"][a]
+            assert entity["id"] == f"robot{i}_internal_force" and entity["frame_id"] == "world"
+            for arrow, name in zip(entity["arrows"], ("h_int_true", "h_int_hat"), strict=True):
+                o = arrow["pose"]["orientation"]
+                R = matrix_from_quat(np.array([o["w"], o["x"], o["y"], o["z"]]))
+                drawn = R[:, 0] * arrow["shaft_length"] / FORCE_SCALE  # arrows point along +x
+                assert np.allclose(drawn, run[name][s, a, :3], rtol=1e-9, atol=1e-9), (i, name)
+                assert arrow["pose"]["position"] == tools[i][n]["pose"]["position"]
+
+
 def test_the_urdfs_and_the_box_are_written_once_and_load(exported):
     run_dir, path = exported
     run = load_run(run_dir)
@@ -265,3 +285,17 @@ def test_export_mcap_to_a_named_file_and_with_csv(exported, tmp_path):
     result = runner.invoke(app, ["export", str(run_dir), "--mcap", "--csv", "--out", str(both)])
     assert result.exit_code == 0, result.output
     assert (both / MCAP_FILE).is_file() and (both / "kappa.csv").is_file()
+
+
+@pytest.mark.parametrize(
+    "force", [[10, 0, 0], [-10, 0, 0], [0, 3, 0], [0, 0, -7], [1e-9, -2, 5], [0, 0, 0]]
+)
+def test_an_arrow_points_along_its_force_and_is_as_long(force):
+    from coop.results.foxglove import _arrow
+
+    arrow = _arrow([0.1, 0.2, 0.3], np.array(force, float), {"r": 1, "g": 0, "b": 0, "a": 1})
+    o = arrow["pose"]["orientation"]
+    q = np.array([o["w"], o["x"], o["y"], o["z"]])
+    assert np.linalg.norm(q) == pytest.approx(1.0, abs=1e-12)
+    drawn = matrix_from_quat(q)[:, 0] * arrow["shaft_length"] / FORCE_SCALE
+    assert np.allclose(drawn, force, rtol=0, atol=1e-9)
