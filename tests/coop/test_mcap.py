@@ -28,6 +28,7 @@ from cli import app
 from coop.core.robots import get_robot_type
 from coop.core.rotations import matrix_from_quat
 from coop.results.foxglove import FORCE_SCALE
+from coop.results.live import _mesh_asset
 from coop.results.mcap import MCAP_FILE, NS_PER_S, view_stride
 from coop.results.rundir import load_run, replay_options
 from coop.scenario.scenarios import build_scenario
@@ -228,6 +229,7 @@ def test_the_urdfs_and_the_box_are_written_once_and_load(exported):
         assert tuple(model.names[1:]) == get_robot_type(run.header.robots[a]).joint_names
         meshes = [m.get("filename") for m in ET.fromstring(description["data"]).iter("mesh")]
         assert meshes and all(m.startswith("package://example-robot-data/") for m in meshes)
+        assert all(_mesh_asset(m) for m in meshes)  # what the live server serves for each
         assert channels[f"/robot{i}/robot_description"][0].metadata["frame_prefix"] == (
             f"robot{i}/"
         )
