@@ -14,7 +14,7 @@ finished, and the same sweep into the same directory resumes it.
 local:N workers are nanny-supervised processes of one thread each (a point starts processes,
 builds MuJoCo: nothing else beside it), each started by its nanny with
 `distributed.worker.multiprocessing-method`, spawn by default: no forked Zenoh or MuJoCo state.
-Dask's own log lines stay off the console below errors (coop.run.console is the console).
+Dask's own log lines below CRITICAL stay off the console (coop.run.console is the console).
 """
 
 from __future__ import annotations

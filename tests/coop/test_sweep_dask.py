@@ -152,6 +152,25 @@ def test_a_local_cluster_gives_the_pool_s_results_point_by_point(tmp_path, pool_
     assert sorted(_journal_points(out)) == list(range(POINTS))
 
 
+@pytest.mark.slow
+def test_distributed_points_on_a_local_cluster_give_the_in_process_bits(tmp_path, pool_rows):
+    """--mode distributed on the cluster: each point's server and agents are processes its
+    worker starts (over Zenoh, on the point's own port block), with the in-process bits."""
+    out = tmp_path / "dask"
+    done = _coop(
+        *_sweep_args(out, "--dask", "local:2", "--mode", "distributed", "--keep-records"),
+        "--set",
+        "sweep.delay_ms=[0]",  # the pool's points 0 and 1, under the same indices
+    )
+    assert done.returncode == 0, done.stderr
+    rows = _rows(out)
+    assert [r["error"] for r in rows] == ["", ""], rows
+    assert [r["state_hash"] for r in rows] == [r["state_hash"] for r in pool_rows[:2]]
+    for row in rows:  # written by the workers, here a path they share with the client
+        summary = json.loads((out / "points" / row["point"] / "summary.json").read_text())
+        assert summary["state_hash"] == row["state_hash"]
+
+
 def _executing(dask_worker) -> tuple[int, list[str]]:
     """On a worker (client.run): its process id and the keys of the tasks it is running."""
     return os.getpid(), [ts.key for ts in dask_worker.state.executing]
