@@ -197,6 +197,7 @@ class Journal:
         return found
 
     def __enter__(self) -> Journal:
+        """Open for appending (no journal: nothing to open), a torn last line ended first."""
         if self.path is not None:
             torn = self.path.exists() and not self.path.read_bytes().endswith(b"\n")
             self._log = self.path.open("a")

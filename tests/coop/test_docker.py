@@ -255,6 +255,54 @@ def _build_image(path: Path, service: str) -> str:
     return image
 
 
+def _volume(project: str, name: str) -> Path:
+    """Where the compose project's volume `name` is on this machine."""
+    inspect = ["podman", "volume", "inspect", "--format", "{{.Mountpoint}}", f"{project}_{name}"]
+    return Path(_run(inspect).stdout.strip())
+
+
+def _output(beside: subprocess.Popen) -> str:
+    """The stdout of a `podman run` started beside a compose project, which must exit 0."""
+    out, err = beside.communicate(timeout=900)
+    assert beside.returncode == 0, err[-3000:]
+    return out
+
+
+def _stop(beside: subprocess.Popen, name: str) -> None:
+    """A `podman run --name NAME` started beside a compose project, removed if it still runs."""
+    if beside.poll() is None:
+        _run(["podman", "rm", "-f", name])
+        beside.kill()
+        beside.wait()
+
+
+def _down(
+    podman_compose: list[str], project: str, volumes_before: set[str]
+) -> tuple[subprocess.CompletedProcess, dict[str, list[str]]]:
+    """`down -v` of the project, and what it left: podman-compose 1.0.3's `down` removes the
+    containers and volumes but not the project's network (docker compose's does), which is
+    removed here, after it was listed."""
+    down = _run([*podman_compose, "down", "-v"])
+    left = _project_leftovers(project, volumes_before)
+    for network in left["networks"]:
+        _run(["podman", "network", "rm", "-f", network])
+    return down, left
+
+
+def _check_nothing_left(
+    down: tuple[subprocess.CompletedProcess, dict[str, list[str]]],
+    project: str,
+    volumes_before: set[str],
+) -> None:
+    """`down` (_down's result) ended well and left no container or volume, at most the
+    project's network, and then nothing."""
+    done, left = down
+    assert done.returncode == 0, _tail(done)
+    assert left["containers"] == [] and left["volumes"] == [], left
+    assert left["networks"] in ([], [f"{project}_default"]), left
+    assert _project_leftovers(project, volumes_before)["networks"] == []
+
+
 @pytest.mark.slow
 def test_the_compose_demo_runs_under_podman_with_the_in_process_state_hash():
     """Build the image, run the compose demo (router, server, ring4's agents; 2 s simulated),
@@ -324,29 +372,15 @@ def test_the_compose_demo_runs_under_podman_with_the_in_process_state_hash():
             assert _run(["podman", "wait", name]).stdout.strip() == "0", logs()
         out = _run(["podman", "logs", server]).stdout  # the container's stdout only
         distributed = json.loads(out.strip().splitlines()[-1])
-        mount = _run(
-            ["podman", "volume", "inspect", "--format", "{{.Mountpoint}}", f"{project}_runs"]
-        ).stdout.strip()
         recorded = [
-            json.loads(p.read_text()) for p in Path(mount).glob("*-case2-server/summary.json")
+            json.loads(p.read_text())
+            for p in _volume(project, "runs").glob("*-case2-server/summary.json")
         ]
-        sim_out, sim_err = simulate.communicate(timeout=600)
-        assert simulate.returncode == 0, sim_err[-3000:]
+        sim_out = _output(simulate)
     finally:
-        if simulate.poll() is None:
-            _run(["podman", "rm", "-f", f"{project}_simulate"])
-            simulate.kill()
-            simulate.wait()
-        down = _run([*podman_compose, "down", "-v"])
-    left = _project_leftovers(project, volumes_before)
-    # podman-compose 1.0.3's `down` removes the containers and volumes but not the project's
-    # network (docker compose's does): removed here, and then nothing is left.
-    for network in left["networks"]:
-        _run(["podman", "network", "rm", "-f", network])
-    assert down.returncode == 0, _tail(down)
-    assert left["containers"] == [] and left["volumes"] == [], left
-    assert left["networks"] in ([], [f"{project}_default"]), left
-    assert _project_leftovers(project, volumes_before)["networks"] == []
+        _stop(simulate, f"{project}_simulate")
+        down = _down(podman_compose, project, volumes_before)
+    _check_nothing_left(down, project, volumes_before)
 
     inprocess = json.loads(sim_out)
     assert distributed["steps"] == inprocess["steps"] == DEMO_SECONDS * 1000
@@ -655,24 +689,12 @@ def test_the_cluster_compose_sweeps_under_podman_with_the_pool_s_results():
         client = _run(["podman", "logs", names[-1]])
         assert json.loads(client.stdout.strip().splitlines()[-1])["runs"] == CLUSTER_POINTS
         assert f"sweep: step {CLUSTER_POINTS}/{CLUSTER_POINTS}" in client.stderr, client.stderr
-        mount = _run(
-            ["podman", "volume", "inspect", "--format", "{{.Mountpoint}}", f"{project}_runs"]
-        ).stdout.strip()
-        on_cluster = _csv_rows((Path(mount) / "cluster" / "results.csv").read_text())
-        pool_out, pool_err = pool.communicate(timeout=900)
-        assert pool.returncode == 0, pool_err[-3000:]
+        on_cluster = _csv_rows((_volume(project, "runs") / "cluster" / "results.csv").read_text())
+        pool_out = _output(pool)
     finally:
-        if pool.poll() is None:
-            _run(["podman", "rm", "-f", f"{project}_pool"])
-            pool.kill()
-            pool.wait()
-        down = _run([*podman_compose, "down", "-v"])
-        left = _project_leftovers(project, volumes_before)
-        for network in left["networks"]:  # podman-compose 1.0.3's `down` leaves it
-            _run(["podman", "network", "rm", "-f", network])
-    assert down.returncode == 0, _tail(down)
-    assert left["containers"] == [] and left["volumes"] == [], left
-    assert _project_leftovers(project, volumes_before)["networks"] == []
+        _stop(pool, f"{project}_pool")
+        down = _down(podman_compose, project, volumes_before)
+    _check_nothing_left(down, project, volumes_before)
 
     assert len(on_cluster) == CLUSTER_POINTS and not any(r["error"] for r in on_cluster)
     assert on_cluster == _csv_rows(pool_out)

@@ -227,37 +227,38 @@ def _until_progress(proc: subprocess.Popen, at_least: int) -> list[str]:
     pytest.fail("the sweep ended before its progress said so:\n" + "".join(lines))
 
 
-def _start(args: list[str]) -> subprocess.Popen:
-    return subprocess.Popen(
+def _signalled(args: list[str], signum: int) -> tuple[int, str]:
+    """`coop ARGS` (a --dask sweep) sent `signum` once its progress says a point is done; its
+    exit code and the rest of its stderr. Its session (the LocalCluster's workers) is killed
+    after, whatever is left of it."""
+    proc = subprocess.Popen(
         [sys.executable, "-m", "cli", *args],
         cwd=ROOT,
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
-        start_new_session=True,  # its LocalCluster's workers with it: killed as a group at last
+        start_new_session=True,
     )
-
-
-def _end_group(proc: subprocess.Popen) -> None:
     try:
-        os.killpg(proc.pid, signal.SIGKILL)
-    except ProcessLookupError:
-        pass
-    proc.wait(timeout=60)
+        _until_progress(proc, 1)
+        proc.send_signal(signum)
+        rest = proc.stderr.read()
+        return proc.wait(timeout=120), rest
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.wait(timeout=60)
 
 
 @pytest.mark.slow
 def test_a_client_killed_and_started_again_runs_only_the_missing_points(tmp_path, pool_rows):
     out = tmp_path / "sweep"
     args = _sweep_args(out, "--dask", "local:2")
-    first = _start(args)
-    try:
-        _until_progress(first, 1)
-        os.kill(first.pid, signal.SIGKILL)  # the client alone, as a crash would
-        assert first.wait(timeout=60) == -signal.SIGKILL
-    finally:
-        _end_group(first)
+    code, _ = _signalled(args, signal.SIGKILL)  # the client alone, as a crash would
+    assert code == -signal.SIGKILL
     before = _journal_points(out)
     assert 1 <= len(before) < POINTS, before
     again = _coop(*args)
@@ -273,17 +274,85 @@ def test_a_client_killed_and_started_again_runs_only_the_missing_points(tmp_path
 def test_sigterm_cancels_the_cluster_s_points_and_keeps_the_journal(tmp_path, pool_rows):
     out = tmp_path / "sweep"
     args = _sweep_args(out, "--dask", "local:2")
-    proc = _start(args)
-    try:
-        _until_progress(proc, 1)
-        proc.send_signal(signal.SIGTERM)
-        rest = proc.stderr.read()
-        assert proc.wait(timeout=120) == 143, rest
-    finally:
-        _end_group(proc)
+    code, rest = _signalled(args, signal.SIGTERM)
+    assert code == 143, rest
     assert rest.strip().splitlines()[-1] == "error: interrupted (SIGTERM)", rest
     kept = _journal_points(out)
     assert 1 <= len(kept) <= POINTS and len(set(kept)) == len(kept)
     again = _coop(*args)
     assert again.returncode == 0, again.stderr
+    assert _rows(out) == pool_rows
+
+
+def _cluster_processes(port: int, logs: Path) -> list[subprocess.Popen]:
+    """`dask scheduler` on 127.0.0.1:`port` and `dask worker` (2 processes of 1 thread) on it,
+    each in its session, their output in `logs`; returned once both workers are registered."""
+    from distributed import Client
+
+    address = f"tcp://127.0.0.1:{port}"
+    argvs = [
+        ["scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+        ["worker", address, "--nworkers", "2", "--nthreads", "1", "--no-dashboard"],
+    ]
+    procs = []
+    for argv in argvs:
+        with (logs / f"{argv[0]}.log").open("a") as log:
+            procs.append(
+                subprocess.Popen(
+                    [sys.executable, "-m", "dask", *argv],
+                    stdin=subprocess.DEVNULL,
+                    stdout=log,
+                    stderr=log,
+                    start_new_session=True,
+                )
+            )
+    with Client(address, timeout=120, set_as_default=False) as client:
+        client.wait_for_workers(2, timeout=300)
+    return procs
+
+
+@pytest.mark.slow
+def test_a_scheduler_lost_mid_sweep_is_one_line_and_the_sweep_resumes(tmp_path, pool_rows):
+    """SIGKILL the scheduler once a point is journaled: the client ends with one line, exit 1;
+    its workers end by themselves (Dask's workers end with their scheduler); the scheduler and
+    the workers started again, the same sweep runs only the missing points, with the pool's
+    results."""
+    port = _free_port()
+    out = tmp_path / "sweep"
+    args = _sweep_args(out, "--dask", f"tcp://127.0.0.1:{port}")
+    procs = _cluster_processes(port, tmp_path)
+    try:
+        client = subprocess.Popen(
+            [sys.executable, "-m", "cli", *args],
+            cwd=ROOT,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        _until_progress(client, 1)
+        procs[0].kill()
+        rest = client.stderr.read()
+        assert client.wait(timeout=120) == 1, rest
+        assert (
+            rest.strip()
+            .splitlines()[-1]
+            .startswith(f"error: the Dask scheduler at tcp://127.0.0.1:{port} went away")
+        ), rest
+        assert procs[1].wait(timeout=120) is not None  # the workers' `dask worker` ended
+        before = _journal_points(out)
+        assert 1 <= len(before) < POINTS, before
+        procs += _cluster_processes(port, tmp_path)
+        again = _coop(*args)
+        assert again.returncode == 0, again.stderr
+    finally:
+        for proc in procs:
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            proc.wait(timeout=60)
+    after = _journal_points(out)
+    assert after[: len(before)] == before
+    assert sorted(after[len(before) :]) == sorted(set(range(POINTS)) - set(before))
     assert _rows(out) == pool_rows
