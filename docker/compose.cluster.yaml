@@ -27,6 +27,8 @@ x-coop: &coop
 x-worker: &worker
   <<: *coop
   entrypoint: ["dask"]
+  environment:
+    DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED: "False"  # its sampling slows a point down
   depends_on:
     - scheduler
 

@@ -13,7 +13,8 @@ finished, and the same sweep into the same directory resumes it.
 
 local:N workers are nanny-supervised processes of one thread each (a point starts processes,
 builds MuJoCo: nothing else beside it), each started by its nanny with
-`distributed.worker.multiprocessing-method`, spawn by default: no forked Zenoh or MuJoCo state.
+`distributed.worker.multiprocessing-method`, spawn by default: no forked Zenoh or MuJoCo state;
+Dask's profiler is off in them (PROFILER).
 Dask's own log lines below CRITICAL stay off the console (coop.run.console is the console).
 """
 
@@ -40,6 +41,10 @@ if TYPE_CHECKING:
 LOCAL = "local:"
 CONNECT_TIMEOUT_S = 5.0  # [s] for a scheduler to answer before the sweep is refused
 INSTALL_HINT = "pip install -e '.[cluster]'"
+# Dask's statistical profiler samples a worker's task thread every 10 ms, in the point's
+# process: off in local:N's workers (measured: 5 s points ~14 % slower with it, ~4.5 % without,
+# than in the pool). Remote workers: DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False.
+PROFILER = "distributed.worker.profile.enabled"
 _SCHEDULER = re.compile(
     r"(?:(?P<scheme>tcp|tls)://)?(?P<host>[\w.-]+|\[[0-9A-Fa-f:.]+\]):(?P<port>\d+)"
 )
@@ -89,6 +94,7 @@ def check_reachable(address: Address) -> None:
 def connect(address: Address) -> Iterator[Client]:
     """A client of the scheduler at `address`, or of a LocalCluster started for it (closed,
     its workers stopped, on the way out)."""
+    import dask
     from distributed import Client, LocalCluster
 
     if address.scheduler is not None:
@@ -99,6 +105,7 @@ def connect(address: Address) -> Iterator[Client]:
             client.close()
         return
     with (
+        dask.config.set({PROFILER: False}),  # read by the nannies, handed to their workers
         LocalCluster(
             n_workers=address.workers,
             threads_per_worker=1,
