@@ -3,15 +3,17 @@
 A LiveView is the run's step sink (physics_server.node.StepSink) around its recorder (or
 none, with --no-record): every block of steps goes to the recorder as before, and the last
 step of a block is served on Foxglove's WebSocket protocol by foxglove-sdk's server
-(`foxglove.start_server`, the `foxglove` extra), at most LIVE_HZ times a second of wall time
-(the lockstep asks for a block that often, not more). The channels are the MCAP export's
-(coop.results.foxglove), created when the view opens, before the run's first step, so a
-client that connects early sees them all; their messages are the record's values of that step
-(the same JSON), stamped with the step's simulated time, which the server also broadcasts as
-its time. Only the channels a client subscribes to are built (nothing while none does). The
-constant channels (the URDFs, the box) are sent again after each new subscription. The meshes
-of the URDFs (package://example-robot-data/...) are served by the server's asset handler, from
-example-robot-data's directory only.
+(`foxglove.start_server`, the `foxglove` extra), at most LIVE_HZ times a second of wall time.
+The view asks for no block sooner than the run writes one (every BLOCK_STEPS steps, and with a
+record every 0.1 s of wall time): ~6-10 publications a second at this machine's lockstep rates.
+
+The channels are the MCAP export's (coop.results.foxglove), created when the view opens,
+before the run's first step, so a client that connects early sees them all. Their messages are
+the record's values of that step (the same JSON), stamped with the step's simulated time,
+which the server also broadcasts as its time. Only the channels a client subscribes to are
+built (nothing while none does). The constant channels (the URDFs, the box) are sent again
+after each new subscription. The meshes of the URDFs (package://example-robot-data/...) are
+served by the server's asset handler, from example-robot-data's directory only.
 
 In a distributed run the view lives in the server process (`coop server --foxglove`), beside
 the record.
@@ -135,10 +137,10 @@ class LiveView:
             self.recorder.begin(scenario)
 
     def due(self, pending: int) -> bool:
-        """The recorder's due, or a publication is."""
-        if self.recorder is not None and self.recorder.due(pending):
-            return True
-        return pending > 0 and time.monotonic() >= self._next
+        """The recorder's due: the view takes the blocks as they come and asks for none
+        sooner (a block's metrics cost the server a fixed time: coop bench foxglove measured
+        blocks of 17 steps against 100 at 0.70-0.88 of the steps/s)."""
+        return self.recorder is not None and self.recorder.due(pending)
 
     def write(self, block: StepBlock) -> None:
         """`block` to the recorder, and its last step to the clients if one is due."""
