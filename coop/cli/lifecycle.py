@@ -82,6 +82,18 @@ def step_recorder(run_dir: Path | None) -> Iterator[StepRecorder | None]:
         yield recorder
 
 
+def foxglove_address(value: str | None, free: bool = False) -> tuple[str, int] | None:
+    """--foxglove's (host, port), checked; foxglove-sdk's presence too. `free`: port 0 becomes
+    a free port now (a distributed run's server listens on it, and this process says where)."""
+    if value is None:
+        return None
+    from coop.results.live import free_port, parse_address, require_sdk
+
+    require_sdk()
+    host, port = parse_address(value)
+    return host, free_port(host) if free and port == 0 else port
+
+
 @contextmanager
 def live_view(
     scenario: Scenario,

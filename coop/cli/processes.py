@@ -161,12 +161,7 @@ def _server(
         from coop.run.launcher import check_deadline
 
         check_deadline(deadline)  # before a run directory is made
-        address = None
-        if foxglove is not None:
-            from coop.results.live import parse_address, require_sdk
-
-            require_sdk()
-            address = parse_address(foxglove)
+        address = lifecycle.foxglove_address(foxglove)
         scenario = build_scenario(opts)
         run_dir = None  # the directory this process makes, and writes the summary into
         if record_dir is None:

@@ -87,7 +87,7 @@ def _simulate(
     from coop.run.inprocess import run_inprocess
     from coop.scenario.scenarios import build_scenario
 
-    address = _foxglove_address(foxglove)  # before a run directory is made
+    address = lifecycle.foxglove_address(foxglove)  # before a run directory is made
     opts = args.options()
     scenario = build_scenario(opts)
     run_dir = lifecycle.open_run_dir(
@@ -268,7 +268,7 @@ def _run(
         from coop.wire.tls import check_tls_dir, run_processes
 
         check_tls_dir(tls_dir, run_processes(topology), opts.topology)  # before a run dir
-    address = _foxglove_address(foxglove, free=True)
+    address = lifecycle.foxglove_address(foxglove, free=True)
     if address is not None:
         server_args += ("--foxglove", f"{address[0]}:{address[1]}")
     run_dir = lifecycle.open_run_dir(out, opts, "run", record, quiet=as_json)
@@ -294,18 +294,6 @@ def _run(
     lifecycle.close_run_dir(run_dir, summary)
     console.emit(summary, as_json)
     return 0
-
-
-def _foxglove_address(value: str | None, free: bool = False) -> tuple[str, int] | None:
-    """--foxglove's (host, port), checked; foxglove-sdk's presence too. `free`: port 0 becomes
-    a free port now (a distributed run's server listens on it, and this process says where)."""
-    if value is None:
-        return None
-    from coop.results.live import free_port, parse_address, require_sdk
-
-    require_sdk()
-    host, port = parse_address(value)
-    return host, free_port(host) if free and port == 0 else port
 
 
 def _is_experiment(arg: str | None) -> TypeGuard[str]:
